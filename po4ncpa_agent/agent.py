@@ -1,0 +1,555 @@
+"""The PO4NCPA agent: Algorithm 1 of the paper, with SB3's ``predict`` interface.
+
+Usage::
+
+    import gymnasium as gym, ncpa_gym
+    from po4ncpa_agent import PO4NCPA, PO4NCPAConfig
+
+    agent = PO4NCPA("NCPA-StaticSI-v0", PO4NCPAConfig(warmup_episodes=200), tensorboard_log="runs/a")
+    agent.learn(total_episodes=2000)
+    agent.save("po4ncpa.pt")
+    agent = PO4NCPA.load("po4ncpa.pt")           # predict-only without an env
+    action, _ = agent.predict(obs)
+
+The agent never hard-codes the reward: the imagined roll-outs are scored with
+``env.unwrapped.reward_fn`` (a differentiable torch function of images), so any env with the same
+observation layout (``{"images": (2, H, W), "prev_action": (N,)}``) and such a reward works.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import math
+import time
+import warnings
+from pathlib import Path
+from typing import Any, Callable, Iterator
+
+import gymnasium as gym
+import numpy as np
+import torch
+
+from .buffer import ReplayBuffer
+from .config import PO4NCPAConfig, resolve_device
+from .models import EnsembleDynamics, Policy, relative_loss
+
+CHECKPOINT_FORMAT = "po4ncpa-checkpoint"
+CHECKPOINT_VERSION = 1
+
+Callback = Callable[["PO4NCPA", dict[str, Any]], Any]
+
+
+def _json_like(value: Any) -> bool:
+    if value is None or isinstance(value, (bool, int, float, str)):
+        return True
+    if isinstance(value, (list, tuple)):
+        return all(_json_like(v) for v in value)
+    if isinstance(value, dict):
+        return all(isinstance(k, str) and _json_like(v) for k, v in value.items())
+    return False
+
+
+@contextlib.contextmanager
+def _frozen(module: torch.nn.Module) -> Iterator[None]:
+    """Disable parameter gradients of ``module`` (inputs still get theirs)."""
+    flags = [p.requires_grad for p in module.parameters()]
+    module.requires_grad_(False)
+    try:
+        yield
+    finally:
+        for p, f in zip(module.parameters(), flags):
+            p.requires_grad_(f)
+
+
+class PO4NCPA:
+    """Model-based policy optimisation for NCPA control (Nousiainen et al., Algorithm 1).
+
+    Parameters
+    ----------
+    env:
+        A Gymnasium env, or an env id for ``gymnasium.make`` (``env_kwargs`` go with it), or None for
+        a predict-only agent (then ``image_shape`` and ``action_dim`` are required).
+    config:
+        Hyper-parameters; the defaults are the paper's.
+    tensorboard_log:
+        Directory of the TensorBoard event files (None: no logging).
+    verbose:
+        0 silent, 1 progress bar and short messages.
+    """
+
+    def __init__(self, env: gym.Env | str | None = None, config: PO4NCPAConfig | None = None, *,
+                 tensorboard_log: str | Path | None = None, verbose: int = 1,
+                 env_kwargs: dict[str, Any] | None = None,
+                 image_shape: tuple[int, int] | None = None, action_dim: int | None = None):
+        self.config = cfg = config if config is not None else PO4NCPAConfig()
+        if not isinstance(cfg, PO4NCPAConfig):
+            raise TypeError(f"config must be a PO4NCPAConfig, got {type(cfg).__name__}")
+        self.device = torch.device(resolve_device(cfg.device))
+        if cfg.num_threads is not None:
+            torch.set_num_threads(cfg.num_threads)
+        self.tensorboard_log = None if tensorboard_log is None else str(tensorboard_log)
+        self.verbose = int(verbose)
+        self.env: gym.Env | None = None
+        self.env_id: str | None = None
+        self.env_kwargs: dict[str, Any] = {}
+        self.reward_fn: Callable[[torch.Tensor], torch.Tensor] | None = None
+        self.action_low = self.action_high = None
+        if env is not None:
+            self.set_env(env, env_kwargs)
+            assert self.image_shape is not None
+        else:
+            if image_shape is None or action_dim is None:
+                raise ValueError("without an env, image_shape and action_dim are required")
+            self.image_shape = (int(image_shape[0]), int(image_shape[1]))
+            self.action_dim = int(action_dim)
+        if self.action_low is None:
+            self.action_low = -np.ones(self.action_dim, np.float32)
+            self.action_high = np.ones(self.action_dim, np.float32)
+
+        # ---- networks, optimisers, data, random state (Alg. 1, lines 1-2)
+        torch.manual_seed(cfg.seed)
+        self.rng = np.random.default_rng(cfg.seed)
+        size = self.image_shape[0]
+        self.dynamics = EnsembleDynamics(size, self.action_dim, cfg.ensemble_size, cfg.dyn_channels,
+                                         cfg.dyn_hidden, cfg.activation, cfg.patch).to(self.device)
+        self.policy = Policy(size, self.action_dim, cfg.policy_channels, cfg.policy_hidden,
+                             cfg.activation, cfg.action_scale, cfg.patch).to(self.device)
+        self.dynamics_optimizer = torch.optim.Adam(self.dynamics.parameters(), lr=cfg.lr_dynamics,
+                                                   weight_decay=cfg.weight_decay)
+        self.policy_optimizer = torch.optim.Adam(self.policy.parameters(), lr=cfg.lr_policy,
+                                                 weight_decay=cfg.weight_decay)
+        self.buffer = ReplayBuffer(self.image_shape, self.action_dim, cfg.ensemble_size,
+                                   cfg.buffer_capacity, cfg.bootstrap)
+        self.num_episodes = 0  # training episodes played (warm-up included)
+        self.num_timesteps = 0
+        self.schedule_total = 0  # episode count the flatten-DM schedule refers to
+        self.timings = {"env": 0.0, "dynamics": 0.0, "policy": 0.0}
+        self.history: list[dict[str, float]] = []  # one row per training episode
+        self._writer = None
+        self._flatten_option_ok: bool | None = None
+
+    # =============================================================================== environment
+    def set_env(self, env: gym.Env | str, env_kwargs: dict[str, Any] | None = None) -> None:
+        """Attach (or replace) the training env; its spaces must match the networks."""
+        if isinstance(env, str):
+            self.env_id, self.env_kwargs = env, dict(env_kwargs or {})
+            env = gym.make(env, **self.env_kwargs)
+        else:
+            spec = getattr(env, "spec", None)
+            self.env_id = spec.id if spec is not None else None
+            kw = dict(spec.kwargs) if spec is not None and spec.kwargs else {}
+            if spec is not None and spec.max_episode_steps is not None:
+                kw["max_episode_steps"] = spec.max_episode_steps
+            self.env_kwargs = {k: v for k, v in kw.items() if _json_like(v)}
+        obs_space = env.observation_space
+        if not (isinstance(obs_space, gym.spaces.Dict) and "images" in obs_space.spaces
+                and "prev_action" in obs_space.spaces):
+            raise ValueError("PO4NCPA needs a Dict observation space with 'images' (2, H, W) and "
+                             f"'prev_action' (N,); got {obs_space}")
+        img = obs_space["images"].shape
+        if len(img) != 3 or img[0] != 2 or img[1] != img[2]:
+            raise ValueError(f"'images' must be (2, H, H), got {img}")
+        n = int(np.prod(env.action_space.shape))
+        if obs_space["prev_action"].shape != (n,):
+            raise ValueError("'prev_action' must have the action's shape")
+        if getattr(self, "image_shape", None) is not None and hasattr(self, "policy"):
+            if tuple(img[1:]) != self.image_shape or n != self.action_dim:
+                raise ValueError(f"env spaces {(img, n)} do not match the agent "
+                                 f"{(self.image_shape, self.action_dim)}")
+        reward_fn = getattr(env.unwrapped, "reward_fn", None)
+        if reward_fn is None or not callable(reward_fn):
+            raise ValueError("the env must expose a differentiable `env.unwrapped.reward_fn(images)`")
+        self.env = env
+        self.reward_fn = reward_fn
+        self.image_shape = (int(img[1]), int(img[2]))
+        self.action_dim = n
+        self.action_low = np.asarray(env.action_space.low, np.float32).reshape(n)
+        self.action_high = np.asarray(env.action_space.high, np.float32).reshape(n)
+
+    def _episode_seed(self, episode: int) -> int:
+        return int(np.random.SeedSequence([self.config.seed, 7919, episode]).generate_state(1)[0])
+
+    def _flatten_dm_now(self) -> bool:
+        """The paper's schedule: flatten at reset for the first part of training, then continue."""
+        return self.num_episodes < self.config.flatten_dm_fraction * max(self.schedule_total, 1)
+
+    def _reset_env(self) -> tuple[dict[str, np.ndarray], dict[str, Any]]:
+        assert self.env is not None
+        seed = self._episode_seed(self.num_episodes)
+        if self._flatten_dm_now() or self._flatten_option_ok is False:
+            return self.env.reset(seed=seed)
+        try:
+            out = self.env.reset(seed=seed, options={"flatten_dm": False})
+            self._flatten_option_ok = True
+            return out
+        except (TypeError, ValueError, KeyError) as exc:
+            warnings.warn(f"env does not accept reset(options={{'flatten_dm': False}}) ({exc}); "
+                          "every episode starts with a flat DM", stacklevel=2)
+            self._flatten_option_ok = False
+            return self.env.reset(seed=seed)
+
+    # =============================================================================== acting
+    def _as_batch(self, observation: dict[str, Any]) -> tuple[torch.Tensor, torch.Tensor, bool]:
+        images = np.asarray(observation["images"], dtype=np.float32)
+        prev = np.asarray(observation["prev_action"], dtype=np.float32)
+        single = images.ndim == 3
+        if single:
+            images, prev = images[None], prev[None]
+        if images.ndim != 4 or images.shape[1:] != (2, *self.image_shape):
+            raise ValueError(f"observation['images'] must be (2, H, W) or (B, 2, H, W) with "
+                             f"H, W = {self.image_shape}; got {images.shape}")
+        return (torch.from_numpy(images).to(self.device),
+                torch.from_numpy(prev.reshape(len(images), self.action_dim)).to(self.device), single)
+
+    def predict(self, observation: dict[str, Any], state: Any = None, episode_start: Any = None,
+                deterministic: bool = True) -> tuple[np.ndarray, Any]:
+        """SB3-style: the action (N,) for one observation dict, (B, N) for a batched one.
+
+        The PO4NCPA policy is deterministic, so ``deterministic`` has no effect; ``state`` is
+        returned unchanged (the policy keeps no recurrent state: a_{t-1} is in the observation).
+        """
+        images, prev, single = self._as_batch(observation)
+        with torch.inference_mode():
+            action = self.policy(images, prev)
+        action = np.clip(action.cpu().numpy(), self.action_low, self.action_high)
+        return (action[0] if single else action), state
+
+    def __call__(self, observation: dict[str, Any]) -> np.ndarray:
+        return self.predict(observation)[0]
+
+    # =============================================================================== Algorithm 1
+    def learn(self, total_episodes: int, callback: Callback | None = None,
+              progress_bar: bool | None = None, eval_env: gym.Env | None = None,
+              checkpoint_path: str | Path | None = None,
+              reset_num_episodes: bool = False,
+              schedule_episodes: int | None = None) -> "PO4NCPA":
+        """Run ``total_episodes`` more training episodes of Algorithm 1.
+
+        Per episode: (1) play one episode in the env (random Gaussian commands during the warm-up,
+        the policy afterwards) and append it to D; (2) ``dynamics_iterations`` Adam steps on the
+        relative loss (eq. 11); (3) ``policy_iterations`` Adam steps on the model reward of
+        imagined roll-outs of random horizon H (eq. 13). ``callback(agent, stats)`` runs after
+        every episode; returning False stops training. ``checkpoint_path`` is written every
+        ``config.checkpoint_every`` episodes and at the end. ``schedule_episodes`` is the total
+        episode count that ``config.flatten_dm_fraction`` refers to (default: the largest target
+        of any learn call so far; pass it when training in several chunks).
+        """
+        if self.env is None or self.reward_fn is None:
+            raise RuntimeError("learn() needs an env: pass one to PO4NCPA(...) or call set_env()")
+        if total_episodes < 0:
+            raise ValueError("total_episodes must be >= 0")
+        cfg = self.config
+        if reset_num_episodes:
+            self.num_episodes = 0
+        target = self.num_episodes + int(total_episodes)
+        self.schedule_total = (int(schedule_episodes) if schedule_episodes is not None
+                               else max(self.schedule_total, target))
+        writer = self._get_writer()
+        show_bar = self.verbose > 0 if progress_bar is None else progress_bar
+        bar = None
+        if show_bar:
+            from tqdm.auto import tqdm
+            bar = tqdm(total=int(total_episodes), desc="PO4NCPA", unit="ep", dynamic_ncols=True)
+
+        try:
+            while self.num_episodes < target:
+                warmup = self.num_episodes < cfg.warmup_episodes
+
+                # ---- 1. run the policy (or random commands) for one episode, append to D
+                t0 = time.perf_counter()
+                ep = self._run_episode(random_actions=warmup)
+                t_env = time.perf_counter() - t0
+
+                dyn_loss = pol_loss = horizon = float("nan")
+                t_dyn = t_pol = 0.0
+                if not warmup or cfg.train_during_warmup:
+                    if self.num_episodes == cfg.warmup_episodes and cfg.dynamics_pretrain_iterations:
+                        t0 = time.perf_counter()
+                        self.train_dynamics(cfg.dynamics_pretrain_iterations)
+                        t_dyn += time.perf_counter() - t0
+                    # ---- 2. fit the dynamics ensemble (relative loss, eq. 11)
+                    t0 = time.perf_counter()
+                    dyn_loss = self.train_dynamics(cfg.dynamics_iterations)
+                    t_dyn += time.perf_counter() - t0
+                    # ---- 3. improve the policy through the model (eq. 13)
+                    t0 = time.perf_counter()
+                    pol_loss, horizon = self.train_policy(cfg.policy_iterations)
+                    t_pol = time.perf_counter() - t0
+
+                self.timings["env"] += t_env
+                self.timings["dynamics"] += t_dyn
+                self.timings["policy"] += t_pol
+                self.num_episodes += 1
+                self.num_timesteps += ep["steps"]
+                stats = {"episode": self.num_episodes, "warmup": float(warmup), **ep,
+                         "dynamics_loss": dyn_loss, "policy_loss": pol_loss, "horizon": horizon,
+                         "time_env": t_env, "time_dynamics": t_dyn, "time_policy": t_pol}
+
+                # ---- bookkeeping: evaluation, logging, checkpoints, callback
+                if eval_env is not None and cfg.eval_every and self.num_episodes % cfg.eval_every == 0:
+                    ev = self.evaluate(eval_env, cfg.eval_episodes)
+                    stats["eval_strehl_last"] = ev["strehl_last_mean"]
+                    stats["eval_episode_reward"] = ev["episode_reward_mean"]
+                self.history.append({k: float(v) for k, v in stats.items()})
+                if writer is not None and self.num_episodes % cfg.log_every == 0:
+                    self._log(writer, stats)
+                if bar is not None:
+                    bar.update(1)
+                    bar.set_postfix(R=f"{ep['episode_reward']:.3f}",
+                                    SR=f"{ep['strehl_last']:.4f}", refresh=False)
+                if (checkpoint_path is not None and cfg.checkpoint_every
+                        and self.num_episodes % cfg.checkpoint_every == 0):
+                    self.save(checkpoint_path)
+                if callback is not None and callback(self, stats) is False:
+                    break
+        finally:
+            if bar is not None:
+                bar.close()
+            if writer is not None:
+                writer.flush()
+        if checkpoint_path is not None:
+            self.save(checkpoint_path)
+        return self
+
+    def _run_episode(self, random_actions: bool) -> dict[str, float]:
+        """Play one episode and store it in the replay buffer."""
+        assert self.env is not None
+        cfg = self.config
+        obs, info = self._reset_env()
+        first_images = np.asarray(obs["images"], np.float32).copy()
+        frames, prevs, acts = [], [], []
+        total, steps, strehls = 0.0, 0, []
+        limit = 100_000 if self.env.spec is None or self.env.spec.max_episode_steps is None \
+            else self.env.spec.max_episode_steps
+        while True:
+            if random_actions:
+                action = self.rng.normal(0.0, cfg.warmup_action_std, self.action_dim)
+            else:
+                action = self.predict(obs)[0]
+                if cfg.exploration_std > 0:
+                    action = action + self.rng.normal(0.0, cfg.exploration_std, self.action_dim)
+            action = np.clip(action, self.action_low, self.action_high).astype(np.float32)
+            prevs.append(np.asarray(obs["prev_action"], np.float32))
+            acts.append(action)
+            obs, reward, terminated, truncated, info = self.env.step(action)
+            frames.append(np.asarray(obs["images"][0], np.float32))
+            total += float(reward)
+            steps += 1
+            if "strehl" in info:
+                strehls.append(float(info["strehl"]))
+            if terminated or truncated or steps >= limit:
+                break
+        self.buffer.add_episode(first_images, np.stack(frames), np.stack(prevs), np.stack(acts),
+                                self.rng)
+        return {"episode_reward": total, "steps": steps,
+                "strehl_last": strehls[-1] if strehls else float("nan"),
+                "strehl_mean": float(np.mean(strehls)) if strehls else float("nan")}
+
+    def train_dynamics(self, iterations: int) -> float:
+        """``iterations`` Adam steps of every member on its bootstrap-weighted relative loss."""
+        cfg = self.config
+        losses = []
+        self.dynamics.train()
+        for _ in range(iterations):
+            batch = self.buffer.transitions(self.buffer.sample(cfg.batch_size, self.rng), self.device)
+            pred = self.dynamics(batch["images"], batch["prev_action"], batch["action"])
+            per_member = relative_loss(pred, batch["next_image"], cfg.relative_loss_eps,
+                                       batch["weights"] if cfg.bootstrap else None)
+            loss = per_member.sum()  # members are independent: each gets its own gradient
+            self.dynamics_optimizer.zero_grad(set_to_none=True)
+            loss.backward()
+            if cfg.grad_clip_dynamics is not None:
+                torch.nn.utils.clip_grad_norm_(self.dynamics.parameters(), cfg.grad_clip_dynamics)
+            self.dynamics_optimizer.step()
+            losses.append(float(per_member.detach().mean()))
+        return float(np.mean(losses)) if losses else float("nan")
+
+    def imagine(self, images: torch.Tensor, prev_action: torch.Tensor, horizon: int
+                ) -> torch.Tensor:
+        """Model return of an imagined roll-out: sum over t of the ensemble-mean model reward.
+
+        s_1 = (images, prev_action); a_t = pi(s_t); the members predict o_{t+1}^i; R_t is the mean
+        of ``reward_fn(o_{t+1}^i)`` over members; s_{t+1} = (mean_i o_{t+1}^i, o_t, a_t).
+        Returns the per-start-state return (B,), differentiable w.r.t. the policy.
+        """
+        assert self.reward_fn is not None
+        o_t, o_prev, a_prev = images[:, 0], images[:, 1], prev_action
+        ret = torch.zeros(images.shape[0], device=images.device)
+        for _ in range(horizon):
+            state_images = torch.stack([o_t, o_prev], dim=1)
+            action = self.policy(state_images, a_prev)
+            pred = self.dynamics(state_images, a_prev, action)  # (B, E, H, W)
+            ret = ret + self.reward_fn(pred).mean(dim=1)
+            o_prev, o_t, a_prev = o_t, pred.mean(dim=1), action
+        return ret
+
+    def train_policy(self, iterations: int) -> tuple[float, float]:
+        """``iterations`` Adam steps of the policy on the model return (eq. 13)."""
+        cfg = self.config
+        losses, horizons = [], []
+        with _frozen(self.dynamics):
+            for _ in range(iterations):
+                idx = self.buffer.sample(cfg.batch_size, self.rng)
+                images, prev = self.buffer.states(idx, self.device)
+                horizon = int(self.rng.integers(cfg.horizon_min, cfg.horizon_max + 1))
+                loss = -self.imagine(images, prev, horizon).mean()
+                self.policy_optimizer.zero_grad(set_to_none=True)
+                loss.backward()
+                if cfg.grad_clip_policy is not None:
+                    torch.nn.utils.clip_grad_norm_(self.policy.parameters(), cfg.grad_clip_policy)
+                self.policy_optimizer.step()
+                losses.append(float(loss.detach()) / horizon)  # per imagined step
+                horizons.append(horizon)
+        if not losses:
+            return float("nan"), float("nan")
+        return float(np.mean(losses)), float(np.mean(horizons))
+
+    # =============================================================================== evaluation
+    def evaluate(self, env: gym.Env | str, episodes: int = 10, seed: int = 1_000_000
+                 ) -> dict[str, float]:
+        """Deterministic policy on ``episodes`` episodes (seeds ``seed + i``); last-step Strehl."""
+        from .evaluation import run_episodes
+
+        res = run_episodes(env, lambda obs, info, e: self.predict(obs)[0], episodes, seed)
+        return {k: v for k, v in res.items() if not isinstance(v, np.ndarray)}
+
+    # =============================================================================== logging
+    def _get_writer(self):
+        if self.tensorboard_log is None:
+            return None
+        if self._writer is None:
+            from torch.utils.tensorboard import SummaryWriter
+
+            self._writer = SummaryWriter(self.tensorboard_log)
+            self._writer.add_text("hparams", self.config.describe(), self.num_episodes)
+            if self.env_id is not None:
+                self._writer.add_text("env", f"{self.env_id} {self.env_kwargs}", self.num_episodes)
+        return self._writer
+
+    def _log(self, writer, s: dict[str, float]) -> None:
+        step = self.num_episodes
+        writer.add_scalar("train/episode_reward", s["episode_reward"], step)
+        writer.add_scalar("train/strehl_last", s["strehl_last"], step)
+        writer.add_scalar("train/strehl_mean", s["strehl_mean"], step)
+        writer.add_scalar("train/warmup", s["warmup"], step)
+        writer.add_scalar("train/timesteps", self.num_timesteps, step)
+        if not math.isnan(s["dynamics_loss"]):
+            writer.add_scalar("losses/dynamics", s["dynamics_loss"], step)
+        if not math.isnan(s["policy_loss"]):
+            writer.add_scalar("losses/policy", s["policy_loss"], step)
+            writer.add_scalar("train/horizon", s["horizon"], step)
+        writer.add_scalar("time/env_s", s["time_env"], step)
+        writer.add_scalar("time/dynamics_s", s["time_dynamics"], step)
+        writer.add_scalar("time/policy_s", s["time_policy"], step)
+        if "eval_strehl_last" in s:
+            writer.add_scalar("eval/strehl_last", s["eval_strehl_last"], step)
+            writer.add_scalar("eval/episode_reward", s["eval_episode_reward"], step)
+
+    def close(self) -> None:
+        if self._writer is not None:
+            self._writer.close()
+            self._writer = None
+
+    # =============================================================================== persistence
+    def save(self, path: str | Path, include_replay: bool = True,
+             include_optimizers: bool = True, include_dynamics: bool = True,
+             half_precision: bool = False) -> Path:
+        """Write a checkpoint.
+
+        The default holds everything needed to resume training exactly (networks, optimisers,
+        replay data, config, counters, RNG states). ``include_replay=False``,
+        ``include_optimizers=False`` (and optionally ``half_precision=True``) give a small file for
+        inference and comparisons; it still loads with :meth:`load`.
+        """
+        path = Path(path)
+        path.parent.mkdir(parents=True, exist_ok=True)
+
+        def sd(module: torch.nn.Module) -> dict[str, torch.Tensor]:
+            out = {k: v.detach().cpu() for k, v in module.state_dict().items()}
+            if half_precision:
+                out = {k: v.half() if v.is_floating_point() else v for k, v in out.items()}
+            return out
+
+        data: dict[str, Any] = {
+            "format": CHECKPOINT_FORMAT, "version": CHECKPOINT_VERSION,
+            "config": self.config.to_dict(),
+            "image_shape": list(self.image_shape), "action_dim": self.action_dim,
+            "action_low": torch.from_numpy(self.action_low.copy()),
+            "action_high": torch.from_numpy(self.action_high.copy()),
+            "env_id": self.env_id, "env_kwargs": self.env_kwargs,
+            "policy": sd(self.policy),
+            "dynamics": sd(self.dynamics) if include_dynamics else None,
+            "counters": {"num_episodes": self.num_episodes, "num_timesteps": self.num_timesteps,
+                         "schedule_total": self.schedule_total,
+                         "flatten_option_ok": self._flatten_option_ok},
+            "timings": dict(self.timings),
+            "history": {k: [row.get(k, float("nan")) for row in self.history]
+                        for k in (self.history[0].keys() if self.history else [])},
+            "rng": {"numpy": self.rng.bit_generator.state, "torch": torch.get_rng_state()},
+            "optimizers": None, "buffer": None,
+        }
+        if include_optimizers:
+            data["optimizers"] = {"dynamics": self.dynamics_optimizer.state_dict(),
+                                  "policy": self.policy_optimizer.state_dict()}
+        if include_replay:
+            data["buffer"] = self.buffer.state_dict()
+        tmp = path.with_name(path.name + ".tmp")
+        torch.save(data, tmp)
+        tmp.replace(path)
+        return path
+
+    @classmethod
+    def load(cls, path: str | Path, env: gym.Env | str | None = None, *,
+             device: str | None = None, tensorboard_log: str | Path | None = None,
+             verbose: int = 1, config_overrides: dict[str, Any] | None = None) -> "PO4NCPA":
+        """Load a checkpoint written by :meth:`save`.
+
+        Without ``env`` the agent can ``predict`` but not ``learn`` (``set_env`` attaches one;
+        the checkpoint's ``env_id``/``env_kwargs`` say which env it was trained on).
+        """
+        data = torch.load(path, map_location="cpu", weights_only=True)
+        if not isinstance(data, dict) or data.get("format") != CHECKPOINT_FORMAT:
+            raise ValueError(f"{path} is not a PO4NCPA checkpoint")
+        if data.get("version", 0) > CHECKPOINT_VERSION:
+            raise ValueError(f"{path}: checkpoint version {data['version']} is newer than this code")
+        cfg = PO4NCPAConfig.from_dict(data["config"])
+        if device is not None:
+            cfg = cfg.replace(device=device)
+        if config_overrides:
+            cfg = cfg.replace(**config_overrides)
+        if isinstance(env, str):
+            env_arg: gym.Env | str | None = env
+            env_kwargs = data["env_kwargs"] if env == data.get("env_id") else None
+        else:
+            env_arg, env_kwargs = env, None
+        agent = cls(env_arg, cfg, tensorboard_log=tensorboard_log, verbose=verbose,
+                    env_kwargs=env_kwargs, image_shape=tuple(data["image_shape"]),
+                    action_dim=data["action_dim"])
+        if env is None:
+            agent.env_id, agent.env_kwargs = data.get("env_id"), dict(data.get("env_kwargs") or {})
+            agent.action_low = data["action_low"].numpy().astype(np.float32)
+            agent.action_high = data["action_high"].numpy().astype(np.float32)
+
+        def fp32(state: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
+            return {k: v.float() if v.is_floating_point() else v for k, v in state.items()}
+
+        agent.policy.load_state_dict(fp32(data["policy"]))
+        if data["dynamics"] is not None:
+            agent.dynamics.load_state_dict(fp32(data["dynamics"]))
+        if data["optimizers"] is not None:
+            agent.dynamics_optimizer.load_state_dict(data["optimizers"]["dynamics"])
+            agent.policy_optimizer.load_state_dict(data["optimizers"]["policy"])
+        if data["buffer"] is not None:
+            agent.buffer = ReplayBuffer.from_state_dict(data["buffer"])
+        c = data["counters"]
+        agent.num_episodes, agent.num_timesteps = int(c["num_episodes"]), int(c["num_timesteps"])
+        agent.schedule_total = int(c["schedule_total"])
+        agent._flatten_option_ok = c.get("flatten_option_ok")
+        agent.timings = {k: float(v) for k, v in data.get("timings", {}).items()} or agent.timings
+        hist = data.get("history") or {}
+        if hist:
+            keys = list(hist)
+            agent.history = [dict(zip(keys, vals)) for vals in zip(*(hist[k] for k in keys))]
+        agent.rng.bit_generator.state = data["rng"]["numpy"]
+        torch.set_rng_state(data["rng"]["torch"])
+        return agent

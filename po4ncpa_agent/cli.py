@@ -1,0 +1,252 @@
+"""``po4ncpa``: train and evaluate the PO4NCPA agent from the command line.
+
+Examples::
+
+    po4ncpa train --env NCPA-StaticSI-v0 --episodes 2000 --logdir runs/si --checkpoint runs/si.pt
+    po4ncpa train --resume runs/si.pt --episodes 4000 --checkpoint runs/si.pt   # continue to 4000
+    po4ncpa evaluate --checkpoint runs/si.pt --episodes 100
+    po4ncpa info --checkpoint runs/si.pt
+
+``--episodes`` is the TOTAL number of training episodes (warm-up included); with ``--resume`` the
+run continues from the checkpoint's episode count up to it.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+from pathlib import Path
+from typing import Any, Sequence
+
+from .config import PO4NCPAConfig
+
+# CLI flag -> config field, for the hyper-parameters one commonly overrides
+_OVERRIDES: dict[str, tuple[str, type]] = {
+    "--ensemble-size": ("ensemble_size", int),
+    "--dynamics-iterations": ("dynamics_iterations", int),
+    "--policy-iterations": ("policy_iterations", int),
+    "--batch-size": ("batch_size", int),
+    "--horizon-min": ("horizon_min", int),
+    "--horizon-max": ("horizon_max", int),
+    "--warmup-episodes": ("warmup_episodes", int),
+    "--warmup-action-std": ("warmup_action_std", float),
+    "--dynamics-pretrain-iterations": ("dynamics_pretrain_iterations", int),
+    "--flatten-dm-fraction": ("flatten_dm_fraction", float),
+    "--exploration-std": ("exploration_std", float),
+    "--lr-dynamics": ("lr_dynamics", float),
+    "--lr-policy": ("lr_policy", float),
+    "--grad-clip-policy": ("grad_clip_policy", float),
+    "--dyn-hidden": ("dyn_hidden", int),
+    "--threads": ("num_threads", int),
+    "--eval-every": ("eval_every", int),
+    "--eval-episodes": ("eval_episodes", int),
+    "--checkpoint-every": ("checkpoint_every", int),
+}
+
+
+def _int_tuple(text: str) -> tuple[int, ...]:
+    try:
+        return tuple(int(v) for v in text.split(",") if v.strip())
+    except ValueError as exc:
+        raise argparse.ArgumentTypeError(f"expected comma-separated integers, got {text!r}") from exc
+
+
+def _env_kwargs(text: str) -> dict[str, Any]:
+    try:
+        value = json.loads(text)
+    except json.JSONDecodeError as exc:
+        raise argparse.ArgumentTypeError(f"--env-kwargs must be a JSON object: {exc}") from exc
+    if not isinstance(value, dict):
+        raise argparse.ArgumentTypeError("--env-kwargs must be a JSON object")
+    return value
+
+
+def build_parser() -> argparse.ArgumentParser:
+    docs = PO4NCPAConfig.field_docs()
+    parser = argparse.ArgumentParser(prog="po4ncpa", description=__doc__.split("\n\n")[0],
+                                     formatter_class=argparse.RawDescriptionHelpFormatter,
+                                     epilog=__doc__.split("\n\n", 1)[1])
+    sub = parser.add_subparsers(dest="command", required=True)
+
+    tr = sub.add_parser("train", help="train an agent (Algorithm 1)",
+                        description="Train PO4NCPA on an env; defaults are the paper's values.")
+    tr.add_argument("--env", help="env id, e.g. NCPA-StaticSI-v0 (default with --resume: the "
+                                  "checkpoint's env)")
+    tr.add_argument("--env-kwargs", type=_env_kwargs, default=None,
+                    help='JSON keywords for gymnasium.make, e.g. \'{"noise": true}\'')
+    tr.add_argument("--episodes", type=int, required=True,
+                    help="total training episodes (warm-up included)")
+    tr.add_argument("--logdir", help="TensorBoard log directory")
+    tr.add_argument("--checkpoint", help="checkpoint written at the end (and every "
+                                         "--checkpoint-every episodes)")
+    tr.add_argument("--resume", help="checkpoint to resume from (config taken from it; the "
+                                     "overrides below still apply)")
+    tr.add_argument("--device", choices=["cpu", "cuda", "auto"], default=None,
+                    help="torch device (default: auto = CUDA when available)")
+    tr.add_argument("--seed", type=int, default=None, help=docs.get("seed"))
+    tr.add_argument("--small-checkpoint", metavar="PATH",
+                    help="also write a small inference checkpoint (no replay data, no optimiser "
+                         "state, float16 weights)")
+    tr.add_argument("--no-progress", action="store_true", help="no progress bar")
+    tr.add_argument("--dyn-channels", type=_int_tuple, default=None, help=docs.get("dyn_channels"))
+    tr.add_argument("--policy-hidden", type=_int_tuple, default=None, help=docs.get("policy_hidden"))
+    tr.add_argument("--train-during-warmup", action="store_true", default=None,
+                    help=docs.get("train_during_warmup"))
+    for flag, (name, typ) in _OVERRIDES.items():
+        tr.add_argument(flag, type=typ, default=None, dest=name, help=docs.get(name))
+
+    ev = sub.add_parser("evaluate", help="mean last-step Strehl of a checkpoint's policy",
+                        description="Deterministic evaluation under the static protocol: Strehl "
+                                    "of the last step of each episode, averaged over episodes.")
+    ev.add_argument("--checkpoint", required=True)
+    ev.add_argument("--env", help="env id (default: the checkpoint's env)")
+    ev.add_argument("--env-kwargs", type=_env_kwargs, default=None)
+    ev.add_argument("--episodes", type=int, default=100)
+    ev.add_argument("--seed", type=int, default=1_000_000, help="reset seed of the first episode")
+    ev.add_argument("--references", action="store_true",
+                    help="also evaluate open loop (zero command) and fitting (oracle DM)")
+    ev.add_argument("--device", choices=["cpu", "cuda", "auto"], default="cpu")
+    ev.add_argument("--json", action="store_true", help="print the result as JSON")
+
+    info = sub.add_parser("info", help="print a checkpoint's config and counters")
+    info.add_argument("--checkpoint", required=True)
+    return parser
+
+
+def _config_changes(args: argparse.Namespace) -> dict[str, Any]:
+    changes: dict[str, Any] = {}
+    for _, (name, _) in _OVERRIDES.items():
+        value = getattr(args, name, None)
+        if value is not None:
+            changes[name] = value
+    for name in ("dyn_channels", "policy_hidden", "train_during_warmup", "seed", "device"):
+        value = getattr(args, name, None)
+        if value is not None:
+            changes[name] = value
+    return changes
+
+
+def cmd_train(args: argparse.Namespace) -> int:
+    import gymnasium as gym
+
+    try:
+        import ncpa_gym  # noqa: F401  (registers the NCPA envs)
+    except ImportError:
+        pass
+    from .agent import PO4NCPA
+
+    changes = _config_changes(args)
+    if args.resume:
+        if not Path(args.resume).is_file():
+            raise SystemExit(f"po4ncpa train: --resume {args.resume}: no such file")
+        agent = PO4NCPA.load(args.resume, env=None, config_overrides=changes,
+                             tensorboard_log=args.logdir, verbose=0 if args.no_progress else 1)
+        if agent.buffer.num_episodes == 0 and agent.num_episodes > 0:
+            raise SystemExit(f"po4ncpa train: {args.resume} holds no replay data "
+                             "(a small checkpoint); it cannot be resumed")
+        env_id = args.env or agent.env_id
+        if env_id is None:
+            raise SystemExit("po4ncpa train: the checkpoint names no env; pass --env")
+        kwargs = args.env_kwargs if args.env_kwargs is not None else (
+            agent.env_kwargs if env_id == agent.env_id else {})
+        agent.set_env(gym.make(env_id, **kwargs))
+        agent.env_id, agent.env_kwargs = env_id, dict(kwargs)
+    else:
+        if not args.env:
+            raise SystemExit("po4ncpa train: --env is required (or --resume a checkpoint)")
+        try:
+            cfg = PO4NCPAConfig().replace(**changes)
+        except (TypeError, ValueError) as exc:
+            raise SystemExit(f"po4ncpa train: {exc}")
+        try:
+            agent = PO4NCPA(args.env, cfg, tensorboard_log=args.logdir,
+                            env_kwargs=args.env_kwargs, verbose=0 if args.no_progress else 1)
+        except gym.error.Error as exc:
+            raise SystemExit(f"po4ncpa train: cannot make env {args.env!r}: {exc}")
+    remaining = args.episodes - agent.num_episodes
+    if remaining <= 0:
+        print(f"checkpoint already at {agent.num_episodes} >= --episodes {args.episodes}; nothing to do")
+        return 0
+    t0 = time.perf_counter()
+    agent.learn(remaining, checkpoint_path=args.checkpoint,
+                progress_bar=not args.no_progress)
+    dt = time.perf_counter() - t0
+    last = agent.history[-min(len(agent.history), 50):]
+    sr = sum(r["strehl_last"] for r in last) / max(len(last), 1)
+    print(f"trained {remaining} episodes in {dt:.0f} s (total {agent.num_episodes}); "
+          f"mean last-step Strehl of the last {len(last)} training episodes: {sr:.4f}")
+    t = agent.timings
+    print(f"time: env {t['env']:.0f} s, dynamics {t['dynamics']:.0f} s, policy {t['policy']:.0f} s")
+    if args.checkpoint:
+        print(f"checkpoint: {args.checkpoint}")
+    if args.small_checkpoint:
+        agent.save(args.small_checkpoint, include_replay=False, include_optimizers=False,
+                   half_precision=True)
+        print(f"small checkpoint: {args.small_checkpoint}")
+    agent.close()
+    return 0
+
+
+def cmd_evaluate(args: argparse.Namespace) -> int:
+    try:
+        import ncpa_gym  # noqa: F401
+    except ImportError:
+        pass
+    from .agent import PO4NCPA
+    from .evaluation import fitting_action, open_loop_action, run_episodes
+
+    if not Path(args.checkpoint).is_file():
+        raise SystemExit(f"po4ncpa evaluate: --checkpoint {args.checkpoint}: no such file")
+    agent = PO4NCPA.load(args.checkpoint, device=args.device, verbose=0)
+    env_id = args.env or agent.env_id
+    if env_id is None:
+        raise SystemExit("po4ncpa evaluate: the checkpoint names no env; pass --env")
+    kwargs = args.env_kwargs if args.env_kwargs is not None else (
+        agent.env_kwargs if env_id == agent.env_id else {})
+    rows = {"po4ncpa": run_episodes(env_id, lambda o, i, e: agent.predict(o)[0], args.episodes,
+                                    args.seed, kwargs)}
+    if args.references:
+        rows["open_loop"] = run_episodes(env_id, open_loop_action, args.episodes, args.seed, kwargs)
+        rows["fitting"] = run_episodes(env_id, fitting_action, args.episodes, args.seed, kwargs)
+    if args.json:
+        print(json.dumps({k: {m: v for m, v in r.items() if not hasattr(v, "shape")}
+                          for k, r in rows.items()}, indent=2))
+        return 0
+    print(f"{env_id}, {args.episodes} episodes (seeds {args.seed}..), last-step Strehl:")
+    print(f"{'controller':<12} {'mean':>8} {'median':>8} {'min':>8} {'max':>8} {'reward':>9}")
+    for name, r in rows.items():
+        print(f"{name:<12} {r['strehl_last_mean']:8.4f} {r['strehl_last_median']:8.4f} "
+              f"{r['strehl_last_min']:8.4f} {r['strehl_last_max']:8.4f} {r['episode_reward_mean']:9.3f}")
+    return 0
+
+
+def cmd_info(args: argparse.Namespace) -> int:
+    import torch
+
+    data = torch.load(args.checkpoint, map_location="cpu", weights_only=True)
+    out = {"env_id": data.get("env_id"), "env_kwargs": data.get("env_kwargs"),
+           "counters": data.get("counters"), "timings": data.get("timings"),
+           "has_replay": data.get("buffer") is not None,
+           "has_optimizers": data.get("optimizers") is not None, "config": data.get("config")}
+    print(json.dumps(out, indent=2, default=str))
+    return 0
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    try:
+        if args.command == "train":
+            return cmd_train(args)
+        if args.command == "evaluate":
+            return cmd_evaluate(args)
+        return cmd_info(args)
+    except KeyboardInterrupt:
+        print("interrupted", file=sys.stderr)
+        return 130
+
+
+if __name__ == "__main__":  # pragma: no cover
+    sys.exit(main())

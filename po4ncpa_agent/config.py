@@ -1,0 +1,228 @@
+"""Hyper-parameters of PO4NCPA as one typed, frozen dataclass.
+
+The defaults are the paper's values (Nousiainen et al., Table 1 and Sect. 5.2) wherever the paper
+gives one; the remaining values (network widths, learning rates, ...) are this implementation's
+choices, sized for fast training on a small CPU. Every field has a docstring (the string literal
+under it) that ``PO4NCPAConfig.describe()`` and the CLI ``--help`` reuse.
+"""
+
+from __future__ import annotations
+
+import ast
+import dataclasses
+import inspect
+import textwrap
+from dataclasses import dataclass, field
+from typing import Any
+
+
+@dataclass(frozen=True)
+class PO4NCPAConfig:
+    """All knobs of the PO4NCPA agent (dynamics ensemble, policy, training loop)."""
+
+    # ------------------------------------------------------------------ training loop (Alg. 1)
+    ensemble_size: int = 5
+    """Number of dynamics models in the ensemble (paper: 5)."""
+
+    dynamics_iterations: int = 8
+    """Gradient steps on the dynamics ensemble after every training episode (paper: 8)."""
+
+    policy_iterations: int = 5
+    """Gradient steps on the policy after every training episode (paper: 5)."""
+
+    batch_size: int = 64
+    """Minibatch size of both the dynamics and the policy updates (paper: 64)."""
+
+    horizon_min: int = 2
+    """Smallest planning horizon H of the imagined roll-outs (paper: 2)."""
+
+    horizon_max: int = 7
+    """Largest planning horizon H (inclusive; paper: 7). H is drawn uniformly per policy step."""
+
+    warmup_episodes: int = 4000
+    """Episodes played with random commands before the policy takes over (paper: 4000)."""
+
+    warmup_action_std: float = 0.2
+    """Standard deviation of the Gaussian random warm-up commands, in units of the full action
+    range [-1, 1] (paper: 0.2); the draws are clipped to [-1, 1]."""
+
+    train_during_warmup: bool = False
+    """Also run the dynamics/policy updates after warm-up episodes (the paper trains only after
+    the warm-up). Turning it on helps short CPU budgets."""
+
+    dynamics_pretrain_iterations: int = 0
+    """Extra dynamics gradient steps run once, right after the warm-up (0 = none, as the paper)."""
+
+    flatten_dm_fraction: float = 0.8
+    """Fraction of the training episodes that start with a flattened DM; afterwards episodes are
+    started with ``reset(options={"flatten_dm": False})`` (continue where the last one ended).
+    The paper flattens for the first 40k of ~50k episodes. Only used on envs whose ``reset``
+    understands ``flatten_dm`` (the dynamic ones); static envs always start flat."""
+
+    exploration_std: float = 0.0
+    """Std of Gaussian noise added to the policy's actions while collecting training episodes
+    (the paper runs the deterministic policy: 0)."""
+
+    # ------------------------------------------------------------------ optimisation
+    lr_dynamics: float = 1e-3
+    """Adam learning rate of the dynamics ensemble (not given in the paper)."""
+
+    lr_policy: float = 3e-4
+    """Adam learning rate of the policy (not given in the paper)."""
+
+    weight_decay: float = 0.0
+    """Adam weight decay of both optimisers."""
+
+    grad_clip_dynamics: float | None = None
+    """Clip the global gradient norm of each dynamics step to this value (None: no clipping)."""
+
+    grad_clip_policy: float | None = 1.0
+    """Clip the global gradient norm of each policy step to this value (None: no clipping)."""
+
+    relative_loss_eps: float = 1e-7
+    """The epsilon of the relative dynamics loss (paper eq. 11)."""
+
+    bootstrap: bool = True
+    """Give every ensemble member its own bootstrap resample (with replacement, Poisson(1)
+    multiplicities) of the collected transitions, as in the paper."""
+
+    # ------------------------------------------------------------------ networks
+    dyn_channels: tuple[int, ...] = (8, 16)
+    """Channels of the dynamics encoder convolutions (a ``patch`` x ``patch`` stride-``patch``
+    convolution, then 3x3 stride-2 ones); the decoder mirrors them with additive skips."""
+
+    dyn_hidden: int = 128
+    """Width of the dynamics fully connected bottleneck (where a_{t-1} and a_t join)."""
+
+    policy_channels: tuple[int, ...] = (8, 16)
+    """Channels of the policy convolutions (same geometry as the dynamics encoder)."""
+
+    policy_hidden: tuple[int, ...] = (256,)
+    """Widths of the policy fully connected layers; a_{t-1} is concatenated at the first one."""
+
+    action_scale: float = 1.0
+    """The policy outputs ``action_scale * tanh(.)``, clipped to the action space."""
+
+    activation: str = "relu"
+    """Hidden activation of both networks ("relu", "elu", "silu", "leaky_relu", "tanh")."""
+
+    patch: int = 3
+    """Kernel and stride of the first convolution of both networks (3 = one lambda/D cell at
+    ncpa_gym's 3 pixels per lambda/D; 33 x 33 images become 11 x 11 feature maps)."""
+
+    # ------------------------------------------------------------------ data
+    buffer_capacity: int | None = None
+    """Maximum number of stored transitions (None: keep everything, as in the paper)."""
+
+    # ------------------------------------------------------------------ runtime
+    device: str = "auto"
+    """"cpu", "cuda", "cuda:N" or "auto" (CUDA when available, else CPU)."""
+
+    num_threads: int | None = None
+    """torch intra-op threads (None: leave torch's default). 1-2 is best for these small nets."""
+
+    seed: int = 0
+    """Seed of torch, numpy and the environment resets."""
+
+    log_every: int = 1
+    """Write TensorBoard scalars every this many episodes."""
+
+    eval_every: int = 0
+    """Run ``eval_episodes`` deterministic evaluation episodes on the eval env every this many
+    training episodes (0: never)."""
+
+    eval_episodes: int = 10
+    """Episodes per periodic evaluation."""
+
+    checkpoint_every: int = 0
+    """Write the checkpoint every this many episodes while learning (0: only at the end)."""
+
+    extra: dict[str, Any] = field(default_factory=dict)
+    """Free-form metadata stored with the config (not used by the algorithm)."""
+
+    def __post_init__(self) -> None:
+        def need(cond: bool, msg: str) -> None:
+            if not cond:
+                raise ValueError(f"PO4NCPAConfig: {msg}")
+
+        need(self.ensemble_size >= 1, "ensemble_size must be >= 1")
+        need(self.dynamics_iterations >= 0, "dynamics_iterations must be >= 0")
+        need(self.policy_iterations >= 0, "policy_iterations must be >= 0")
+        need(self.batch_size >= 1, "batch_size must be >= 1")
+        need(1 <= self.horizon_min <= self.horizon_max, "need 1 <= horizon_min <= horizon_max")
+        need(self.warmup_episodes >= 0, "warmup_episodes must be >= 0")
+        need(self.warmup_action_std >= 0, "warmup_action_std must be >= 0")
+        need(0.0 <= self.flatten_dm_fraction <= 1.0, "flatten_dm_fraction must be in [0, 1]")
+        need(self.lr_dynamics > 0 and self.lr_policy > 0, "learning rates must be > 0")
+        need(len(self.dyn_channels) >= 1, "dyn_channels must not be empty")
+        need(len(self.policy_channels) >= 1, "policy_channels must not be empty")
+        need(len(self.policy_hidden) >= 1, "policy_hidden must not be empty")
+        need(self.action_scale > 0, "action_scale must be > 0")
+        need(self.activation in ("relu", "elu", "silu", "leaky_relu", "tanh"),
+             f"unknown activation {self.activation!r}")
+        need(self.patch >= 1, "patch must be >= 1")
+        need(self.buffer_capacity is None or self.buffer_capacity >= self.batch_size,
+             "buffer_capacity must be None or >= batch_size")
+        need(self.device == "auto" or self.device == "cpu" or self.device.startswith("cuda"),
+             f"device must be 'auto', 'cpu' or 'cuda[:N]', got {self.device!r}")
+        need(self.num_threads is None or self.num_threads >= 1, "num_threads must be >= 1")
+        # tuples, so that the frozen config stays hashable after a round trip through JSON/lists
+        for name in ("dyn_channels", "policy_channels", "policy_hidden"):
+            object.__setattr__(self, name, tuple(int(v) for v in getattr(self, name)))
+
+    # ------------------------------------------------------------------ helpers
+    def replace(self, **changes: Any) -> "PO4NCPAConfig":
+        """``dataclasses.replace`` that rejects unknown field names (typos raise)."""
+        names = {f.name for f in dataclasses.fields(self)}
+        unknown = sorted(set(changes) - names)
+        if unknown:
+            raise TypeError(f"PO4NCPAConfig has no field(s) {unknown}; known: {sorted(names)}")
+        return dataclasses.replace(self, **changes)
+
+    def to_dict(self) -> dict[str, Any]:
+        return dataclasses.asdict(self)
+
+    @classmethod
+    def from_dict(cls, data: dict[str, Any]) -> "PO4NCPAConfig":
+        return cls().replace(**data)
+
+    @classmethod
+    def field_docs(cls) -> dict[str, str]:
+        """Field name -> its docstring (parsed from the source)."""
+        return _FIELD_DOCS
+
+    def describe(self) -> str:
+        """Markdown table of the values (written once to TensorBoard as text)."""
+        rows = ["| field | value | meaning |", "|---|---|---|"]
+        for f in dataclasses.fields(self):
+            doc = _FIELD_DOCS.get(f.name, "").replace("\n", " ").replace("|", "/")
+            rows.append(f"| {f.name} | {getattr(self, f.name)!r} | {doc} |")
+        return "\n".join(rows)
+
+
+def resolve_device(device: str) -> str:
+    """Turn "auto" into "cuda" when available, else "cpu"."""
+    import torch
+
+    if device == "auto":
+        return "cuda" if torch.cuda.is_available() else "cpu"
+    if device.startswith("cuda") and not torch.cuda.is_available():
+        raise RuntimeError(f"device {device!r} requested but CUDA is not available")
+    return device
+
+
+def _parse_field_docs() -> dict[str, str]:
+    try:
+        src = textwrap.dedent(inspect.getsource(PO4NCPAConfig))
+    except (OSError, TypeError):  # pragma: no cover - source not available (frozen app)
+        return {}
+    body = ast.parse(src).body[0].body  # type: ignore[attr-defined]
+    docs: dict[str, str] = {}
+    for node, nxt in zip(body, body[1:]):
+        if isinstance(node, ast.AnnAssign) and isinstance(node.target, ast.Name):
+            if isinstance(nxt, ast.Expr) and isinstance(getattr(nxt, "value", None), ast.Constant):
+                docs[node.target.id] = " ".join(str(nxt.value.value).split())
+    return docs
+
+
+_FIELD_DOCS = _parse_field_docs()

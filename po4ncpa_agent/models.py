@@ -1,0 +1,310 @@
+"""Neural networks of PO4NCPA: the dynamics ensemble and the policy (paper Sect. 4.2, 4.3).
+
+Dynamics member (paper Fig. 2), for images of H x W pixels (33 x 33 in ncpa_gym)::
+
+    (o_t, o_{t-1})  -> patch conv (3x3, stride 3) -> conv s2 -> ... -> flatten -> FC  ─┐
+    (a_{t-1}, a_t)  ─────────────────────────────────────────────────────────── concat -> FC
+        -> reshape -> + skip -> transposed conv s2 -> + skip -> ... -> transposed patch conv
+        -> + 1x1 conv(o_t, o_{t-1}) -> o_{t+1}
+
+With 33 x 33 images the feature maps are 11 x 11 (one cell per lambda/D at 3 pixels per lambda/D)
+and then 6 x 6. The patch convolution replaces a stride-1/stride-2 stem: it is several times
+cheaper on a CPU and loses nothing that the bottleneck keeps.
+
+The skips are additive (U-Net style): each decoder level adds the encoder feature map of the same
+resolution, and the output adds a learned per-pixel combination of the two input images.
+
+The ensemble is evaluated as ONE batched computation: every member's parameters are stacked along
+a leading member axis; convolutions of all members run as one grouped convolution
+(``groups = n_members``) and fully connected layers as one batched matrix product. The first
+convolution sees the same input images for all members, so it is a single ordinary convolution
+with ``n_members * c`` output channels. ``EnsembleDynamics.forward_loop`` runs the same
+parameters member by member (for tests and the speed benchmark).
+
+Policy (paper Fig. 3): conv layers on (o_t, o_{t-1}), flatten, concat a_{t-1}, fully connected
+layers, ``action_scale * tanh`` output of the N modal commands.
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Callable, Sequence
+
+import torch
+import torch.nn.functional as F
+from torch import nn
+
+__all__ = ["EnsembleDynamics", "Policy", "relative_loss", "relative_error", "conv_out_size"]
+
+
+def conv_out_size(size: int, n_layers: int, patch: int = 3) -> list[int]:
+    """Spatial sizes through the encoder: a ``patch`` x ``patch`` convolution of stride ``patch``
+    (non-overlapping patches; 3 pixels = 1 lambda/D in ncpa_gym) and then 3x3, stride-2,
+    padding-1 convolutions."""
+    sizes = [size]
+    for i in range(n_layers):
+        sizes.append((sizes[-1] - patch) // patch + 1 if i == 0 else (sizes[-1] - 1) // 2 + 1)
+    return sizes
+
+
+def _conv_geometry(i: int, patch: int) -> tuple[int, int, int]:
+    """(kernel, stride, padding) of encoder layer ``i``."""
+    return (patch, patch, 0) if i == 0 else (3, 2, 1)
+
+
+def _activation(name: str) -> Callable[[torch.Tensor], torch.Tensor]:
+    table = {"elu": F.elu, "relu": F.relu, "silu": F.silu, "tanh": torch.tanh,
+             "leaky_relu": F.leaky_relu}
+    if name not in table:
+        raise ValueError(f"unknown activation {name!r}; choose from {sorted(table)}")
+    return table[name]
+
+
+def patch_conv(x: torch.Tensor, weight: torch.Tensor, bias: torch.Tensor, p: int) -> torch.Tensor:
+    """``F.conv2d(x, weight, bias, stride=p)`` for a p x p kernel, as one matrix product.
+
+    Non-overlapping patches make im2col a reshape, and a GEMM is several times faster on a CPU than
+    the convolution kernels for 2 input channels. x (B, C_in, S, S) with S divisible by p.
+    """
+    B, c_in, S, _ = x.shape
+    n = S // p
+    cols = x.reshape(B, c_in, n, p, n, p).permute(0, 2, 4, 1, 3, 5).reshape(B * n * n, c_in * p * p)
+    out = torch.addmm(bias, cols, weight.reshape(weight.shape[0], -1).t())
+    return out.reshape(B, n, n, -1).permute(0, 3, 1, 2)
+
+
+def ensemble_patch_conv_transpose(h: torch.Tensor, weight: torch.Tensor, bias: torch.Tensor,
+                                  n_members: int) -> torch.Tensor:
+    """Grouped ``conv_transpose2d(stride=p)`` of a p x p kernel to ONE output channel per member.
+
+    h (B, E*C, n, n), weight (E, C, 1, p, p), bias (E, 1) -> (B, E, n*p, n*p), as a batched GEMM.
+    """
+    B, _, n, _ = h.shape
+    E, C, _, p, _ = weight.shape
+    z = h.reshape(B, E, C, n * n).permute(1, 0, 3, 2).reshape(E, B * n * n, C)
+    out = torch.baddbmm(bias.reshape(E, 1, 1), z, weight.reshape(E, C, p * p))  # (E, B*n*n, p*p)
+    return out.reshape(E, B, n, n, p, p).permute(1, 0, 2, 4, 3, 5).reshape(B, E, n * p, n * p)
+
+
+# ---------------------------------------------------------------------------------------- losses
+def relative_error(pred: torch.Tensor, target: torch.Tensor, eps: float = 1e-7) -> torch.Tensor:
+    """Per-sample relative error ``||o - ô|| / sqrt(||o||^2 + eps)`` over the last two axes.
+
+    ``pred`` and ``target`` broadcast against each other (e.g. (B, E, H, W) and (B, 1, H, W)).
+    """
+    num = torch.linalg.vector_norm(pred - target, dim=(-2, -1))
+    den = torch.sqrt(target.pow(2).sum(dim=(-2, -1)) + eps)
+    return num / den
+
+
+def relative_loss(pred: torch.Tensor, target: torch.Tensor, eps: float = 1e-7,
+                  weights: torch.Tensor | None = None) -> torch.Tensor:
+    """The relative dynamics loss of the paper (eq. 11): batch mean of :func:`relative_error`.
+
+    With an ensemble, ``pred`` is (B, E, H, W), ``target`` (B, H, W) and the result is (E,), the
+    loss of each member; ``weights`` (B, E) are the bootstrap multiplicities of the samples
+    (a weighted mean per member). Without a member axis (pred (B, H, W)) the result is a scalar.
+    """
+    if pred.dim() == target.dim() + 1:
+        target = target.unsqueeze(1)
+    err = relative_error(pred, target, eps)
+    if weights is None:
+        return err.mean(dim=0)
+    weights = weights.to(err.dtype)
+    return (err * weights).sum(dim=0) / weights.sum(dim=0).clamp_min(1.0)
+
+
+# ---------------------------------------------------------------------------------------- dynamics
+class EnsembleDynamics(nn.Module):
+    """Ensemble of ``n_members`` CNN dynamics models predicting o_{t+1} (see module docstring).
+
+    ``forward(images, prev_action, action)`` with images (B, 2, H, W) = (o_t, o_{t-1}) and actions
+    (B, N) returns the members' predictions (B, n_members, H, W).
+    """
+
+    def __init__(self, image_size: int, action_dim: int, n_members: int = 5,
+                 channels: Sequence[int] = (8, 16), hidden: int = 128, activation: str = "silu",
+                 patch: int = 3):
+        super().__init__()
+        channels = tuple(int(c) for c in channels)
+        if len(channels) < 1:
+            raise ValueError("channels must not be empty")
+        self.image_size = int(image_size)
+        self.action_dim = int(action_dim)
+        self.n_members = E = int(n_members)
+        self.channels = channels
+        self.hidden = int(hidden)
+        self.activation = activation
+        self.patch = int(patch)
+        self._act = _activation(activation)
+        self.sizes = conv_out_size(self.image_size, len(channels), self.patch)  # e.g. [33, 11, 6]
+        s_last, c_last = self.sizes[-1], channels[-1]
+        self.flat = c_last * s_last * s_last
+
+        def stack(modules: list[nn.Module], name: str) -> nn.Parameter:
+            return nn.Parameter(torch.stack([getattr(m, name).detach().clone() for m in modules]))
+
+        # encoder: patch conv, then conv k3 s2 p1; channel list (2 -> c0 -> c1 ...)
+        enc_w, enc_b = [], []
+        c_in = 2
+        for i, c in enumerate(channels):
+            k, st, pd = _conv_geometry(i, self.patch)
+            convs = [nn.Conv2d(c_in, c, k, stride=st, padding=pd) for _ in range(E)]
+            enc_w.append(stack(convs, "weight"))  # (E, c, c_in, 3, 3)
+            enc_b.append(stack(convs, "bias"))  # (E, c)
+            c_in = c
+        self.enc_w, self.enc_b = nn.ParameterList(enc_w), nn.ParameterList(enc_b)
+        # bottleneck: FC(flat -> hidden), concat (a_{t-1}, a_t), FC(hidden + 2N -> flat)
+        fc1 = [nn.Linear(self.flat, self.hidden) for _ in range(E)]
+        fc2 = [nn.Linear(self.hidden + 2 * self.action_dim, self.flat) for _ in range(E)]
+        self.fc1_w = nn.Parameter(torch.stack([m.weight.detach().t().clone() for m in fc1]))  # (E, in, out)
+        self.fc1_b = stack(fc1, "bias")
+        self.fc2_w = nn.Parameter(torch.stack([m.weight.detach().t().clone() for m in fc2]))
+        self.fc2_b = stack(fc2, "bias")
+        # decoder: transposed convs back up the encoder's resolutions (c_last -> ... -> 1)
+        dec_w, dec_b = [], []
+        outs = list(reversed(channels[:-1])) + [1]
+        c_in = c_last
+        for j, c in enumerate(outs):
+            k, st, pd = _conv_geometry(len(channels) - 1 - j, self.patch)
+            decs = [nn.ConvTranspose2d(c_in, c, k, stride=st, padding=pd) for _ in range(E)]
+            dec_w.append(stack(decs, "weight"))  # (E, c_in, c, 3, 3)
+            dec_b.append(stack(decs, "bias"))
+            c_in = c
+        self.dec_w, self.dec_b = nn.ParameterList(dec_w), nn.ParameterList(dec_b)
+        # skip from the input level: per-pixel linear combination of (o_t, o_{t-1}); starts as o_t
+        skip = torch.zeros(E, 2)
+        skip[:, 0] = 1.0
+        self.skip_w = nn.Parameter(skip)
+        self.skip_b = nn.Parameter(torch.zeros(E))
+        # the patch layers become plain matrix products when the image tiles exactly
+        self._gemm_patch = self.image_size % self.patch == 0
+
+    # ---------------------------------------------------------------- batched (grouped) forward
+    def forward(self, images: torch.Tensor, prev_action: torch.Tensor,
+                action: torch.Tensor) -> torch.Tensor:
+        E, B = self.n_members, images.shape[0]
+        act = self._act
+        # encoder; the first layer sees the same input for every member -> one ordinary conv
+        feats = []
+        h = images
+        for i, (w, b) in enumerate(zip(self.enc_w, self.enc_b)):
+            w_in = w.reshape(-1, *w.shape[2:])  # (E*c, c_in, k, k)
+            if i == 0 and self._gemm_patch:
+                h = act(patch_conv(h, w_in, b.reshape(-1), self.patch)).contiguous()
+            else:
+                _, st, pd = _conv_geometry(i, self.patch)
+                h = act(F.conv2d(h, w_in, b.reshape(-1), stride=st, padding=pd,
+                                 groups=1 if i == 0 else E))
+            feats.append(h)  # (B, E*c, s, s)
+        # bottleneck: per-member FC as batched matmul on (E, B, features)
+        z = h.reshape(B, E, self.flat).transpose(0, 1)
+        z = act(torch.baddbmm(self.fc1_b.unsqueeze(1), z, self.fc1_w))
+        acts = torch.cat([prev_action, action], dim=-1)
+        acts = acts.unsqueeze(0).expand(E, -1, -1) if acts.dim() == 2 else acts.transpose(0, 1)
+        z = torch.cat([z, acts], dim=-1)
+        z = torch.baddbmm(self.fc2_b.unsqueeze(1), z, self.fc2_w)  # (E, B, flat)
+        c_last, s_last = self.channels[-1], self.sizes[-1]
+        h = z.transpose(0, 1).reshape(B, E * c_last, s_last, s_last)
+        # decoder with additive skips from the encoder
+        n_dec = len(self.dec_w)
+        for j, (w, b) in enumerate(zip(self.dec_w, self.dec_b)):
+            h = act(h + feats[-1 - j])
+            if j == n_dec - 1 and self._gemm_patch:
+                h = ensemble_patch_conv_transpose(h, w, b, E)  # (B, E, H, W)
+                break
+            k, st, pd = _conv_geometry(n_dec - 1 - j, self.patch)
+            out_pad = self.sizes[-2 - j] - ((h.shape[-1] - 1) * st - 2 * pd + k)
+            w_in = w.reshape(-1, *w.shape[2:])  # (E*c_in, c_out, k, k)
+            h = F.conv_transpose2d(h, w_in, b.reshape(-1), stride=st, padding=pd,
+                                   output_padding=out_pad, groups=E)
+        # skip from the input level: per-member linear combination of o_t and o_{t-1}
+        skip = (images[:, None, 0] * self.skip_w[:, 0, None, None]
+                + images[:, None, 1] * self.skip_w[:, 1, None, None]
+                + self.skip_b[:, None, None])
+        return h + skip  # (B, E, H, W)
+
+    # ---------------------------------------------------------------- reference: member by member
+    def forward_member(self, e: int, images: torch.Tensor, prev_action: torch.Tensor,
+                       action: torch.Tensor) -> torch.Tensor:
+        """Prediction of member ``e`` alone, (B, H, W); same maths as :meth:`forward`."""
+        act = self._act
+        feats = []
+        h = images
+        for i, (w, b) in enumerate(zip(self.enc_w, self.enc_b)):
+            _, st, pd = _conv_geometry(i, self.patch)
+            h = act(F.conv2d(h, w[e], b[e], stride=st, padding=pd))
+            feats.append(h)
+        z = act(h.flatten(1) @ self.fc1_w[e] + self.fc1_b[e])
+        z = torch.cat([z, prev_action, action], dim=-1) @ self.fc2_w[e] + self.fc2_b[e]
+        h = z.reshape(images.shape[0], self.channels[-1], self.sizes[-1], self.sizes[-1])
+        for j, (w, b) in enumerate(zip(self.dec_w, self.dec_b)):
+            h = act(h + feats[-1 - j])
+            k, st, pd = _conv_geometry(len(self.dec_w) - 1 - j, self.patch)
+            out_pad = self.sizes[-2 - j] - ((h.shape[-1] - 1) * st - 2 * pd + k)
+            h = F.conv_transpose2d(h, w[e], b[e], stride=st, padding=pd, output_padding=out_pad)
+        skip = (images * self.skip_w[e].view(1, 2, 1, 1)).sum(1) + self.skip_b[e]
+        return h[:, 0] + skip
+
+    def forward_loop(self, images: torch.Tensor, prev_action: torch.Tensor,
+                     action: torch.Tensor) -> torch.Tensor:
+        """The ensemble as a Python loop over members (B, E, H, W); for tests and benchmarks."""
+        return torch.stack([self.forward_member(e, images, prev_action, action)
+                            for e in range(self.n_members)], dim=1)
+
+    def extra_repr(self) -> str:
+        return (f"members={self.n_members}, image={self.image_size}, actions={self.action_dim}, "
+                f"channels={self.channels}, hidden={self.hidden}, sizes={self.sizes}, "
+                f"patch={self.patch}")
+
+
+# ---------------------------------------------------------------------------------------- policy
+class Policy(nn.Module):
+    """Deterministic CNN policy pi(s_t) -> a_t in [-action_scale, action_scale]^N."""
+
+    def __init__(self, image_size: int, action_dim: int, channels: Sequence[int] = (8, 16),
+                 hidden: Sequence[int] = (256,), activation: str = "silu",
+                 action_scale: float = 1.0, patch: int = 3):
+        super().__init__()
+        self.image_size, self.action_dim = int(image_size), int(action_dim)
+        self.action_scale = float(action_scale)
+        self._act = _activation(activation)
+        convs, c_in = [], 2
+        for i, c in enumerate(channels):
+            k, st, pd = _conv_geometry(i, int(patch))
+            convs.append(nn.Conv2d(c_in, int(c), k, stride=st, padding=pd))
+            c_in = int(c)
+        self.convs = nn.ModuleList(convs)
+        self.patch = int(patch)
+        self._gemm_patch = self.image_size % self.patch == 0
+        s = conv_out_size(self.image_size, len(convs), int(patch))[-1]
+        fcs, d_in = [], c_in * s * s + self.action_dim  # a_{t-1} joins at the first FC layer
+        for h in hidden:
+            fcs.append(nn.Linear(d_in, int(h)))
+            d_in = int(h)
+        self.fcs = nn.ModuleList(fcs)
+        self.out = nn.Linear(d_in, self.action_dim)
+        # start close to the zero command (open loop), so that early policies do no harm
+        with torch.no_grad():
+            self.out.weight.mul_(0.01)
+            self.out.bias.zero_()
+
+    def forward(self, images: torch.Tensor, prev_action: torch.Tensor) -> torch.Tensor:
+        h = images
+        for i, conv in enumerate(self.convs):
+            if i == 0 and self._gemm_patch:
+                h = self._act(patch_conv(h, conv.weight, conv.bias, self.patch)).contiguous()
+            else:
+                h = self._act(conv(h))
+        h = torch.cat([h.flatten(1), prev_action], dim=-1)
+        for fc in self.fcs:
+            h = self._act(fc(h))
+        return self.action_scale * torch.tanh(self.out(h))
+
+
+def count_parameters(module: nn.Module) -> int:
+    return sum(p.numel() for p in module.parameters())
+
+
+def init_scale_check(module: nn.Module) -> float:  # pragma: no cover - debugging helper
+    return math.sqrt(sum(float(p.detach().pow(2).sum()) for p in module.parameters()))
