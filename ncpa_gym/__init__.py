@@ -1,0 +1,18 @@
+"""Gymnasium environments for focal-plane control of non-common-path aberrations (NCPA).
+
+``import ncpa_gym`` registers ``NCPA-{Static,Dynamic}{SI,PC,VVC}-v0``::
+
+    env = gymnasium.make("NCPA-DynamicPC-v0", r0=30.0)
+    envs = gymnasium.make_vec("NCPA-StaticSI-v0", num_envs=64)
+"""
+
+from .config import PRESETS, NCPAConfig
+from .env import NCPAEnv
+from .registration import ENV_IDS, register_envs
+from .reward import reward_fn
+from .vector import NCPAVectorEnv
+
+register_envs()
+
+__all__ = ["ENV_IDS", "PRESETS", "NCPAConfig", "NCPAEnv", "NCPAVectorEnv", "reward_fn", "register_envs"]
+__version__ = "0.1.0"

@@ -1,0 +1,266 @@
+"""The batched physics core: NCPA screens, modal DM, optics and detector for B envs at once.
+
+Knows nothing of Gymnasium. :class:`ncpa_gym.env.NCPAEnv` is a view of a batch of one and
+:class:`ncpa_gym.vector.NCPAVectorEnv` drives a batch of many; both call the same methods.
+
+Per step, for every env of the batch (``a`` in [-1, 1]^K, ``c`` the DM command in nm):
+
+    c      <- clip(c + a * z_max, -z_max, z_max)
+    phase  =  screen (piston[/tip/tilt] removed) - Z @ c        (radians at the science wavelength)
+    E      =  aperture * exp(i phase)
+    image  =  |focal(E)|^2 / peak(|SI(aperture)|^2)           (then noise, if enabled)
+    obs    =  cbrt(image - image_ideal)
+"""
+
+from __future__ import annotations
+
+import functools
+
+import numpy as np
+
+from .config import NCPAConfig
+from .optics import TELESCOPE_DIAMETER, build_optics, make_pupil_grid, zernike_modes
+from .screens import FrozenFlowBatch
+
+SIGMA_SAMPLES = 400  # screens drawn (with a fixed seed) to estimate each mode's NCPA std
+
+
+def _weighted_projector(modes: np.ndarray, weights: np.ndarray) -> np.ndarray:
+    """Least-squares projector P with coeffs = P @ phase, weighted by the aperture."""
+    gram = (modes * weights) @ modes.T
+    return np.linalg.solve(gram, modes * weights)
+
+
+@functools.lru_cache(maxsize=16)
+def _mode_std_nm(pupil_pixels: int, focal_type: str, first_noll: int, num_modes: int,
+                 outer_scale: float, wavelength: float) -> np.ndarray:
+    """Std (nm) of each DM mode's coefficient in screens of r0 = 1 m (it scales as r0^(-5/6)).
+
+    Estimated from SIGMA_SAMPLES screens with a fixed seed, after the same piston/tip/tilt
+    removal as the env applies, so z_max = 3 std follows the env's own screens.
+    """
+    optics = build_optics(pupil_pixels, focal_type)
+    grid = make_pupil_grid(pupil_pixels)
+    weights = optics.aperture
+    removed = zernike_modes(grid, 1, first_noll - 1)
+    modes = zernike_modes(grid, first_noll, num_modes)
+    project_removed = _weighted_projector(removed, weights)
+    project = _weighted_projector(np.vstack([np.ones_like(weights), modes]), weights)[1:]
+    flow = FrozenFlowBatch(pupil_pixels, TELESCOPE_DIAMETER / pupil_pixels, 1.0, outer_scale, wavelength, 0.0)
+    rngs = [np.random.default_rng(12345)]
+    coeffs = np.empty((SIGMA_SAMPLES, num_modes))
+    for k in range(SIGMA_SAMPLES):
+        flow.reset(np.array([0]), rngs)
+        phase = flow.pupil_view(np.array([0]))[0].ravel().astype(np.float64)
+        phase = phase - removed.T @ (project_removed @ phase)
+        coeffs[k] = project @ phase
+    return coeffs.std(axis=0) * wavelength / (2 * np.pi) * 1e9
+
+
+class PhysicsCore:
+    """B NCPA envs sharing one configuration; all state arrays have a leading batch axis."""
+
+    def __init__(self, config: NCPAConfig, batch_size: int):
+        if batch_size < 1:
+            raise ValueError(f"batch_size must be >= 1, got {batch_size}")
+        self.config = config
+        self.batch_size = batch_size
+        cfg = config
+        n = cfg.pupil_pixels
+        self.optics = optics = build_optics(n, cfg.focal_plane, cfg.pixels_per_lambda_d, cfg.field_of_view)
+        grid = make_pupil_grid(n)
+        weights = optics.aperture
+        self.rad_per_nm = 2 * np.pi / (cfg.wavelength * 1e9)
+
+        # Modes removed from every screen (piston, and tip/tilt unless kept) and the DM modes.
+        removed = zernike_modes(grid, 1, cfg.first_noll - 1)
+        self._project_removed = _weighted_projector(removed, weights).astype(np.float32)
+        self._removed_modes = removed.astype(np.float32)
+        modes = zernike_modes(grid, cfg.first_noll, cfg.num_modes)
+        self.mode_indices = np.arange(cfg.first_noll, cfg.first_noll + cfg.num_modes)
+        # Least squares of the screen on [piston, DM modes]; the DM-mode rows are the coefficients.
+        self._project_dm = _weighted_projector(np.vstack([np.ones_like(weights), modes]), weights)[1:]
+        self._dm_modes = (modes * self.rad_per_nm).astype(np.float32)  # nm coefficients -> rad of phase
+        # Gram matrix of the piston-removed modes: control-space RMS^2 = r^T G r.
+        w = weights / weights.sum()
+        centred = modes - (modes @ w)[:, None]
+        self._control_gram = (centred * w) @ centred.T  # control-space RMS^2 = r^T G r (r in nm)
+        self._screen_functionals = np.vstack([self._project_dm, w]).T.astype(np.float32)
+        self._weights = w
+        self._weights32 = w.astype(np.float32)
+
+        std = _mode_std_nm(n, cfg.focal_plane, cfg.first_noll, cfg.num_modes, cfg.outer_scale, cfg.wavelength)
+        self.z_max = 3.0 * std * cfg.r0 ** (-5.0 / 6.0)
+        self.z_max.flags.writeable = False
+
+        self.flow = FrozenFlowBatch(n, TELESCOPE_DIAMETER / n, cfg.r0, cfg.outer_scale, cfg.wavelength,
+                                    cfg.wind_speed * cfg.dt / (TELESCOPE_DIAMETER / n) if cfg.dynamic else 0.0)
+
+        self._aperture32 = weights.astype(np.float32).reshape(n, n)
+        self._aperture_norm = float((weights**2).sum())
+        self._aperture_flat = self._aperture32.ravel()
+        self._ideal_psf_sum = float((np.abs(optics.ideal_field) ** 2).sum() / optics.ideal_peak)
+        if cfg.focal_plane == "VVC":
+            self._vortex_cols = optics.vortex_operator.transpose(0, 2, 1).copy()  # (2, P, n*n)
+        self.ideal_image = self._ideal_image()
+        # Photon counts: photons per pixel = image (normalised by the ideal peak) * peak_photons.
+        q = cfg.pixels_per_lambda_d
+        self.peak_photons = cfg.star_flux * optics.ideal_peak / (q * q * n * n * self._aperture_norm)
+        self.focal_shape = optics.focal_shape
+
+        b = batch_size
+        k = cfg.num_modes
+        self.dm = np.zeros((b, k))
+        self.prev_action = np.zeros((b, k), dtype=np.float32)
+        self.images = np.zeros((b, 2, *self.focal_shape), dtype=np.float32)
+        shape = self.focal_shape
+        self.metrics: dict[str, np.ndarray] = {
+            "strehl": np.zeros(b), "residual_rms_nm": np.zeros(b), "residual_rms_control_nm": np.zeros(b),
+            "ncpa_coeffs": np.zeros((b, k)), "dm_coeffs": np.zeros((b, k)),
+            "image": np.zeros((b, *shape), dtype=np.float32), "psf": np.zeros((b, *shape), dtype=np.float32),
+        }
+        """Truth of each env's last observed frame (what ``info`` reports)."""
+        if cfg.focal_plane != "SI":
+            self.metrics["coronagraphic_light"] = np.zeros(b)
+        self._next_phase = np.zeros((b, n * n), dtype=np.float32)
+        self._next_coeffs = np.zeros((b, k))
+        self._next_fitting_var = np.zeros(b)
+        self._last_residual = np.zeros((b, n * n), dtype=np.float32)
+
+    # ----------------------------------------------------------------------------------------
+    def _ideal_image(self) -> np.ndarray:
+        """The unaberrated image of this optical path (normalised by the ideal SI peak)."""
+        n = self.config.pupil_pixels
+        e = np.broadcast_to(self._aperture32.astype(np.complex64), (1, n, n))
+        _, image = self._images_from_field(e)
+        return image[0]
+
+    def _prepare_next(self, sel) -> None:
+        """Screen (piston[/tip/tilt] removed) of the coming frame, and what the metrics need of it."""
+        view = self.flow.pupil_view(sel)
+        view = view.reshape(view.shape[0], -1)
+        view -= (view @ self._project_removed.T) @ self._removed_modes
+        self._next_phase[sel] = view
+        # One GEMV-sized product gives the DM-mode coefficients (least squares jointly with piston),
+        # the mean and the second moment; the fitting error then follows without a pixel loop:
+        # var(phase) = c^T G c + fitting^2, as the LS remainder is orthogonal to piston and modes.
+        k = self.config.num_modes
+        projected = view @ self._screen_functionals
+        coeffs = projected[:, :k] / self.rad_per_nm
+        var = ((view * view) @ self._weights32 - projected[:, k] ** 2) / self.rad_per_nm**2
+        self._next_coeffs[sel] = coeffs
+        self._next_fitting_var[sel] = var - ((coeffs @ self._control_gram) * coeffs).sum(axis=1)
+
+    def _images_from_field(self, field: np.ndarray):
+        """(PSF, post-coronagraph image) of pupil fields (B, N, N), normalised by the ideal peak."""
+        optics = self.optics
+        b, n, _ = field.shape
+        m = optics.m1.shape[0]
+        # F = M1 @ E @ M2 as two single large GEMMs over the batch.
+        half = (field.reshape(b * n, n) @ optics.m2).reshape(b, n, m)
+        focal = (half.transpose(0, 2, 1).reshape(b * m, n) @ optics.m1.T).reshape(b, m, m).transpose(0, 2, 1)
+        psf = (focal.real**2 + focal.imag**2) / optics.ideal_peak
+        kind = optics.focal_type
+        if kind == "SI":
+            return psf, psf
+        if kind == "PC":
+            alpha = (field.reshape(b, -1) @ self._aperture32.ravel()) / self._aperture_norm
+            coro = focal - alpha[:, None, None] * optics.ideal_field
+            return psf, (coro.real**2 + coro.imag**2) / optics.ideal_peak
+        pupil = field.reshape(b, -1)[:, optics.vortex_pixels]
+        plus = pupil @ self._vortex_cols[0]
+        minus = pupil @ self._vortex_cols[1]
+        coro = 0.5 * (plus.real**2 + plus.imag**2 + minus.real**2 + minus.imag**2) / optics.ideal_peak
+        return psf, coro.reshape(b, m, m)
+
+    def _observe(self, sel, rngs) -> np.ndarray:
+        """Image the frames prepared for ``sel`` (slice or indices): returns o and fills ``metrics``."""
+        cfg = self.config
+        n = cfg.pupil_pixels
+        dm = self.dm[sel]
+        phase = self._next_phase[sel] - dm.astype(np.float32) @ self._dm_modes
+        field = np.empty(phase.shape, dtype=np.complex64)
+        field.real = self._aperture_flat * np.cos(phase)
+        field.imag = self._aperture_flat * np.sin(phase)
+        psf, image = self._images_from_field(field.reshape(-1, n, n))
+        measured = image
+        if cfg.noise:
+            measured = np.empty_like(image)
+            scale = self.peak_photons
+            for j, i in enumerate(np.arange(self.batch_size)[sel]):
+                counts = rngs[i].poisson(image[j] * scale + cfg.background)
+                measured[j] = (counts - cfg.background) / scale
+        obs = np.cbrt(measured - self.ideal_image)
+
+        self._last_residual[sel] = phase
+        m = self.metrics
+        ncpa = self._next_coeffs[sel]
+        residual = ncpa - dm
+        gram = self._control_gram
+        control2 = ((residual @ gram) * residual).sum(axis=1)
+        total2 = self._next_fitting_var[sel] + control2
+        m["strehl"][sel] = psf.reshape(psf.shape[0], -1).max(axis=1)
+        m["residual_rms_nm"][sel] = np.sqrt(np.maximum(total2, 0.0))
+        m["residual_rms_control_nm"][sel] = np.sqrt(np.maximum(control2, 0.0))
+        m["ncpa_coeffs"][sel] = ncpa
+        m["dm_coeffs"][sel] = dm
+        m["image"][sel] = image
+        m["psf"][sel] = psf
+        if "coronagraphic_light" in m:
+            light = (image - self.ideal_image).reshape(image.shape[0], -1).sum(axis=1)
+            m["coronagraphic_light"][sel] = light / self._ideal_psf_sum
+        return obs
+
+    def _selection(self, index):
+        """A slice when ``index`` covers the whole batch in order (cheaper views), else indices."""
+        if index is None:
+            return slice(None)
+        index = np.asarray(index, dtype=np.intp)
+        if index.size == self.batch_size and np.array_equal(index, np.arange(self.batch_size)):
+            return slice(None)
+        return index
+
+    # ----------------------------------------------------------------------------------------
+    def reset(self, index=None, rngs=None, flatten_dm: bool = True) -> None:
+        """Start new episodes for the envs in ``index`` (all when None), drawing from ``rngs``.
+
+        ``flatten_dm=True``: a fresh screen, a flat DM and o_{t-1} = o_t.
+        ``flatten_dm=False`` (dynamic envs): keep the DM, the evolving screen and the last images.
+        """
+        if flatten_dm or not self.config.dynamic:
+            sel = self._selection(index)
+            self.flow.reset(np.arange(self.batch_size)[sel], rngs)
+            self.dm[sel] = 0.0
+            self.prev_action[sel] = 0.0
+            self._prepare_next(sel)
+            obs = self._observe(sel, rngs)
+            self.images[sel, 0] = obs
+            self.images[sel, 1] = obs
+            self._advance(sel, rngs)
+
+    def _advance(self, sel, rngs) -> None:
+        if self.config.dynamic:
+            self.flow.advance(np.arange(self.batch_size)[sel], rngs)
+            self._prepare_next(sel)
+
+    def step(self, actions: np.ndarray, rngs, index=None) -> np.ndarray:
+        """Apply validated ``actions`` (len(index), K) in [-1, 1] to the envs in ``index`` (all when
+        None); returns their rewards ``-sum(o_{t+1}^2)``."""
+        sel = self._selection(index)
+        self.dm[sel] = np.clip(self.dm[sel] + actions * self.z_max, -self.z_max, self.z_max)
+        obs = self._observe(sel, rngs)
+        self.images[sel, 1] = self.images[sel, 0]
+        self.images[sel, 0] = obs
+        self.prev_action[sel] = actions
+        self._advance(sel, rngs)
+        return -np.square(obs, dtype=np.float64).reshape(obs.shape[0], -1).sum(axis=1)
+
+    def peek_next_ncpa_coeffs(self) -> np.ndarray:
+        """NCPA DM-mode coefficients (nm) of the frame the next step will observe, (B, K)."""
+        return self._next_coeffs.copy()
+
+    def residual_phase_nm(self, i: int) -> np.ndarray:
+        """Residual phase (nm, N x N, NaN outside the pupil) of env i's last observed frame."""
+        n = self.config.pupil_pixels
+        phase = (self._last_residual[i] - self._last_residual[i] @ self._weights) / self.rad_per_nm
+        return np.where(self.optics.aperture > 0, phase, np.nan).reshape(n, n)

@@ -1,0 +1,149 @@
+"""Von Karman NCPA phase screens: fresh static draws and a frozen-flow layer that never repeats.
+
+Static screens are FFT screens on a grid twice the pupil with three levels of subharmonics (Lane et
+al. 1992; Johansson & Gavel 1994), so the large scales of L0 = 500 m are present without a huge
+grid. The frozen-flow layer moves along +x; every time it has moved by one pixel, a new column is
+extruded on the upwind side with the autoregressive scheme of Assemat et al. (2006), using the
+stencil and matrices of HCIPy's ``InfiniteAtmosphericLayer``. Sub-pixel positions are interpolated
+with the Keys cubic kernel along x. All screens are phase in radians at the science wavelength.
+"""
+
+from __future__ import annotations
+
+import functools
+
+import hcipy
+import numpy as np
+from scipy.fft import next_fast_len
+
+# Columns of the frozen-flow buffer beyond the pupil: 2 upwind, 1 downwind (cubic taps).
+BUFFER_MARGIN = 3
+
+
+def von_karman_psd(f: np.ndarray, r0: float, outer_scale: float) -> np.ndarray:
+    """Phase power spectral density (rad^2 m^2) at spatial frequency f (cycles/m)."""
+    return 0.023 * r0 ** (-5.0 / 3.0) * (f**2 + 1.0 / outer_scale**2) ** (-11.0 / 6.0)
+
+
+class StaticScreenGenerator:
+    """Draws independent screens of shape (rows, cols) with pixel ``dx`` metres."""
+
+    def __init__(self, rows: int, cols: int, dx: float, r0: float, outer_scale: float):
+        self.rows, self.cols, self.dx = rows, cols, dx
+        m = next_fast_len(2 * max(rows, cols))
+        self.size = m
+        fx = np.fft.fftfreq(m, dx)
+        f = np.hypot(*np.meshgrid(fx, fx, indexing="ij"))
+        amp = np.sqrt(von_karman_psd(f, r0, outer_scale)) / (m * dx)
+        amp[0, 0] = 0.0
+        self.amplitude = amp * m * m  # ifft2 divides by m^2
+        # Subharmonics: 3 levels x 8 frequencies around zero, as separable outer products.
+        x = np.arange(cols) * dx
+        y = np.arange(rows) * dx
+        df = 1.0 / (m * dx)
+        ex, ey, amps = [], [], []
+        for level in range(1, 4):
+            dfp = df / 3**level
+            for i in (-1, 0, 1):
+                for j in (-1, 0, 1):
+                    if i == 0 and j == 0:
+                        continue
+                    ex.append(np.exp(2j * np.pi * i * dfp * x))
+                    ey.append(np.exp(2j * np.pi * j * dfp * y))
+                    amps.append(np.sqrt(von_karman_psd(np.hypot(i, j) * dfp, r0, outer_scale)) * dfp)
+        self.sub_ex = np.array(ex)  # (24, cols)
+        self.sub_ey = np.array(ey)  # (24, rows)
+        self.sub_amp = np.array(amps)
+
+    def draw(self, rng: np.random.Generator) -> np.ndarray:
+        """One screen (rows, cols), float64 radians."""
+        m = self.size
+        noise = rng.standard_normal((2, m, m))
+        spectrum = (noise[0] + 1j * noise[1]) * self.amplitude
+        screen = np.fft.ifft2(spectrum)[: self.rows, : self.cols].real
+        c = (rng.standard_normal(self.sub_amp.size) + 1j * rng.standard_normal(self.sub_amp.size))
+        low = ((self.sub_ey.T * (c * self.sub_amp)) @ self.sub_ex).real
+        return screen + low - low.mean()
+
+
+@functools.lru_cache(maxsize=8)
+def extrusion_matrices(pupil_pixels: int, dx: float, r0: float, outer_scale: float, wavelength: float):
+    """HCIPy's autoregressive extrusion for a new column left of an N x N screen.
+
+    Returns ``(stencil, A, B)``: ``new_column = A @ screen[stencil] + B @ normal(N)``, with the
+    screen flattened row-major (rows = y) and everything in radians at ``wavelength``.
+    """
+    grid = hcipy.make_uniform_grid([pupil_pixels, pupil_pixels], pupil_pixels * dx)
+    cn2 = hcipy.Cn_squared_from_fried_parameter(r0, wavelength)
+    layer = hcipy.InfiniteAtmosphericLayer(grid, cn2, outer_scale, velocity=0.0,
+                                           use_interpolation=False, seed=0)
+    stencil = np.asarray(layer.stencil_left, dtype=bool).reshape(pupil_pixels, pupil_pixels)
+    a = np.asarray(layer.A_horizontal)
+    b = np.asarray(layer.B_horizontal) * np.sqrt(cn2) / wavelength
+    return stencil, a, b
+
+
+def keys_weights(t: np.ndarray) -> np.ndarray:
+    """Keys (a = -0.5) cubic weights of the taps at offsets (-1, 0, 1, 2) for fraction t in [0, 1]."""
+    t2, t3 = t * t, t * t * t
+    return np.stack([-0.5 * t3 + t2 - 0.5 * t,
+                     1.5 * t3 - 2.5 * t2 + 1.0,
+                     -1.5 * t3 + 2.0 * t2 + 0.5 * t,
+                     0.5 * t3 - 0.5 * t2], axis=-1)
+
+
+class FrozenFlowBatch:
+    """A batch of frozen-flow layers sharing geometry and wind, each with its own screen.
+
+    ``buffer`` holds N rows x (N + 3) columns; pupil column i sits at buffer column i + 2 - shift.
+    """
+
+    def __init__(self, pupil_pixels: int, dx: float, r0: float, outer_scale: float,
+                 wavelength: float, pixels_per_step: float):
+        n = pupil_pixels
+        self.n = n
+        self.pixels_per_step = pixels_per_step
+        self.generator = StaticScreenGenerator(n, n + BUFFER_MARGIN, dx, r0, outer_scale)
+        if pixels_per_step > 0:
+            stencil, self.a, self.b = extrusion_matrices(n, dx, r0, outer_scale, wavelength)
+            rows, cols = np.nonzero(stencil)  # row-major, as HCIPy flattens its stencil
+            self._stencil_flat = rows * (n + BUFFER_MARGIN) + cols
+        self.buffer = np.zeros((0, n, n + BUFFER_MARGIN), dtype=np.float32)
+        self.shift = np.zeros(0)
+
+    def reset(self, index: np.ndarray, rngs) -> None:
+        """Fresh, independent screens for the envs in ``index`` (drawn from their own rngs)."""
+        if self.buffer.shape[0] != len(rngs):
+            self.buffer = np.zeros((len(rngs), self.n, self.n + BUFFER_MARGIN), dtype=np.float32)
+            self.shift = np.zeros(len(rngs))
+        for i in index:
+            self.buffer[i] = self.generator.draw(rngs[i])
+        self.shift[index] = 0.0
+
+    def advance(self, index: np.ndarray, rngs) -> None:
+        """Move the layers in ``index`` by one frame, extruding new upwind columns where needed."""
+        self.shift[index] += self.pixels_per_step
+        while True:
+            due = index[self.shift[index] >= 1.0]
+            if due.size == 0:
+                break
+            # The stencil lies in the N leftmost (upwind) columns of the buffer.
+            stencil_values = self.buffer.reshape(len(self.shift), -1)[due][:, self._stencil_flat].astype(np.float64)
+            noise = np.stack([rngs[i].standard_normal(self.b.shape[1]) for i in due])
+            new_cols = stencil_values @ self.a.T + noise @ self.b.T
+            self.buffer[due, :, 1:] = self.buffer[due, :, :-1]
+            self.buffer[due, :, 0] = new_cols
+            self.shift[due] -= 1.0
+
+    def pupil_view(self, index: np.ndarray) -> np.ndarray:
+        """Screens seen by the pupil now for the layers in ``index``, (len(index), N, N) float32."""
+        n = self.n
+        buffer = self.buffer[index]
+        shift = self.shift[index]
+        if not shift.any():
+            return buffer[:, :, 2 : n + 2].copy()
+        w = keys_weights(1.0 - shift).astype(np.float32)
+        out = w[:, 0, None, None] * buffer[:, :, 0:n]
+        for k in range(1, 4):
+            out += w[:, k, None, None] * buffer[:, :, k : k + n]
+        return out
