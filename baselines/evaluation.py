@@ -20,7 +20,9 @@ the reward of frame ``t``. Per-frame metrics are read from the env's ``info`` (S
 ideal non-coronagraphic peak). The modal RMS of mode ``j`` is ``sqrt(mean(residual_j**2))`` over
 the summary frames. The raw contrast curve is the azimuthal average of a long-exposure image
 (already divided by the ideal peak) in annuli one pixel wide around the optical axis, versus the
-separation in lambda/D from ``env.unwrapped.focal_grid_lambda_d``.
+separation in lambda/D from ``env.unwrapped.focal_grid_lambda_d``; ``contrast_residual`` is the
+same for ``|long-exposure image - env.unwrapped.ideal_image|`` (the paper's VVC "raw
+residual contrast", the diffraction residual of the coronagraph subtracted).
 
 ``EvaluationResult.to_json()`` / ``from_json()`` round-trip exactly (floats are written with
 ``repr`` precision; no NaN is ever stored: absent metrics are ``None``).
@@ -95,6 +97,7 @@ class EvaluationResult:
     separation_lambda_d: list[float]
     contrast_psf: list[float]  # azimuthal average of the long-exposure PSF
     contrast_image: list[float]  # same, post-coronagraph image (== contrast_psf on SI)
+    contrast_residual: Optional[list[float]]  # same, of |image - env ideal_image| (None if absent)
     long_exposure_psf: list[list[float]]
     long_exposure_image: list[list[float]]
     # -- per-step traces [episode][frame]
@@ -434,6 +437,10 @@ def evaluate(
     le_img = sum_img / n_summed
     sep, prof_psf = radial_profile(le_psf, grid)
     _, prof_img = radial_profile(le_img, grid)
+    ideal = getattr(env.unwrapped, "ideal_image", None)
+    prof_res = None
+    if ideal is not None:
+        _, prof_res = radial_profile(np.abs(le_img - np.asarray(ideal, dtype=np.float64)), grid)
     modal_sel = modal[sel[0], sel[1], :].reshape(-1, modal.shape[-1])
     mode_indices = [int(i) for i in np.asarray(getattr(env.unwrapped, "mode_indices", range(modal.shape[-1])))]
 
@@ -476,6 +483,7 @@ def evaluate(
         separation_lambda_d=_floats(sep),
         contrast_psf=_floats(prof_psf),
         contrast_image=_floats(prof_img),
+        contrast_residual=None if prof_res is None else _floats(prof_res),
         long_exposure_psf=_floats(le_psf),
         long_exposure_image=_floats(le_img),
         reward=_floats(reward),

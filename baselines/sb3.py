@@ -3,8 +3,10 @@
 - :class:`NCPAFeaturesExtractor`: a small CNN for the Dict observation. SB3's ``NatureCNN``
   wants uint8 images of at least 36 x 36 pixels; the NCPA images are 2 x 33 x 33 float32
   (signed, cube-root compressed), so they get their own encoder: three 3 x 3 convolutions
-  (32, 64, 64 channels; strides 1, 2, 2) -> flatten, then the previous action joins at the first
-  fully connected layer (as in the paper's policy) -> ``features_dim`` features.
+  (16, 32, 32 channels, stride 2 each: 33 -> 17 -> 9 -> 5 pixels) -> flatten, then the previous
+  action joins at the first fully connected layer (as in the paper's policy) -> ``features_dim``
+  features. It is kept small on purpose (about 1 M multiply-adds per image, 10x less than
+  stride-1 first layers) so that off-policy agents do many gradient steps per CPU minute.
 - :data:`HYPERPARAMS`: defaults per algorithm (PPO, SAC, TD3, A2C, DDPG), tuned for short
   20-step episodes with a dense per-step reward (discount 0.95, small initial exploration).
 - :class:`TrainConfig` + :func:`train`: build the (vector) env, the model, TensorBoard logs,
@@ -41,6 +43,7 @@ __all__ = [
     "train",
     "TqdmCallback",
     "NCPAInfoCallback",
+    "TimeBudgetCallback",
 ]
 
 ON_POLICY = ("ppo", "a2c")
@@ -57,6 +60,7 @@ class NCPAFeaturesExtractor(BaseFeaturesExtractor):
         observation_space: the env's Dict observation space.
         features_dim: size of the output features.
         channels: output channels of the three convolutions.
+        strides: their strides.
         image_key: key of the image stack.
     """
 
@@ -64,7 +68,8 @@ class NCPAFeaturesExtractor(BaseFeaturesExtractor):
         self,
         observation_space: gym.spaces.Dict,
         features_dim: int = 256,
-        channels: tuple[int, int, int] = (32, 64, 64),
+        channels: tuple[int, int, int] = (16, 32, 32),
+        strides: tuple[int, int, int] = (2, 2, 2),
         image_key: str = "images",
     ):
         super().__init__(observation_space, features_dim)
@@ -76,16 +81,12 @@ class NCPAFeaturesExtractor(BaseFeaturesExtractor):
             raise ValueError(f"{image_key!r} must be (C, H, W), got {img_space.shape}")
         self.vector_keys = sorted(k for k in observation_space.spaces if k != image_key)
         n_vec = int(sum(int(np.prod(observation_space.spaces[k].shape)) for k in self.vector_keys))
-        c1, c2, c3 = channels
-        self.cnn = nn.Sequential(
-            nn.Conv2d(img_space.shape[0], c1, 3, stride=1, padding=1),
-            nn.ReLU(),
-            nn.Conv2d(c1, c2, 3, stride=2, padding=1),
-            nn.ReLU(),
-            nn.Conv2d(c2, c3, 3, stride=2, padding=1),
-            nn.ReLU(),
-            nn.Flatten(),
-        )
+        layers: list[nn.Module] = []
+        c_in = img_space.shape[0]
+        for c_out, stride in zip(channels, strides):
+            layers += [nn.Conv2d(c_in, c_out, 3, stride=stride, padding=1), nn.ReLU()]
+            c_in = c_out
+        self.cnn = nn.Sequential(*layers, nn.Flatten())
         with torch.no_grad():
             n_flat = self.cnn(torch.zeros((1,) + tuple(img_space.shape))).shape[1]
         self.head = nn.Sequential(nn.Linear(n_flat + n_vec, features_dim), nn.ReLU())
@@ -131,7 +132,7 @@ HYPERPARAMS: dict[str, dict[str, Any]] = {
     "sac": dict(
         buffer_size=50_000,
         learning_starts=1_000,
-        batch_size=256,
+        batch_size=128,
         learning_rate=3e-4,
         gamma=0.95,
         tau=0.005,
@@ -143,7 +144,7 @@ HYPERPARAMS: dict[str, dict[str, Any]] = {
     "td3": dict(
         buffer_size=50_000,
         learning_starts=1_000,
-        batch_size=256,
+        batch_size=128,
         learning_rate=3e-4,
         gamma=0.95,
         tau=0.005,
@@ -156,7 +157,7 @@ HYPERPARAMS: dict[str, dict[str, Any]] = {
     "ddpg": dict(
         buffer_size=50_000,
         learning_starts=1_000,
-        batch_size=256,
+        batch_size=128,
         learning_rate=3e-4,
         gamma=0.95,
         tau=0.005,
@@ -198,6 +199,8 @@ class TrainConfig:
     """run the vector envs in subprocesses (SubprocVecEnv) instead of DummyVecEnv"""
     progress_bar: bool = True
     """tqdm progress bar"""
+    max_minutes: Optional[float] = None
+    """stop after this many minutes of wall-clock time even if ``timesteps`` is not reached"""
     verbose: int = 0
     """SB3 verbosity"""
 
@@ -267,6 +270,32 @@ class TqdmCallback(BaseCallback):
     def _on_training_end(self) -> None:
         if self.bar is not None:
             self.bar.close()
+
+
+class TimeBudgetCallback(BaseCallback):
+    """Stops training after ``minutes`` of wall-clock time (a fixed compute budget).
+
+    Logs ``time/cpu_seconds`` (process CPU time) beside SB3's own ``time/`` figures.
+    """
+
+    def __init__(self, minutes: float):
+        super().__init__()
+        self.seconds = 60.0 * float(minutes)
+        self.t0 = 0.0
+        self.cpu0 = 0.0
+
+    def _on_training_start(self) -> None:
+        import time
+
+        self.t0 = time.monotonic()
+        self.cpu0 = time.process_time()
+
+    def _on_step(self) -> bool:
+        import time
+
+        if self.n_calls % 100 == 0:
+            self.logger.record("time/cpu_seconds", time.process_time() - self.cpu0)
+        return time.monotonic() - self.t0 < self.seconds
 
 
 class NCPAInfoCallback(BaseCallback):
@@ -357,9 +386,18 @@ def train(config: TrainConfig):
                                             name_prefix=algo))
     if config.progress_bar:
         callbacks.append(TqdmCallback(config.timesteps))
+    if config.max_minutes:
+        callbacks.append(TimeBudgetCallback(config.max_minutes))
+    import time
+
+    t0, cpu0 = time.monotonic(), time.process_time()
     try:
         model.learn(total_timesteps=int(config.timesteps), callback=CallbackList(callbacks), tb_log_name=algo)
     finally:
         model.save(os.path.join(config.logdir, "final_model"))
         env.close()
+        summary = {"timesteps_done": int(model.num_timesteps), "wall_seconds": time.monotonic() - t0,
+                   "cpu_seconds": time.process_time() - cpu0}
+        with open(os.path.join(config.logdir, "train_summary.json"), "w", encoding="utf-8") as fh:
+            json.dump(summary, fh, indent=2)
     return model
