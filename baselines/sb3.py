@@ -201,6 +201,8 @@ class TrainConfig:
     """tqdm progress bar"""
     max_minutes: Optional[float] = None
     """stop after this many minutes of wall-clock time even if ``timesteps`` is not reached"""
+    max_cpu_minutes: Optional[float] = None
+    """stop after this many minutes of process CPU time (a fixed compute budget)"""
     verbose: int = 0
     """SB3 verbosity"""
 
@@ -273,14 +275,16 @@ class TqdmCallback(BaseCallback):
 
 
 class TimeBudgetCallback(BaseCallback):
-    """Stops training after ``minutes`` of wall-clock time (a fixed compute budget).
+    """Stops training after ``minutes`` of wall-clock time or ``cpu_minutes`` of process CPU time.
 
-    Logs ``time/cpu_seconds`` (process CPU time) beside SB3's own ``time/`` figures.
+    The CPU budget is the fair one on a shared machine. Logs ``time/cpu_seconds`` beside SB3's
+    own ``time/`` figures.
     """
 
-    def __init__(self, minutes: float):
+    def __init__(self, minutes: Optional[float] = None, cpu_minutes: Optional[float] = None):
         super().__init__()
-        self.seconds = 60.0 * float(minutes)
+        self.seconds = 60.0 * float(minutes) if minutes else float("inf")
+        self.cpu_seconds = 60.0 * float(cpu_minutes) if cpu_minutes else float("inf")
         self.t0 = 0.0
         self.cpu0 = 0.0
 
@@ -293,9 +297,10 @@ class TimeBudgetCallback(BaseCallback):
     def _on_step(self) -> bool:
         import time
 
+        cpu = time.process_time() - self.cpu0
         if self.n_calls % 100 == 0:
-            self.logger.record("time/cpu_seconds", time.process_time() - self.cpu0)
-        return time.monotonic() - self.t0 < self.seconds
+            self.logger.record("time/cpu_seconds", cpu)
+        return time.monotonic() - self.t0 < self.seconds and cpu < self.cpu_seconds
 
 
 class NCPAInfoCallback(BaseCallback):
@@ -386,8 +391,8 @@ def train(config: TrainConfig):
                                             name_prefix=algo))
     if config.progress_bar:
         callbacks.append(TqdmCallback(config.timesteps))
-    if config.max_minutes:
-        callbacks.append(TimeBudgetCallback(config.max_minutes))
+    if config.max_minutes or config.max_cpu_minutes:
+        callbacks.append(TimeBudgetCallback(config.max_minutes, config.max_cpu_minutes))
     import time
 
     t0, cpu0 = time.monotonic(), time.process_time()

@@ -57,6 +57,7 @@ def _parser() -> argparse.ArgumentParser:
     t.add_argument("--env-kw", nargs="*", metavar="KEY=VALUE", help="gymnasium.make keywords (JSON values)")
     t.add_argument("--hp", nargs="*", metavar="KEY=VALUE", help="hyper-parameter overrides (JSON values)")
     t.add_argument("--max-minutes", type=float, default=None, help="wall-clock budget; stops training early")
+    t.add_argument("--max-cpu-minutes", type=float, default=None, help="process CPU-time budget")
     t.add_argument("--eval-episodes", type=int, default=0, help="evaluate the final model on K episodes")
     t.add_argument("--no-progress", action="store_true", help="no progress bar")
     t.add_argument("--verbose", type=int, default=0)
@@ -109,7 +110,7 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
             n_envs=args.n_envs, checkpoint_freq=args.checkpoint_freq, env_kwargs=env_kwargs,
             hyperparams=_key_values(args.hp, "--hp"), device=args.device, torch_threads=args.threads,
             subproc=args.subproc, progress_bar=not args.no_progress, verbose=args.verbose,
-            max_minutes=args.max_minutes,
+            max_minutes=args.max_minutes, max_cpu_minutes=args.max_cpu_minutes,
         )
         train(config)
         model_path = os.path.join(args.logdir, "final_model.zip")
