@@ -315,6 +315,8 @@ def evaluate(
     """
     if isinstance(env, str):
         env = make_eval_env(env, n_steps=n_steps)
+    if hasattr(env, "num_envs"):
+        raise TypeError("evaluate runs one (non-vector) env; make it with gymnasium.make or make_eval_env")
     if not callable(getattr(agent, "predict", None)):
         raise TypeError(f"{agent!r} has no predict(observation, state, episode_start, deterministic)")
     dynamic = is_dynamic(env) if protocol is None else protocol == "dynamic"

@@ -168,3 +168,15 @@ def test_protocols_and_factory():
     with pytest.raises(FileNotFoundError):
         make_agent("sac:/nonexistent/model.zip", env)
     assert "po4ncpa" in AGENT_LOADERS
+
+
+def test_dynamic_run_continues_across_a_short_time_limit():
+    """A dynamic env made with the default 20-step limit gives the same long run (with a warning)."""
+    short = gym.make("NCPA-DynamicSI-v0")  # max_episode_steps=20
+    long = make_eval_env("NCPA-DynamicSI-v0", n_steps=45)
+    with pytest.warns(UserWarning, match="truncates"):
+        a = evaluate(make_agent("fitting-delay", short), short, n_steps=45, seed=2, progress=False)
+    b = evaluate(make_agent("fitting-delay", long), long, n_steps=45, seed=2, progress=False)
+    assert a.metadata["continued_after_truncation"] == 2
+    np.testing.assert_allclose(a.trace("strehl"), b.trace("strehl"), rtol=0, atol=1e-7)
+    np.testing.assert_allclose(a.trace("reward"), b.trace("reward"), rtol=1e-6)
