@@ -27,8 +27,8 @@ class NCPAConfig:
     """Photon noise on (signal + background), then the mean background subtracted."""
     remove_tip_tilt: bool = True
     """Remove tip and tilt from every screen (piston is always removed)."""
-    pupil_pixels: int = 64
-    """Pupil sampling across the 39.3 m grid."""
+    pupil_pixels: int = 48
+    """Pupil sampling across the 39.3 m grid (48: 0.82 m pixels; Nyquist at 24 lambda/D)."""
     wavelength: float = 11e-6
     """Science wavelength in metres (monochromatic)."""
     frame_rate: float = 10.0

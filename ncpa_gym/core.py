@@ -119,6 +119,8 @@ class PhysicsCore:
             "ncpa_coeffs": np.zeros((b, k)), "dm_coeffs": np.zeros((b, k)),
             "image": np.zeros((b, *shape), dtype=np.float32), "psf": np.zeros((b, *shape), dtype=np.float32),
         }
+        if cfg.focal_plane == "SI":
+            self.metrics["image"] = self.metrics["psf"]
         """Truth of each env's last observed frame (what ``info`` reports)."""
         if cfg.focal_plane != "SI":
             self.metrics["coronagraphic_light"] = np.zeros(b)
@@ -178,7 +180,8 @@ class PhysicsCore:
         cfg = self.config
         n = cfg.pupil_pixels
         dm = self.dm[sel]
-        phase = self._next_phase[sel] - dm.astype(np.float32) @ self._dm_modes
+        phase = dm.astype(np.float32) @ self._dm_modes
+        np.subtract(self._next_phase[sel], phase, out=phase)
         field = np.empty(phase.shape, dtype=np.complex64)
         field.real = self._aperture_flat * np.cos(phase)
         field.imag = self._aperture_flat * np.sin(phase)
@@ -192,7 +195,10 @@ class PhysicsCore:
                 measured[j] = (counts - cfg.background) / scale
         obs = np.cbrt(measured - self.ideal_image)
 
-        self._last_residual[sel] = phase
+        if isinstance(sel, slice):
+            self._last_residual = phase  # a fresh array each step: keep it, no copy
+        else:
+            self._last_residual[sel] = phase
         m = self.metrics
         ncpa = self._next_coeffs[sel]
         residual = ncpa - dm
@@ -204,8 +210,9 @@ class PhysicsCore:
         m["residual_rms_control_nm"][sel] = np.sqrt(np.maximum(control2, 0.0))
         m["ncpa_coeffs"][sel] = ncpa
         m["dm_coeffs"][sel] = dm
-        m["image"][sel] = image
         m["psf"][sel] = psf
+        if m["image"] is not m["psf"]:  # SI: the image is the PSF, one array for both
+            m["image"][sel] = image
         if "coronagraphic_light" in m:
             light = (image - self.ideal_image).reshape(image.shape[0], -1).sum(axis=1)
             m["coronagraphic_light"][sel] = light / self._ideal_psf_sum

@@ -55,15 +55,16 @@ class StaticScreenGenerator:
         self.sub_ey = np.array(ey)  # (24, rows)
         self.sub_amp = np.array(amps)
 
-    def draw(self, rng: np.random.Generator) -> np.ndarray:
-        """One screen (rows, cols), float64 radians."""
+    def draw_pair(self, rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
+        """Two independent screens (rows, cols), float64 radians: the real and imaginary parts of
+        one complex Gaussian field (each has the full von Karman covariance)."""
         m = self.size
         noise = rng.standard_normal((2, m, m))
         spectrum = (noise[0] + 1j * noise[1]) * self.amplitude
-        screen = np.fft.ifft2(spectrum)[: self.rows, : self.cols].real
-        c = (rng.standard_normal(self.sub_amp.size) + 1j * rng.standard_normal(self.sub_amp.size))
-        low = ((self.sub_ey.T * (c * self.sub_amp)) @ self.sub_ex).real
-        return screen + low - low.mean()
+        screens = np.fft.ifft2(spectrum)[: self.rows, : self.cols]
+        c = rng.standard_normal(self.sub_amp.size) + 1j * rng.standard_normal(self.sub_amp.size)
+        screens = screens + (self.sub_ey.T * (c * self.sub_amp)) @ self.sub_ex
+        return screens.real - screens.real.mean(), screens.imag - screens.imag.mean()
 
 
 @functools.lru_cache(maxsize=8)
@@ -110,14 +111,23 @@ class FrozenFlowBatch:
             self._stencil_flat = rows * (n + BUFFER_MARGIN) + cols
         self.buffer = np.zeros((0, n, n + BUFFER_MARGIN), dtype=np.float32)
         self.shift = np.zeros(0)
+        self._spares: list = []  # per layer: (rng, screen), the second screen of the last pair
 
     def reset(self, index: np.ndarray, rngs) -> None:
         """Fresh, independent screens for the envs in ``index`` (drawn from their own rngs)."""
         if self.buffer.shape[0] != len(rngs):
             self.buffer = np.zeros((len(rngs), self.n, self.n + BUFFER_MARGIN), dtype=np.float32)
             self.shift = np.zeros(len(rngs))
+            self._spares = [None] * len(rngs)
         for i in index:
-            self.buffer[i] = self.generator.draw(rngs[i])
+            spare = self._spares[i]
+            if spare is not None and spare[0] is rngs[i]:  # only from the same (not re-seeded) rng
+                self.buffer[i] = spare[1]
+                self._spares[i] = None
+            else:
+                first, second = self.generator.draw_pair(rngs[i])
+                self.buffer[i] = first
+                self._spares[i] = (rngs[i], second)
         self.shift[index] = 0.0
 
     def advance(self, index: np.ndarray, rngs) -> None:

@@ -1,0 +1,1 @@
+"""Benchmarks: env and agent speed, and the ncpa-bench command comparing controllers."""

@@ -1,0 +1,153 @@
+"""Env throughput: steps/s of each NCPA env, single and vectorised, and reset time, next to the
+same loop written the straightforward way with HCIPy objects, all in one run.
+
+    python -m benchmarks.env_speed [--quick]
+
+Figures are medians over repeated blocks, on one BLAS thread, as rates per CPU second of this
+process (robust when the machine is shared) and per wall-clock second (what a user sees on an
+idle machine); compare rows of one run, not runs. The HCIPy loop per step: evolve an ``InfiniteAtmosphericLayer`` (dynamic) or reuse
+the screen (static), apply a Zernike ``DeformableMirror``, propagate through the coronagraph and
+``FraunhoferPropagator``, read the image power.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import time
+
+import gymnasium as gym
+import hcipy
+import numpy as np
+from threadpoolctl import threadpool_limits
+
+import ncpa_gym
+from ncpa_gym.optics import TELESCOPE_DIAMETER, VORTEX_Q, make_lyot_stop
+
+
+def median_rate(run_block, items_per_block: int, blocks: int) -> tuple[float, float]:
+    """(items per CPU second, items per wall second), medians over ``blocks`` runs."""
+    cpu, wall = [], []
+    for _ in range(blocks):
+        start, start_cpu = time.perf_counter(), time.process_time()
+        run_block()
+        cpu.append(items_per_block / max(time.process_time() - start_cpu, 1e-9))
+        wall.append(items_per_block / (time.perf_counter() - start))
+    return float(np.median(cpu)), float(np.median(wall))
+
+
+def single_env_rate(env_id: str, steps: int, blocks: int) -> float:
+    env = gym.make(env_id, max_episode_steps=10**9)
+    env.reset(seed=0)
+    action = np.zeros(env.action_space.shape, np.float32)
+
+    def block():
+        for _ in range(steps):
+            env.step(action)
+
+    block()  # warm-up
+    return median_rate(block, steps, blocks)
+
+
+def vector_env_rate(env_id: str, num_envs: int, steps: int, blocks: int) -> float:
+    envs = gym.make_vec(env_id, num_envs=num_envs)
+    envs.reset(seed=0)
+    actions = np.zeros(envs.action_space.shape, np.float32)
+
+    def block():
+        for _ in range(steps):
+            envs.step(actions)  # includes the autoresets every 20 steps
+
+    block()
+    return median_rate(block, steps * num_envs, blocks)
+
+
+def reset_ms(env_id: str, resets: int) -> tuple[float, float]:
+    """Median (CPU ms, wall ms) of a plain reset (a fresh screen and a flat DM)."""
+    env = gym.make(env_id)
+    env.reset(seed=0)
+    cpu, wall = [], []
+    for _ in range(resets):
+        start, start_cpu = time.perf_counter(), time.process_time()
+        env.reset()
+        cpu.append(time.process_time() - start_cpu)
+        wall.append(time.perf_counter() - start)
+    return 1e3 * float(np.median(cpu)), 1e3 * float(np.median(wall))
+
+
+def hcipy_loop_rate(env_id: str, steps: int, blocks: int) -> float:
+    """The same simulation written directly with HCIPy objects."""
+    cfg = gym.make(env_id).unwrapped.config
+    grid = hcipy.make_pupil_grid(cfg.pupil_pixels, TELESCOPE_DIAMETER)
+    if cfg.focal_plane == "VVC":
+        aperture = hcipy.Field(gym.make(env_id).unwrapped.core.optics.aperture, grid)
+    else:
+        aperture = hcipy.evaluate_supersampled(hcipy.make_circular_aperture(TELESCOPE_DIAMETER), grid, 8)
+    focal = hcipy.make_focal_grid(3, 5.5, spatial_resolution=cfg.wavelength / TELESCOPE_DIAMETER)
+    prop = hcipy.FraunhoferPropagator(grid, focal)
+    cn2 = hcipy.Cn_squared_from_fried_parameter(cfg.r0, cfg.wavelength)
+    layer = hcipy.InfiniteAtmosphericLayer(grid, cn2, cfg.outer_scale, velocity=cfg.wind_speed, seed=0)
+    dm = hcipy.DeformableMirror(hcipy.make_zernike_basis(cfg.num_modes, TELESCOPE_DIAMETER, grid, cfg.first_noll))
+    if cfg.focal_plane == "PC":
+        coronagraph = hcipy.PerfectCoronagraph(aperture, order=2)
+    elif cfg.focal_plane == "VVC":
+        coronagraph = hcipy.VectorVortexCoronagraph(2, lyot_stop=hcipy.Apodizer(make_lyot_stop(grid)), q=VORTEX_Q)
+    else:
+        coronagraph = None
+    stokes = [1, 0, 0, 0] if cfg.focal_plane == "VVC" else None
+    t = [0.0]
+
+    def block():
+        for _ in range(steps):
+            if cfg.dynamic:
+                t[0] += cfg.dt
+                layer.t = t[0]
+            dm.actuators = np.zeros(cfg.num_modes)
+            wf = hcipy.Wavefront(aperture, cfg.wavelength, input_stokes_vector=stokes)
+            wf = dm(layer(wf))
+            if coronagraph is not None:
+                wf = coronagraph(wf)
+            image = prop(wf).power
+            if cfg.noise:
+                hcipy.large_poisson(image + cfg.background)
+
+    block()
+    return median_rate(block, steps, blocks)
+
+
+def main(argv=None) -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--quick", action="store_true", help="fewer steps per block (a smoke run)")
+    parser.add_argument("--num-envs", type=int, default=64)
+    args = parser.parse_args(argv)
+    scale = 0.1 if args.quick else 1.0
+    blocks = 3 if args.quick else 5
+    for row in speed_table(args.num_envs, scale, blocks):
+        print(row, flush=True)
+
+
+def speed_table(num_envs: int = 64, scale: float = 1.0, blocks: int = 5):
+    """Yields the markdown rows of the env speed table (header first)."""
+    yield (f"NCPA env speed: {os.cpu_count()} CPUs, load average {os.getloadavg()[0]:.1f}, one BLAS thread, "
+           f"medians of {blocks} blocks; each cell is per CPU second / per wall second")
+    yield ""
+    yield (f"| env | single env (steps/s) | vector x{num_envs} (env-steps/s) | reset (ms) | "
+           "HCIPy loop (steps/s) | single vs HCIPy (CPU) |")
+    yield "|---|---:|---:|---:|---:|---:|"
+    with threadpool_limits(1):
+        for env_id in ncpa_gym.ENV_IDS:
+            vvc = "VVC" in env_id
+            single = single_env_rate(env_id, int((500 if vvc else 2000) * scale) + 10, blocks)
+            vector = vector_env_rate(env_id, num_envs, int((20 if vvc else 100) * scale) + 5, blocks)
+            reset = reset_ms(env_id, int(100 * scale) + 10)
+            reference = hcipy_loop_rate(env_id, int((10 if vvc else 100) * scale) + 3, blocks)
+
+            def cell(pair, fmt="{:,.0f}"):
+                return f"{fmt.format(pair[0])} / {fmt.format(pair[1])}"
+
+            yield (f"| {env_id} | {cell(single)} | {cell(vector)} | {cell(reset, '{:.2f}')} | "
+                   f"{cell(reference, '{:,.1f}')} | x{single[0] / reference[0]:,.0f} |")
+
+
+if __name__ == "__main__":
+    main()
