@@ -1,14 +1,26 @@
 """PO4NCPA: model-based policy optimisation for focal-plane control of NCPA.
 
 ``PO4NCPA`` (the agent, Algorithm 1 of the paper), ``PO4NCPAConfig`` (its hyper-parameters, the
-paper's values as defaults), ``EnsembleDynamics`` and ``Policy`` (the networks).
+paper's values as defaults), ``EnsembleDynamics`` and ``Policy`` (the networks), ``ReplayBuffer``.
+Attributes are imported lazily so that ``po4ncpa --help`` does not pay for importing torch.
 """
 
-from .agent import PO4NCPA
-from .buffer import ReplayBuffer
+from __future__ import annotations
+
+import importlib
+from typing import Any
+
 from .config import PO4NCPAConfig
-from .models import EnsembleDynamics, Policy, relative_loss
 
 __all__ = ["PO4NCPA", "PO4NCPAConfig", "EnsembleDynamics", "Policy", "ReplayBuffer",
            "relative_loss"]
 __version__ = "0.1.0"
+
+_LAZY = {"PO4NCPA": ".agent", "ReplayBuffer": ".buffer", "EnsembleDynamics": ".models",
+         "Policy": ".models", "relative_loss": ".models"}
+
+
+def __getattr__(name: str) -> Any:
+    if name in _LAZY:
+        return getattr(importlib.import_module(_LAZY[name], __name__), name)
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")

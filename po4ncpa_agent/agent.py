@@ -85,8 +85,6 @@ class PO4NCPA:
         if not isinstance(cfg, PO4NCPAConfig):
             raise TypeError(f"config must be a PO4NCPAConfig, got {type(cfg).__name__}")
         self.device = torch.device(resolve_device(cfg.device))
-        if cfg.num_threads is not None:
-            torch.set_num_threads(cfg.num_threads)
         self.tensorboard_log = None if tensorboard_log is None else str(tensorboard_log)
         self.verbose = int(verbose)
         self.env: gym.Env | None = None
@@ -239,6 +237,8 @@ class PO4NCPA:
         if total_episodes < 0:
             raise ValueError("total_episodes must be >= 0")
         cfg = self.config
+        if cfg.num_threads is not None:  # applied when training, not when loading for inference
+            torch.set_num_threads(cfg.num_threads)
         if reset_num_episodes:
             self.num_episodes = 0
         target = self.num_episodes + int(total_episodes)

@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import sys
 import time
 from pathlib import Path
@@ -89,6 +90,8 @@ def build_parser() -> argparse.ArgumentParser:
     tr.add_argument("--small-checkpoint", metavar="PATH",
                     help="also write a small inference checkpoint (no replay data, no optimiser "
                          "state, float16 weights)")
+    tr.add_argument("--time-limit", type=float, default=None, metavar="MINUTES",
+                    help="stop after this much training wall time (the checkpoint is written)")
     tr.add_argument("--no-progress", action="store_true", help="no progress bar")
     tr.add_argument("--dyn-channels", type=_int_tuple, default=None, help=docs.get("dyn_channels"))
     tr.add_argument("--policy-hidden", type=_int_tuple, default=None, help=docs.get("policy_hidden"))
@@ -112,6 +115,14 @@ def build_parser() -> argparse.ArgumentParser:
 
     info = sub.add_parser("info", help="print a checkpoint's config and counters")
     info.add_argument("--checkpoint", required=True)
+
+    pl = sub.add_parser("plot", help="learning curve (PNG) from a checkpoint's training history")
+    pl.add_argument("--checkpoint", required=True)
+    pl.add_argument("--out", required=True, help="output image path, e.g. curve.png")
+    pl.add_argument("--smooth", type=int, default=50, help="moving-average width (episodes)")
+    pl.add_argument("--reference", action="append", default=[], metavar="NAME=STREHL",
+                    help="horizontal reference line, e.g. 'open loop=0.9677' (repeatable)")
+    pl.add_argument("--title", default="")
     return parser
 
 
@@ -129,6 +140,19 @@ def _config_changes(args: argparse.Namespace) -> dict[str, Any]:
 
 
 def cmd_train(args: argparse.Namespace) -> int:
+    changes = _config_changes(args)
+    if args.episodes < 1:
+        raise SystemExit("po4ncpa train: --episodes must be >= 1")
+    if not args.resume:
+        if not args.env:
+            raise SystemExit("po4ncpa train: --env is required (or --resume a checkpoint)")
+        try:  # validate before the (slow) imports of torch and the envs
+            PO4NCPAConfig().replace(**changes)
+        except (TypeError, ValueError) as exc:
+            raise SystemExit(f"po4ncpa train: {exc}")
+    elif not Path(args.resume).is_file():
+        raise SystemExit(f"po4ncpa train: --resume {args.resume}: no such file")
+
     import gymnasium as gym
 
     try:
@@ -137,10 +161,7 @@ def cmd_train(args: argparse.Namespace) -> int:
         pass
     from .agent import PO4NCPA
 
-    changes = _config_changes(args)
     if args.resume:
-        if not Path(args.resume).is_file():
-            raise SystemExit(f"po4ncpa train: --resume {args.resume}: no such file")
         agent = PO4NCPA.load(args.resume, env=None, config_overrides=changes,
                              tensorboard_log=args.logdir, verbose=0 if args.no_progress else 1)
         if agent.buffer.num_episodes == 0 and agent.num_episodes > 0:
@@ -154,12 +175,7 @@ def cmd_train(args: argparse.Namespace) -> int:
         agent.set_env(gym.make(env_id, **kwargs))
         agent.env_id, agent.env_kwargs = env_id, dict(kwargs)
     else:
-        if not args.env:
-            raise SystemExit("po4ncpa train: --env is required (or --resume a checkpoint)")
-        try:
-            cfg = PO4NCPAConfig().replace(**changes)
-        except (TypeError, ValueError) as exc:
-            raise SystemExit(f"po4ncpa train: {exc}")
+        cfg = PO4NCPAConfig().replace(**changes)
         try:
             agent = PO4NCPA(args.env, cfg, tensorboard_log=args.logdir,
                             env_kwargs=args.env_kwargs, verbose=0 if args.no_progress else 1)
@@ -170,9 +186,17 @@ def cmd_train(args: argparse.Namespace) -> int:
         print(f"checkpoint already at {agent.num_episodes} >= --episodes {args.episodes}; nothing to do")
         return 0
     t0 = time.perf_counter()
-    agent.learn(remaining, checkpoint_path=args.checkpoint,
-                progress_bar=not args.no_progress)
+    callback = None
+    if args.time_limit is not None:
+        deadline = t0 + 60.0 * args.time_limit
+
+        def callback(agent_: Any, stats: dict[str, Any]) -> bool:
+            return time.perf_counter() < deadline
+
+    agent.learn(remaining, callback=callback, checkpoint_path=args.checkpoint,
+                progress_bar=not args.no_progress, schedule_episodes=args.episodes)
     dt = time.perf_counter() - t0
+    remaining = agent.num_episodes - (args.episodes - remaining)
     last = agent.history[-min(len(agent.history), 50):]
     sr = sum(r["strehl_last"] for r in last) / max(len(last), 1)
     print(f"trained {remaining} episodes in {dt:.0f} s (total {agent.num_episodes}); "
@@ -190,26 +214,31 @@ def cmd_train(args: argparse.Namespace) -> int:
 
 
 def cmd_evaluate(args: argparse.Namespace) -> int:
+    if not Path(args.checkpoint).is_file():
+        raise SystemExit(f"po4ncpa evaluate: --checkpoint {args.checkpoint}: no such file")
+    import gymnasium as gym
+
     try:
         import ncpa_gym  # noqa: F401
     except ImportError:
         pass
     from .agent import PO4NCPA
     from .evaluation import fitting_action, open_loop_action, run_episodes
-
-    if not Path(args.checkpoint).is_file():
-        raise SystemExit(f"po4ncpa evaluate: --checkpoint {args.checkpoint}: no such file")
     agent = PO4NCPA.load(args.checkpoint, device=args.device, verbose=0)
     env_id = args.env or agent.env_id
     if env_id is None:
         raise SystemExit("po4ncpa evaluate: the checkpoint names no env; pass --env")
     kwargs = args.env_kwargs if args.env_kwargs is not None else (
         agent.env_kwargs if env_id == agent.env_id else {})
-    rows = {"po4ncpa": run_episodes(env_id, lambda o, i, e: agent.predict(o)[0], args.episodes,
-                                    args.seed, kwargs)}
+    try:
+        env = gym.make(env_id, **kwargs)
+    except gym.error.Error as exc:
+        raise SystemExit(f"po4ncpa evaluate: cannot make env {env_id!r}: {exc}")
+    rows = {"po4ncpa": run_episodes(env, lambda o, i, e: agent.predict(o)[0], args.episodes,
+                                    args.seed)}
     if args.references:
-        rows["open_loop"] = run_episodes(env_id, open_loop_action, args.episodes, args.seed, kwargs)
-        rows["fitting"] = run_episodes(env_id, fitting_action, args.episodes, args.seed, kwargs)
+        rows["open_loop"] = run_episodes(env, open_loop_action, args.episodes, args.seed)
+        rows["fitting"] = run_episodes(env, fitting_action, args.episodes, args.seed)
     if args.json:
         print(json.dumps({k: {m: v for m, v in r.items() if not hasattr(v, "shape")}
                           for k, r in rows.items()}, indent=2))
@@ -234,7 +263,34 @@ def cmd_info(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_plot(args: argparse.Namespace) -> int:
+    from .agent import PO4NCPA
+    from .plots import plot_learning_curve
+
+    if not Path(args.checkpoint).is_file():
+        raise SystemExit(f"po4ncpa plot: --checkpoint {args.checkpoint}: no such file")
+    refs = {}
+    for item in args.reference:
+        name, sep, value = item.rpartition("=")
+        try:
+            refs[name] = float(value)
+        except ValueError:
+            raise SystemExit(f"po4ncpa plot: --reference must be NAME=STREHL, got {item!r}")
+    agent = PO4NCPA.load(args.checkpoint, verbose=0)
+    if not agent.history:
+        raise SystemExit(f"po4ncpa plot: {args.checkpoint} holds no training history")
+    out = plot_learning_curve(agent.history, args.out, references=refs, title=args.title,
+                              smooth=args.smooth)
+    print(f"wrote {out}")
+    return 0
+
+
 def main(argv: Sequence[str] | None = None) -> int:
+    # The envs do many small numpy BLAS calls: a multi-threaded OpenBLAS makes them several times
+    # slower on a small, shared CPU (measured: ~1 ms instead of 5-40 ms per step on 2 cores).
+    # Only a default: an explicit OPENBLAS_NUM_THREADS wins; it has no effect if numpy was
+    # already imported (the console script imports it after this line).
+    os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
     parser = build_parser()
     args = parser.parse_args(argv)
     try:
@@ -242,6 +298,8 @@ def main(argv: Sequence[str] | None = None) -> int:
             return cmd_train(args)
         if args.command == "evaluate":
             return cmd_evaluate(args)
+        if args.command == "plot":
+            return cmd_plot(args)
         return cmd_info(args)
     except KeyboardInterrupt:
         print("interrupted", file=sys.stderr)

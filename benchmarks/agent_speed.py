@@ -1,0 +1,118 @@
+"""Speed of the PO4NCPA agent: policy latency and the cost of one training episode.
+
+    python benchmarks/agent_speed.py                       # paper configuration, 1 torch thread
+    python benchmarks/agent_speed.py --threads 2 --episodes 10
+    python benchmarks/agent_speed.py --checkpoint benchmarks/data/po4ncpa_static_si.pt
+
+Prints one table:
+- policy inference latency at batch 1 (median over many calls), both the raw network and the
+  full ``predict`` (numpy in, numpy out);
+- the dynamics ensemble forward at batch 64: one batched computation (grouped convolutions and
+  batched GEMMs) against a Python loop over the members;
+- one training episode of Algorithm 1 split into env (20 steps), dynamics (8 Adam steps) and
+  policy (5 Adam steps through H in [2, 7] imagined steps) time, averaged over ``--episodes``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import platform
+import statistics
+import time
+
+import numpy as np
+import torch
+
+
+def _median_ms(fn, calls: int, warmup: int = 50) -> float:
+    for _ in range(warmup):
+        fn()
+    times = []
+    for _ in range(calls):
+        t0 = time.perf_counter()
+        fn()
+        times.append(time.perf_counter() - t0)
+    return 1e3 * statistics.median(times)
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("--env", default="NCPA-StaticSI-v0")
+    parser.add_argument("--threads", type=int, default=1, help="torch threads")
+    parser.add_argument("--episodes", type=int, default=5, help="training episodes to time")
+    parser.add_argument("--calls", type=int, default=2000, help="policy calls for the latency")
+    parser.add_argument("--device", default="cpu")
+    parser.add_argument("--checkpoint", help="time this agent's networks instead of fresh ones")
+    args = parser.parse_args(argv)
+
+    import gymnasium as gym
+    import ncpa_gym  # noqa: F401
+
+    from po4ncpa_agent import PO4NCPA, PO4NCPAConfig
+
+    torch.set_num_threads(args.threads)
+    env = gym.make(args.env)
+    if args.checkpoint:
+        agent = PO4NCPA.load(args.checkpoint, env=env, device=args.device, verbose=0)
+        agent.config = agent.config.replace(num_threads=args.threads)
+    else:
+        agent = PO4NCPA(env, PO4NCPAConfig(device=args.device, num_threads=args.threads),
+                        verbose=0)
+    cfg = agent.config
+    rows: list[tuple[str, str]] = []
+
+    # ---- policy latency, batch 1
+    obs, _ = env.reset(seed=0)
+    images = torch.from_numpy(obs["images"][None]).to(agent.device)
+    prev = torch.from_numpy(obs["prev_action"][None]).to(agent.device)
+
+    def raw():
+        with torch.inference_mode():
+            agent.policy(images, prev)
+
+    rows.append(("policy forward, batch 1 (median)", f"{_median_ms(raw, args.calls):.3f} ms"))
+    rows.append(("predict(obs), batch 1 (median)",
+                 f"{_median_ms(lambda: agent.predict(obs), args.calls):.3f} ms"))
+
+    # ---- ensemble forward, batch 64: batched vs loop
+    B = cfg.batch_size
+    x = images.expand(B, -1, -1, -1).contiguous()
+    a = prev.expand(B, -1).contiguous()
+    with torch.no_grad():
+        t_b = _median_ms(lambda: agent.dynamics(x, a, a), 30, 5)
+        t_l = _median_ms(lambda: agent.dynamics.forward_loop(x, a, a), 30, 5)
+    rows.append((f"ensemble ({cfg.ensemble_size}) forward, batch {B}: batched", f"{t_b:.2f} ms"))
+    rows.append((f"ensemble ({cfg.ensemble_size}) forward, batch {B}: member loop", f"{t_l:.2f} ms"))
+
+    # ---- one training episode: env / dynamics / policy
+    if len(agent.buffer) < B:
+        agent.config = cfg.replace(warmup_episodes=agent.num_episodes + 3)
+        agent.learn(3, progress_bar=False)  # random-command episodes to fill the buffer
+    agent.config = cfg.replace(warmup_episodes=0)
+    before = dict(agent.timings)
+    n0 = agent.num_episodes
+    agent.learn(args.episodes, progress_bar=False)
+    n = agent.num_episodes - n0
+    per = {k: (agent.timings[k] - before[k]) / n for k in before}
+    total = sum(per.values())
+    steps = agent.env.spec.max_episode_steps if agent.env.spec else "?"
+    rows.append((f"training episode: env ({steps} steps)", f"{per['env'] * 1e3:.0f} ms"))
+    rows.append((f"training episode: dynamics ({cfg.dynamics_iterations} steps)",
+                 f"{per['dynamics'] * 1e3:.0f} ms"))
+    rows.append((f"training episode: policy ({cfg.policy_iterations} steps, "
+                 f"H in [{cfg.horizon_min}, {cfg.horizon_max}])", f"{per['policy'] * 1e3:.0f} ms"))
+    rows.append(("training episode: total", f"{total * 1e3:.0f} ms"))
+    rows.append(("training episodes per 30 min (this machine)", f"{1800 / total:.0f}"))
+
+    width = max(len(r[0]) for r in rows)
+    print(f"PO4NCPA speed on {platform.processor() or platform.machine()}, torch "
+          f"{torch.__version__}, {args.threads} thread(s), device {agent.device}")
+    print(f"{'what':<{width}}  value")
+    print(f"{'-' * width}  {'-' * 10}")
+    for name, value in rows:
+        print(f"{name:<{width}}  {value}")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

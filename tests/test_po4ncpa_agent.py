@@ -1,0 +1,179 @@
+"""PO4NCPA agent on the real ncpa_gym envs: interface, dynamics fit, exact resume, learning, CLI."""
+
+from __future__ import annotations
+
+import subprocess
+import sys
+from pathlib import Path
+
+import gymnasium as gym
+import numpy as np
+import pytest
+import torch
+
+ncpa_gym = pytest.importorskip("ncpa_gym")
+
+from po4ncpa_agent import PO4NCPA, PO4NCPAConfig  # noqa: E402
+from po4ncpa_agent.evaluation import run_episodes  # noqa: E402
+
+torch.set_num_threads(1)
+ENV = "NCPA-StaticSI-v0"
+ROOT = Path(__file__).resolve().parents[1]
+
+# a small configuration that trains in seconds on one CPU core
+TINY = PO4NCPAConfig(ensemble_size=2, dynamics_iterations=4, policy_iterations=2, batch_size=16,
+                     horizon_min=2, horizon_max=3, warmup_episodes=2, dyn_channels=(4, 8),
+                     dyn_hidden=32, policy_channels=(4, 8), policy_hidden=(32,), device="cpu",
+                     seed=3)
+
+
+def small_env(**kw):
+    return gym.make(ENV, max_episode_steps=kw.pop("max_episode_steps", 5), **kw)
+
+
+def test_predict_single_and_batched_observations():
+    env = small_env()
+    agent = PO4NCPA(env, TINY, verbose=0)
+    obs, _ = env.reset(seed=0)
+    action, state = agent.predict(obs, state="s", episode_start=np.array([True]))
+    assert action.shape == env.action_space.shape and action.dtype == np.float32
+    assert env.action_space.contains(action) and state == "s"
+    batched = {k: np.stack([v, v, v]) for k, v in obs.items()}
+    actions, _ = agent.predict(batched)
+    assert actions.shape == (3, *env.action_space.shape)
+    np.testing.assert_allclose(actions[1], action, rtol=1e-5, atol=1e-6)
+    with pytest.raises(ValueError, match="images"):
+        agent.predict({"images": np.zeros((2, 8, 8), np.float32), "prev_action": obs["prev_action"]})
+
+
+def test_reward_comes_from_the_env():
+    env = small_env()
+    calls = []
+    true_reward = env.unwrapped.reward_fn
+
+    def counting_reward(images):
+        calls.append(images.shape)
+        return true_reward(images)
+
+    env.unwrapped.reward_fn = counting_reward
+    agent = PO4NCPA(env, TINY, verbose=0)
+    agent.learn(3)
+    assert calls, "the imagined roll-outs must be scored by env.unwrapped.reward_fn"
+    assert calls[0][-2:] == (33, 33) and calls[0][1] == TINY.ensemble_size
+
+
+def _record(episodes: int, seed: int = 0):
+    """Random-command transitions recorded from the env, as in the warm-up."""
+    cfg = TINY.replace(warmup_episodes=10**6, seed=seed)
+    agent = PO4NCPA(small_env(max_episode_steps=10), cfg, verbose=0)
+    agent.learn(episodes)
+    return agent
+
+
+def test_dynamics_fit_a_recorded_dataset():
+    agent = _record(episodes=12)  # 120 transitions
+    cfg = agent.config
+    buf = agent.buffer
+    idx = np.arange(len(buf))
+    batch = buf.transitions(idx)
+    from po4ncpa_agent.models import relative_loss
+
+    def full_loss() -> float:
+        with torch.no_grad():
+            pred = agent.dynamics(batch["images"], batch["prev_action"], batch["action"])
+            return float(relative_loss(pred, batch["next_image"], cfg.relative_loss_eps).mean())
+
+    start = full_loss()
+    agent.config = cfg.replace(batch_size=32)
+    agent.train_dynamics(250)
+    end = full_loss()
+    assert end < 0.35 * start, (start, end)
+
+
+def test_save_load_resume_is_an_exact_continuation(tmp_path):
+    cfg = TINY.replace(warmup_episodes=2, exploration_std=0.05)
+    a = PO4NCPA(small_env(), cfg, verbose=0)
+    a.learn(6)
+
+    b = PO4NCPA(small_env(), cfg, verbose=0)
+    b.learn(3, schedule_episodes=6)
+    path = b.save(tmp_path / "ck.pt")
+    del b
+    c = PO4NCPA.load(path, env=small_env(), verbose=0)
+    assert c.num_episodes == 3 and len(c.buffer) == 15
+    c.learn(3, schedule_episodes=6)
+
+    for (n1, p1), (n2, p2) in zip(a.policy.state_dict().items(), c.policy.state_dict().items()):
+        assert torch.equal(p1, p2), n1
+    for (n1, p1), (n2, p2) in zip(a.dynamics.state_dict().items(), c.dynamics.state_dict().items()):
+        assert torch.equal(p1, p2), n1
+    ra = [h["episode_reward"] for h in a.history]
+    rc = [h["episode_reward"] for h in c.history]
+    assert ra == rc
+    np.testing.assert_array_equal(a.buffer.frames.view(), c.buffer.frames.view())
+
+
+def test_small_checkpoint_predicts_like_the_full_one(tmp_path):
+    a = PO4NCPA(small_env(), TINY, verbose=0)
+    a.learn(3)
+    small = a.save(tmp_path / "small.pt", include_replay=False, include_optimizers=False,
+                   half_precision=True)
+    full = a.save(tmp_path / "full.pt")
+    assert small.stat().st_size < full.stat().st_size
+    b = PO4NCPA.load(small)  # predict-only, no env needed
+    obs, _ = small_env().reset(seed=5)
+    np.testing.assert_allclose(b.predict(obs)[0], a.predict(obs)[0], atol=2e-3)
+    assert b.env_id == ENV
+
+
+def test_short_training_beats_the_untrained_policy():
+    """A short run on a small configuration (9 modes, 10-step episodes) learns to correct."""
+    kw = dict(num_modes=9, max_episode_steps=10)
+    cfg = TINY.replace(warmup_episodes=20, dynamics_pretrain_iterations=150, dynamics_iterations=8,
+                       policy_iterations=5, batch_size=32, lr_policy=2e-3, dyn_hidden=64,
+                       policy_hidden=(64,), seed=1)
+    agent = PO4NCPA(gym.make(ENV, **kw), cfg, verbose=0)
+    untrained = run_episodes(ENV, lambda o, i, e: agent.predict(o)[0], 10, 500, kw)
+    agent.learn(60)
+    trained = run_episodes(ENV, lambda o, i, e: agent.predict(o)[0], 10, 500, kw)
+    assert trained["episode_reward_mean"] > untrained["episode_reward_mean"] + 0.3 * abs(
+        untrained["episode_reward_mean"]), (untrained["episode_reward_mean"],
+                                            trained["episode_reward_mean"])
+    assert trained["strehl_last_mean"] > untrained["strehl_last_mean"]
+
+
+def _cli(*args: str) -> subprocess.CompletedProcess:
+    return subprocess.run([sys.executable, "-m", "po4ncpa_agent.cli", *args], cwd=ROOT,
+                          capture_output=True, text=True, timeout=120)
+
+
+def test_cli_train_resume_evaluate(tmp_path):
+    ck = tmp_path / "ck.pt"
+    common = ["--ensemble-size", "2", "--batch-size", "8", "--dynamics-iterations", "1",
+              "--policy-iterations", "1", "--warmup-episodes", "1", "--dyn-hidden", "16",
+              "--policy-hidden", "16", "--horizon-max", "2", "--device", "cpu", "--threads", "1",
+              "--no-progress"]
+    r = _cli("train", "--env", ENV, "--env-kwargs", '{"max_episode_steps": 3}', "--episodes",
+             "2", "--checkpoint", str(ck), "--logdir", str(tmp_path / "tb"), "--seed", "1",
+             "--small-checkpoint", str(tmp_path / "small.pt"), *common)
+    assert r.returncode == 0, r.stderr
+    assert ck.is_file() and (tmp_path / "small.pt").is_file()
+    assert list((tmp_path / "tb").glob("events.out.tfevents.*"))
+    r = _cli("train", "--resume", str(ck), "--episodes", "3", "--checkpoint", str(ck),
+             "--no-progress")
+    assert r.returncode == 0, r.stderr
+    assert PO4NCPA.load(ck, verbose=0).num_episodes == 3
+    r = _cli("evaluate", "--checkpoint", str(ck), "--episodes", "2", "--references")
+    assert r.returncode == 0, r.stderr
+    assert "po4ncpa" in r.stdout and "open_loop" in r.stdout and "fitting" in r.stdout
+
+
+def test_cli_help_and_errors():
+    r = _cli("train", "--help")
+    assert r.returncode == 0 and "--lr-policy" in r.stdout and "--resume" in r.stdout
+    r = _cli("train", "--episodes", "1")
+    assert r.returncode != 0 and "--env is required" in r.stderr
+    r = _cli("train", "--env", ENV, "--episodes", "1", "--horizon-min", "9")
+    assert r.returncode != 0 and "horizon" in r.stderr
+    r = _cli("evaluate", "--checkpoint", "/nonexistent.pt")
+    assert r.returncode != 0 and "no such file" in r.stderr
