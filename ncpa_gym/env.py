@@ -8,6 +8,7 @@ import gymnasium as gym
 import numpy as np
 from gymnasium import spaces
 
+from ._blas import single_blas_thread
 from .config import PRESETS, NCPAConfig
 from .core import PhysicsCore
 from .render import render_frame
@@ -159,7 +160,8 @@ class NCPAEnv(gym.Env):
         if not flatten and not self._has_reset:
             raise ValueError("flatten_dm=False continues the previous episode; call reset() first")
         super().reset(seed=seed)
-        self.core.reset(None, [self.np_random], flatten_dm=flatten)
+        with single_blas_thread():
+            self.core.reset(None, [self.np_random], flatten_dm=flatten)
         self._has_reset = True
         return self._observation(), self._info()
 
@@ -167,7 +169,8 @@ class NCPAEnv(gym.Env):
         if not self._has_reset:
             raise RuntimeError("call reset() before step()")
         action = validate_actions(action, self.action_space.shape)
-        reward = self.core.step(action[None], [self.np_random])
+        with single_blas_thread():
+            reward = self.core.step(action[None], [self.np_random])
         return self._observation(), float(reward[0]), False, False, self._info()
 
     def render(self):
