@@ -1,0 +1,226 @@
+"""ncpa-bench: the real command in subprocesses on tiny budgets (all started at once, then checked).
+
+Checks results.json against the schema (keys and types), that every figure exists and is a valid
+PNG, that `envs` lists the six ids, and that bad arguments exit non-zero with a clear message.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+ROOT = Path(__file__).resolve().parents[1]
+ENV_IDS = ("NCPA-StaticSI-v0", "NCPA-DynamicSI-v0", "NCPA-StaticPC-v0", "NCPA-DynamicPC-v0",
+           "NCPA-StaticVVC-v0", "NCPA-DynamicVVC-v0")
+PNG_MAGIC = b"\x89PNG\r\n\x1a\n"
+FIGURES = ("traces", "long_exposure", "contrast", "modal_rms")
+
+
+def _env():
+    env = dict(os.environ)
+    for var in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS"):
+        env[var] = "1"
+    env["MPLBACKEND"] = "Agg"
+    env["PYTHONPATH"] = str(ROOT) + os.pathsep + env.get("PYTHONPATH", "")
+    return env
+
+
+def _start(*args: str) -> subprocess.Popen:
+    cmd = [sys.executable, "-m", "benchmarks.cli", *args]
+    return subprocess.Popen(cmd, cwd=ROOT, env=_env(), stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+                            text=True)
+
+
+class _Run:
+    def __init__(self, proc: subprocess.Popen):
+        self.proc = proc
+        self._done = None
+
+    def result(self, timeout: float = 240.0):
+        if self._done is None:
+            out, err = self.proc.communicate(timeout=timeout)
+            self._done = (self.proc.returncode, out, err)
+        return self._done
+
+
+@pytest.fixture(scope="module")
+def runs(tmp_path_factory):
+    """Start every command at once (they are independent), return handles to wait on."""
+    tmp = tmp_path_factory.mktemp("bench")
+    missing = tmp / "no_such_checkpoint.pt"
+    handles = {
+        "pc": _Run(_start("compare", "--env", "NCPA-StaticPC-v0", "--agents", "open-loop,fitting",
+                          "--episodes", "2", "--out", str(tmp / "pc"), "--no-progress")),
+        "dyn": _Run(_start("paper", "dynamic-si", "--agents", "open-loop,fitting-delay", "--steps", "30",
+                           "--out", str(tmp / "dyn"), "--no-progress")),
+        "envs": _Run(_start("envs", "--no-progress")),
+        "bad_env": _Run(_start("compare", "--env", "NCPA-Nope-v0", "--agents", "open-loop", "--out", str(tmp / "x"))),
+        "bad_agent": _Run(_start("compare", "--agents", "open-loop,pid-controller", "--out", str(tmp / "x"))),
+        "missing_ckpt": _Run(_start("compare", "--agents", f"open-loop,po4ncpa:{missing}", "--out", str(tmp / "x"))),
+    }
+    handles["tmp"] = tmp
+    yield handles
+    for h in handles.values():
+        if isinstance(h, _Run) and h.proc.poll() is None:
+            h.proc.kill()
+
+
+def _check_png(path: Path) -> None:
+    import matplotlib.image as mpimg
+
+    assert path.is_file(), f"missing figure {path}"
+    with open(path, "rb") as fh:
+        assert fh.read(8) == PNG_MAGIC, f"{path} is not a PNG"
+    img = mpimg.imread(path)
+    assert img.ndim == 3 and img.shape[2] in (3, 4) and img.shape[0] > 200 and img.shape[1] > 200, img.shape
+
+
+def _is_float(x) -> bool:
+    return isinstance(x, float) and math.isfinite(x)
+
+
+def _check_trace(tr, n_episodes: int, n_frames: int) -> None:
+    assert isinstance(tr, list) and len(tr) == n_episodes
+    for ep in tr:
+        assert isinstance(ep, list) and len(ep) == n_frames
+        assert all(_is_float(v) for v in ep)
+
+
+def _check_results(outdir: Path, env_id: str, agents: list[str], n_episodes: int, n_steps: int,
+                   coronagraphic: bool, protocol: str) -> dict:
+    data = json.loads((outdir / "results.json").read_text())
+    top = {"schema": str, "schema_version": int, "command": str, "env_id": str, "env_kwargs": dict,
+           "protocol": str, "n_episodes": int, "n_steps": int, "seed": int, "created_utc": str,
+           "wall_time_s": float, "versions": dict, "figures": dict, "agents": dict,
+           "focal_grid_lambda_d": list, "ideal_image": list}
+    for key, typ in top.items():
+        assert isinstance(data.get(key), typ), (key, type(data.get(key)))
+    assert data["schema"] == "ncpa-bench-results" and data["schema_version"] == 1
+    assert data["env_id"] == env_id and data["protocol"] == protocol
+    assert (data["n_episodes"], data["n_steps"]) == (n_episodes, n_steps)
+    assert list(data["agents"]) == agents
+    for name, res in data["agents"].items():
+        assert res["agent"] == name and res["env_id"] == env_id
+        for key in ("strehl_mean", "residual_rms_nm_median", "residual_rms_control_nm_median", "reward_mean",
+                    "strehl_median", "strehl_long_exposure", "return_mean"):
+            assert _is_float(res[key]), (name, key, res[key])
+        assert 0.0 < res["strehl_mean"] <= 1.0
+        if coronagraphic:
+            assert _is_float(res["coronagraphic_light_mean"]) and res["coronagraphic_light_mean"] > 0
+            _check_trace(res["coronagraphic_light"], n_episodes, n_steps + 1)
+        else:
+            assert res["coronagraphic_light_mean"] is None and res["coronagraphic_light"] is None
+        _check_trace(res["reward"], n_episodes, n_steps)
+        for key in ("strehl", "residual_rms_nm", "residual_rms_control_nm"):
+            _check_trace(res[key], n_episodes, n_steps + 1)
+        assert len(res["modal_rms_nm"]) == len(res["mode_indices"]) == 55
+        assert len(res["separation_lambda_d"]) == len(res["contrast_psf"]) == len(res["contrast_image"]) > 3
+        assert len(res["long_exposure_psf"]) == 33 and len(res["long_exposure_psf"][0]) == 33
+        assert isinstance(res["metadata"]["spec"], str)
+        for key in ("best_episode", "median_episode", "worst_episode"):
+            assert isinstance(res[key], int) and 0 <= res[key] < n_episodes
+    # the per-agent blocks are exactly EvaluationResult.to_dict()
+    from baselines.evaluation import EvaluationResult
+
+    for res in data["agents"].values():
+        assert EvaluationResult.from_dict(res).to_dict() == res
+    assert set(data["figures"]) == set(FIGURES)
+    for rel in data["figures"].values():
+        _check_png(outdir / rel)
+    summary = (outdir / "summary.md").read_text()
+    assert all(a in summary for a in agents)
+    return data
+
+
+def test_compare_static_pc(runs):
+    rc, out, err = runs["pc"].result()
+    assert rc == 0, err[-3000:]
+    assert "| agent |" in out and "open-loop" in out and "fitting" in out
+    data = _check_results(runs["tmp"] / "pc", "NCPA-StaticPC-v0", ["open-loop", "fitting"], 2, 20, True, "static")
+    ol, fit = data["agents"]["open-loop"], data["agents"]["fitting"]
+    assert fit["coronagraphic_light_mean"] < ol["coronagraphic_light_mean"]
+    assert fit["residual_rms_control_nm_median"] < 1.0 < ol["residual_rms_control_nm_median"]
+    assert data["paper_reference"] is None
+
+
+def test_paper_dynamic_si(runs):
+    rc, out, err = runs["dyn"].result()
+    assert rc == 0, err[-3000:]
+    assert "paper Strehl" in out and "95.40 %" in out and "99.60 %" in out  # SPEC section 4 beside measured
+    data = _check_results(runs["tmp"] / "dyn", "NCPA-DynamicSI-v0", ["open-loop", "fitting-delay"], 1, 30,
+                          False, "dynamic")
+    assert data["experiment"] == "dynamic-si"
+    assert data["paper_reference"]["numbers"]["open-loop"]["strehl"] == pytest.approx(0.954)
+
+
+def test_plot_redraws_from_json(runs, tmp_path):
+    rc, _, err = runs["pc"].result()
+    assert rc == 0, err[-3000:]
+    from benchmarks.cli import main
+
+    assert main(["plot", str(runs["tmp"] / "pc"), "--out", str(tmp_path)]) == 0
+    for name in FIGURES:
+        _check_png(tmp_path / f"{name}.png")
+
+
+def test_envs_lists_the_six_ids(runs):
+    rc, out, err = runs["envs"].result()
+    assert rc == 0, err[-3000:]
+    header = next(line for line in out.splitlines() if line.startswith("| parameter"))
+    assert [c.strip() for c in header.strip("|").split("|")][1:] == list(ENV_IDS)
+    for param in ("focal_plane", "r0", "wind_speed", "num_modes", "noise", "DM modes (Noll)"):
+        assert f"| {param}" in out
+
+
+@pytest.mark.parametrize("case,needle", [
+    ("bad_env", "unknown env 'NCPA-Nope-v0'"),
+    ("bad_agent", "unknown agent 'pid-controller'"),
+    ("missing_ckpt", "checkpoint file not found"),
+])
+def test_bad_arguments_exit_nonzero_with_a_message(runs, case, needle):
+    rc, out, err = runs[case].result()
+    assert rc == 2, (rc, err)
+    assert needle in err and "error:" in err
+    assert "Traceback" not in err
+    assert "usage: ncpa-bench compare" in err
+
+
+@pytest.mark.parametrize("sub", ["compare", "paper", "speed", "envs", "plot"])
+def test_help_of_each_subcommand(sub, capsys):
+    from benchmarks.cli import main
+
+    with pytest.raises(SystemExit) as exc:
+        main([sub, "--help"])
+    assert exc.value.code == 0
+    text = capsys.readouterr().out
+    assert f"ncpa-bench {sub}" in text and "--" in text
+
+
+def test_agent_spec_parsing(tmp_path):
+    from benchmarks.cli import CLIError, agent_labels, parse_agent_specs
+
+    ckpt = tmp_path / "agent.pt"
+    ckpt.write_bytes(b"")
+    specs = parse_agent_specs(f" open-loop, Fitting_Delay ,po4ncpa:{ckpt},PO4NCPA:{ckpt}")
+    assert specs == ["open-loop", "fitting-delay", f"po4ncpa:{ckpt}", f"po4ncpa:{ckpt}"]
+    assert agent_labels(specs) == ["open-loop", "fitting-delay", "po4ncpa:agent", "po4ncpa:agent#2"]
+    for bad in ("", "fitting:x.pt", "po4ncpa", "po4ncpa:", "nope"):
+        with pytest.raises(CLIError):
+            parse_agent_specs(bad)
+
+
+def test_paper_reference_numbers_match_spec():
+    from benchmarks.experiments import EXPERIMENTS, PAPER_R0_RMS_NM
+
+    assert set(EXPERIMENTS) == {"static-si", "static-pc", "dynamic-si", "dynamic-pc", "metis-vvc", "r0-sweep"}
+    assert EXPERIMENTS["static-si"].paper["po4ncpa"]["rms_control_bmw"] == (9, 17, 26)
+    assert EXPERIMENTS["dynamic-pc"].paper["fitting-delay"]["coronagraphic_light"] == pytest.approx(0.00257)
+    assert EXPERIMENTS["metis-vvc"].env_id == "NCPA-DynamicVVC-v0"
+    assert EXPERIMENTS["r0-sweep"].env_kwargs == {"remove_tip_tilt": False}
+    assert PAPER_R0_RMS_NM == (520.0, 1336.0, 1902.0, 2412.0, 3377.0)
