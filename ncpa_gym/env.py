@@ -60,7 +60,33 @@ def parse_reset_options(options: dict | None, dynamic: bool) -> bool:
     return bool(flatten)
 
 
-class NCPAEnv(gym.Env):
+class PhysicsFacts:
+    """Read-only facts of the physics core that agents, references and metrics use."""
+
+    core: PhysicsCore
+
+    @property
+    def dynamic(self) -> bool:
+        return self.core.config.dynamic
+
+    @property
+    def z_max(self) -> np.ndarray:
+        return self.core.z_max
+
+    @property
+    def mode_indices(self) -> np.ndarray:
+        return self.core.mode_indices
+
+    @property
+    def focal_grid_lambda_d(self) -> np.ndarray:
+        return self.core.optics.focal_coords
+
+    @property
+    def ideal_image(self) -> np.ndarray:
+        return self.core.ideal_image
+
+
+class NCPAEnv(PhysicsFacts, gym.Env):
     """Focal-plane control of non-common-path aberrations (NCPA) with a modal deformable mirror.
 
     ## Description
@@ -120,27 +146,6 @@ class NCPAEnv(gym.Env):
         self.metadata = {**self.metadata, "render_fps": self.config.frame_rate}
         self.observation_space, self.action_space = make_spaces(self.config, self.core.focal_shape)
         self._has_reset = False
-
-    # Read-only facts about the physics that agents and references use.
-    @property
-    def dynamic(self) -> bool:
-        return self.config.dynamic
-
-    @property
-    def z_max(self) -> np.ndarray:
-        return self.core.z_max
-
-    @property
-    def mode_indices(self) -> np.ndarray:
-        return self.core.mode_indices
-
-    @property
-    def focal_grid_lambda_d(self) -> np.ndarray:
-        return self.core.optics.focal_coords
-
-    @property
-    def ideal_image(self) -> np.ndarray:
-        return self.core.ideal_image
 
     def peek_next_ncpa_coeffs(self) -> np.ndarray:
         """NCPA coefficients (nm) of the frame the next ``step`` observes (an oracle for references)."""

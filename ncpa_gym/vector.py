@@ -10,12 +10,12 @@ from gymnasium.vector import AutoresetMode, VectorEnv
 from gymnasium.vector.utils import batch_space
 
 from .core import PhysicsCore
-from .env import make_config, make_spaces, parse_reset_options, validate_actions
+from .env import PhysicsFacts, make_config, make_spaces, parse_reset_options, validate_actions
 from .render import render_frame
 from .reward import reward_fn as _reward_fn
 
 
-class NCPAVectorEnv(VectorEnv):
+class NCPAVectorEnv(PhysicsFacts, VectorEnv):
     """``num_envs`` independent NCPA envs in one :class:`~ncpa_gym.core.PhysicsCore` batch.
 
     Registered as the ``vector_entry_point`` of every NCPA id, so
@@ -51,15 +51,8 @@ class NCPAVectorEnv(VectorEnv):
         self._needs_reset = np.zeros(self.num_envs, dtype=bool)
         self._has_reset = False
 
-    @property
-    def dynamic(self) -> bool:
-        return self.config.dynamic
-
-    @property
-    def z_max(self) -> np.ndarray:
-        return self.core.z_max
-
     def peek_next_ncpa_coeffs(self) -> np.ndarray:
+        """NCPA coefficients (nm) of the frames the next ``step`` observes, (num_envs, N)."""
         return self.core.peek_next_ncpa_coeffs()
 
     def _observations(self) -> dict[str, np.ndarray]:
