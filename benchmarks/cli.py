@@ -504,7 +504,7 @@ def _r0_sweep(args, exp, specs, env_kwargs, outdir: Path) -> int:
              f"{r.n_steps} steps per r0, seed {r.seed}.",
              f"Agents: {', '.join(specs)}. Total wall time {wall:.1f} s.",
              "Paper: median residual RMS 520 / 1336 / 1902 / 2412 / 3377 nm at r0 = 95 / 30 / 20 / 15 / 10 m "
-             "(the uncorrected NCPA, compared with open loop); its training converged down to r0 = 20 m."]
+             "(the NCPA itself: compare with open loop); the paper's training converged down to r0 = 20 m."]
     all_figs = dict(figs)
     for run in runs:
         for n, p in run["figures"].items():

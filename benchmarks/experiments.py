@@ -194,5 +194,5 @@ def sweep_table(values: Sequence[float], results: Mapping[str, Sequence[Evaluati
                 p = f"{paper_rms[float(v)]:.0f}"
             lines.append(f"| {v:g} | {lab} | {_pct(r.strehl_mean, 4)} | {_nm(r.residual_rms_nm_median)} | {p} | "
                          f"{_nm(r.residual_rms_control_nm_median)} | {r.reward_mean:.4g} | "
-                         f"{r.metadata.get('wall_time_s', float('nan')):.1f} |")
+                         f"{r.metadata.get('wall_time_s', float('nan')):.2f} |")
     return "\n".join(lines)

@@ -99,10 +99,12 @@ def plot_traces(results: Sequence[EvaluationResult], path: str, title: Optional[
     panels = _trace_panels(results)
     dynamic = results[0].protocol == "dynamic"
     fig, axes = plt.subplots(2, 2, figsize=(13, 8.5), sharex=True)
-    styles = (("best", "--", 1.2), ("median", "-", 2.0), ("worst", ":", 1.6))
+    styles = (("best", "--", 1.2), ("median", "-", 1.8), ("worst", ":", 1.6))
+    n_agents = len(results)
     for ax, (name, ylabel, scale, yscale) in zip(axes.ravel(), panels):
         all_vals = []
-        for r in results:
+        for k, r in enumerate(results):
+            widen = 1.0 + 0.7 * (n_agents - 1 - k) / max(n_agents - 1, 1)  # earlier agents drawn wider, below
             if getattr(r, name) is None:
                 continue
             tr = r.trace(name) * scale
@@ -110,13 +112,13 @@ def plot_traces(results: Sequence[EvaluationResult], path: str, title: Optional[
             x = np.arange(tr.shape[1]) + offset
             if dynamic:
                 y = np.maximum(tr[0], RMS_FLOOR_NM) if yscale == "log" else tr[0]
-                ax.plot(x, y, color=colors[r.agent], lw=0.9, alpha=0.9)
+                ax.plot(x, y, color=colors[r.agent], lw=0.9 * widen, alpha=0.9)
                 all_vals.append(tr[0])
             else:
                 for rank, ls, lw in styles:
                     ep = getattr(r, f"{rank}_episode")
                     y = np.maximum(tr[ep], RMS_FLOOR_NM) if yscale == "log" else tr[ep]
-                    ax.plot(x, y, color=colors[r.agent], ls=ls, lw=lw, alpha=0.95)
+                    ax.plot(x, y, color=colors[r.agent], ls=ls, lw=lw * widen, alpha=0.95)
                     all_vals.append(tr[ep])
         if yscale == "log":
             ax.set_yscale("log")
@@ -266,11 +268,13 @@ def plot_modal_rms(results: Sequence[EvaluationResult], path: str, title: Option
     allv = np.concatenate([np.asarray(r.modal_rms_nm, dtype=np.float64) for r in results])
     floor = 2 * RMS_FLOOR_NM
     any_zero = np.any(allv < RMS_FLOOR_NM)
+    n = len(results)
     for k, r in enumerate(results):
-        noll = np.asarray(r.mode_indices)
+        # a small horizontal dodge and shrinking markers keep coinciding agents visible
+        noll = np.asarray(r.mode_indices, dtype=np.float64) + 0.12 * (k - (n - 1) / 2)
         y = np.asarray(r.modal_rms_nm, dtype=np.float64)
         ax.plot(noll, np.maximum(y, floor * 0.5) if any_zero else y, color=colors[r.agent],
-                marker=markers[k % len(markers)], ms=4, lw=1.2, label=r.agent)
+                marker=markers[k % len(markers)], ms=6 - 3 * k / max(n - 1, 1), lw=1.2, label=r.agent)
     ax.set_yscale("log")
     ax.set_xlabel("Zernike mode (Noll index)")
     ax.set_ylabel("residual modal RMS (nm of wavefront)")
@@ -299,15 +303,20 @@ def plot_sweep(values: Sequence[float], results: Mapping[str, Sequence[Evaluatio
     x = np.asarray(values, dtype=np.float64)
     colors = agent_colors(list(results))
     fig, (a1, a2) = plt.subplots(1, 2, figsize=(13, 4.8))
+    zero_ctrl: list[str] = []
     for lab, rs in results.items():
         s = [100 * r.strehl_mean for r in rs]
         a1.plot(x, s, color=colors[lab], marker="o", lw=1.8, label=lab)
         a2.plot(x, [r.residual_rms_nm_median for r in rs], color=colors[lab], marker="o", lw=1.8,
                 label=f"{lab}: total")
-        a2.plot(x, [max(r.residual_rms_control_nm_median, 1e-3) for r in rs], color=colors[lab], marker="s",
-                lw=1.0, ls="--", label=f"{lab}: control space")
+        ctrl = np.array([r.residual_rms_control_nm_median for r in rs])
+        if np.any(ctrl >= RMS_FLOOR_NM):
+            a2.plot(x, np.maximum(ctrl, RMS_FLOOR_NM), color=colors[lab], marker="s", lw=1.0, ls="--",
+                    label=f"{lab}: control space")
+        else:
+            zero_ctrl.append(lab)
     if paper_rms is not None:
-        a2.plot(x, paper_rms, "kx", ms=9, mew=2, ls="none", label="paper: median RMS (open loop)")
+        a2.plot(x, paper_rms, "kx", ms=9, mew=2, ls="none", label="paper: median NCPA RMS")
     for ax in (a1, a2):
         ax.set_xscale("log")
         ax.set_xticks(x)
@@ -322,6 +331,9 @@ def plot_sweep(values: Sequence[float], results: Mapping[str, Sequence[Evaluatio
     a2.set_yscale("log")
     a2.set_ylabel("residual wavefront RMS (nm), median")
     a2.set_title("residual RMS (solid: total, dashed: DM control space)")
+    if zero_ctrl:
+        a2.text(0.01, 0.02, f"control-space RMS < {RMS_FLOOR_NM:g} nm (not drawn): {', '.join(zero_ctrl)}",
+                transform=a2.transAxes, fontsize=8, alpha=0.8)
     a2.legend(fontsize=7, ncol=2)
     first = next(iter(results.values()))[0]
     fig.suptitle(title or f"{first.env_id}: sweep over {parameter}\n{_run_text(first)}", fontsize=11)
