@@ -46,7 +46,7 @@ def _mode_std_nm(pupil_pixels: int, focal_type: str, first_noll: int, num_modes:
     modes = zernike_modes(grid, first_noll, num_modes)
     project_removed = _weighted_projector(removed, weights)
     project = _weighted_projector(np.vstack([np.ones_like(weights), modes]), weights)[1:]
-    flow = FrozenFlowBatch(pupil_pixels, TELESCOPE_DIAMETER / pupil_pixels, 1.0, outer_scale, wavelength, 0.0)
+    flow = FrozenFlowBatch(pupil_pixels, TELESCOPE_DIAMETER / pupil_pixels, 1.0, outer_scale, 0.0)
     rngs = [np.random.default_rng(12345)]
     coeffs = np.empty((SIGMA_SAMPLES, num_modes))
     for k in range(SIGMA_SAMPLES):
@@ -93,7 +93,7 @@ class PhysicsCore:
         self.z_max = 3.0 * std * cfg.r0 ** (-5.0 / 6.0)
         self.z_max.flags.writeable = False
 
-        self.flow = FrozenFlowBatch(n, TELESCOPE_DIAMETER / n, cfg.r0, cfg.outer_scale, cfg.wavelength,
+        self.flow = FrozenFlowBatch(n, TELESCOPE_DIAMETER / n, cfg.r0, cfg.outer_scale,
                                     cfg.wind_speed * cfg.dt / (TELESCOPE_DIAMETER / n) if cfg.dynamic else 0.0)
 
         self._aperture32 = weights.astype(np.float32).reshape(n, n)

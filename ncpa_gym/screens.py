@@ -3,17 +3,23 @@
 Static screens are FFT screens on a grid twice the pupil with three levels of subharmonics (Lane et
 al. 1992; Johansson & Gavel 1994), so the large scales of L0 = 500 m are present without a huge
 grid. The frozen-flow layer moves along +x; every time it has moved by one pixel, a new column is
-extruded on the upwind side with the autoregressive scheme of Assemat et al. (2006), using the
-stencil and matrices of HCIPy's ``InfiniteAtmosphericLayer``. Sub-pixel positions are interpolated
-with the Keys cubic kernel along x. All screens are phase in radians at the science wavelength.
+extruded on the upwind side with the autoregressive scheme of Assemat et al. (2006): the
+conditional Gaussian of the new column given a stencil of existing columns, built from the exact
+pixel covariance of the static generator (so no HCIPy layer has to be built). Sub-pixel positions
+use the Keys cubic kernel along x. All screens are phase in radians at the science wavelength.
+
+Known limitation: once the initial screen has blown past (about 50 frames at 10 m/s), moving
+screens carry more aberration beyond the DM's 55 modes than static ones (median fitting error
+about 155 nm instead of 100 nm at 48 pixels), concentrated at the lowest spatial frequencies of the
+residual, near the pupil edge. Their pixel-scale structure functions match the static screens to
+10 %; a stencil of 12 full columns instead of HCIPy's two did not change it. (HCIPy's own
+``InfiniteAtmosphericLayer`` on the same grid starts at 260 nm and reaches 285 nm in 150 frames.)
 """
 
 from __future__ import annotations
 
-import functools
-
-import hcipy
 import numpy as np
+from scipy import linalg
 from scipy.fft import next_fast_len
 
 # Columns of the frozen-flow buffer beyond the pupil: 2 upwind, 1 downwind (cubic taps).
@@ -41,7 +47,7 @@ class StaticScreenGenerator:
         x = np.arange(cols) * dx
         y = np.arange(rows) * dx
         df = 1.0 / (m * dx)
-        ex, ey, amps = [], [], []
+        ex, ey, amps, freqs = [], [], [], []
         for level in range(1, 4):
             dfp = df / 3**level
             for i in (-1, 0, 1):
@@ -51,9 +57,18 @@ class StaticScreenGenerator:
                     ex.append(np.exp(2j * np.pi * i * dfp * x))
                     ey.append(np.exp(2j * np.pi * j * dfp * y))
                     amps.append(np.sqrt(von_karman_psd(np.hypot(i, j) * dfp, r0, outer_scale)) * dfp)
+                    freqs.append((i * dfp * dx, j * dfp * dx))
         self.sub_ex = np.array(ex)  # (24, cols)
         self.sub_ey = np.array(ey)  # (24, rows)
         self.sub_amp = np.array(amps)
+        self.sub_freq = np.array(freqs)  # (24, 2): (fx, fy) in cycles per pixel
+        self._fft_covariance = np.fft.ifft2(self.amplitude**2).real / (m * m)
+
+    def covariance(self, dy: np.ndarray, dx: np.ndarray) -> np.ndarray:
+        """Exact covariance (rad^2) of the screens' pixels at integer lags (dy, dx)."""
+        m = self.size
+        phase = 2 * np.pi * (np.multiply.outer(dx, self.sub_freq[:, 0]) + np.multiply.outer(dy, self.sub_freq[:, 1]))
+        return self._fft_covariance[dy % m, dx % m] + (np.cos(phase) * self.sub_amp**2).sum(axis=-1)
 
     def draw_pair(self, rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
         """Two independent screens (rows, cols), float64 radians: the real and imaginary parts of
@@ -67,21 +82,33 @@ class StaticScreenGenerator:
         return screens.real - screens.real.mean(), screens.imag - screens.imag.mean()
 
 
-@functools.lru_cache(maxsize=8)
-def extrusion_matrices(pupil_pixels: int, dx: float, r0: float, outer_scale: float, wavelength: float):
-    """HCIPy's autoregressive extrusion for a new column left of an N x N screen.
+def extrusion_stencil(pupil_pixels: int):
+    """(rows, cols) of the stencil: every row of the nearest upwind columns and of columns spaced
+    roughly geometrically across the screen, so that the conditional Gaussian keeps both the
+    pixel-scale and the largest scales of the screen (a two-column stencil lets them decay)."""
+    n = pupil_pixels
+    cols = np.unique(np.concatenate([np.arange(4), np.geomspace(4, n - 1, 8).round().astype(int)]))
+    rows, cols = np.meshgrid(np.arange(n), cols, indexing="ij")
+    return rows.ravel(), cols.ravel()
 
-    Returns ``(stencil, A, B)``: ``new_column = A @ screen[stencil] + B @ normal(N)``, with the
-    screen flattened row-major (rows = y) and everything in radians at ``wavelength``.
+
+def extrusion_matrices(generator: StaticScreenGenerator, pupil_pixels: int):
+    """Autoregressive extrusion of a new column left of an N x N screen (Assemat et al. 2006).
+
+    Returns ``(rows, cols, A, B)``: ``new_column = A @ screen[rows, cols] + B @ normal(N)``, the
+    conditional Gaussian of the new column given the stencil under ``generator.covariance``.
     """
-    grid = hcipy.make_uniform_grid([pupil_pixels, pupil_pixels], pupil_pixels * dx)
-    cn2 = hcipy.Cn_squared_from_fried_parameter(r0, wavelength)
-    layer = hcipy.InfiniteAtmosphericLayer(grid, cn2, outer_scale, velocity=0.0,
-                                           use_interpolation=False, seed=0)
-    stencil = np.asarray(layer.stencil_left, dtype=bool).reshape(pupil_pixels, pupil_pixels)
-    a = np.asarray(layer.A_horizontal)
-    b = np.asarray(layer.B_horizontal) * np.sqrt(cn2) / wavelength
-    return stencil, a, b
+    n = pupil_pixels
+    rows, cols = extrusion_stencil(n)
+    new_rows, new_cols = np.arange(n), np.full(n, -1)
+    cov_zz = generator.covariance(rows[:, None] - rows[None, :], cols[:, None] - cols[None, :])
+    cov_xz = generator.covariance(new_rows[:, None] - rows[None, :], new_cols[:, None] - cols[None, :])
+    cov_xx = generator.covariance(new_rows[:, None] - new_rows[None, :], np.zeros((n, n), dtype=int))
+    a = linalg.cho_solve(linalg.cho_factor(cov_zz), cov_xz.T).T
+    innovation = cov_xx - a @ cov_xz.T
+    eigval, eigvec = np.linalg.eigh(0.5 * (innovation + innovation.T))
+    b = eigvec * np.sqrt(np.clip(eigval, 0.0, None))
+    return rows, cols, a, b
 
 
 def keys_weights(t: np.ndarray) -> np.ndarray:
@@ -99,15 +126,13 @@ class FrozenFlowBatch:
     ``buffer`` holds N rows x (N + 3) columns; pupil column i sits at buffer column i + 2 - shift.
     """
 
-    def __init__(self, pupil_pixels: int, dx: float, r0: float, outer_scale: float,
-                 wavelength: float, pixels_per_step: float):
+    def __init__(self, pupil_pixels: int, dx: float, r0: float, outer_scale: float, pixels_per_step: float):
         n = pupil_pixels
         self.n = n
         self.pixels_per_step = pixels_per_step
         self.generator = StaticScreenGenerator(n, n + BUFFER_MARGIN, dx, r0, outer_scale)
         if pixels_per_step > 0:
-            stencil, self.a, self.b = extrusion_matrices(n, dx, r0, outer_scale, wavelength)
-            rows, cols = np.nonzero(stencil)  # row-major, as HCIPy flattens its stencil
+            rows, cols, self.a, self.b = extrusion_matrices(self.generator, n)
             self._stencil_flat = rows * (n + BUFFER_MARGIN) + cols
         self.buffer = np.zeros((0, n, n + BUFFER_MARGIN), dtype=np.float32)
         self.shift = np.zeros(0)
