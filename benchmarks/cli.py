@@ -378,10 +378,17 @@ def _summary_md(title: str, lines: Sequence[str], table: str, figs: dict[str, st
     return "\n".join(out)
 
 
+def _make_outdir(outdir: Path) -> None:
+    try:
+        outdir.mkdir(parents=True, exist_ok=True)
+    except OSError as exc:
+        raise CLIError(f"cannot create the output directory {str(outdir)!r}: {exc}") from None
+
+
 def _compare_and_write(command: str, argv, env_id, env_kwargs, specs, args, outdir: Path, experiment=None):
     from benchmarks.experiments import comparison_table
 
-    outdir.mkdir(parents=True, exist_ok=True)
+    _make_outdir(outdir)
     t0 = time.perf_counter()
     results, env_info = run_comparison(env_id, specs, env_kwargs=env_kwargs, episodes=args.episodes,
                                        steps=args.steps, seed=args.seed, discard=args.discard,
@@ -461,7 +468,7 @@ def _r0_sweep(args, exp, specs, env_kwargs, outdir: Path) -> int:
     values = R0_SWEEP if not args.r0 else tuple(float(v) for v in args.r0.split(",") if v.strip())
     if not values or any(v <= 0 for v in values):
         raise CLIError(f"--r0 needs positive values in m, got {args.r0!r}")
-    outdir.mkdir(parents=True, exist_ok=True)
+    _make_outdir(outdir)
     labels = agent_labels(specs)
     t0 = time.perf_counter()
     runs, by_agent = [], {lab: [] for lab in labels}
@@ -606,7 +613,7 @@ def cmd_speed(args) -> int:
     print(text, flush=True)
     if args.out:
         out = Path(args.out)
-        out.mkdir(parents=True, exist_ok=True)
+        _make_outdir(out)
         (out / "speed.md").write_text(text + "\n", encoding="utf-8")
         _write_json(out / "speed.json", {"captions": captions, "rows": [
             {"part": a, "case": b, "measurement": c, "value": d} for a, b, c, d in rows]})
@@ -692,18 +699,32 @@ def cmd_envs(args) -> int:
             return f"{v:.4g}"
         return str(v)
 
-    print(f"{len(ids)} registered NCPA envs (gymnasium.make(id, **keywords); keywords: r0, outer_scale, "
+    units = {"r0": "r0 (m)", "outer_scale": "outer_scale (m)", "wind_speed": "wind_speed (m/s)",
+             "wavelength": "wavelength (m)", "frame_rate": "frame_rate (Hz)",
+             "star_flux": "star_flux (photons/frame)", "background": "background (photons/pixel/frame)",
+             "field_of_view": "field_of_view (lambda/D, half width)", "pupil_pixels": "pupil_pixels (across)"}
+    print(f"{len(ids)} of the {len(_env_ids())} registered NCPA envs (gymnasium.make(id, **keywords); keywords: r0, outer_scale, "
           "wind_speed, num_modes, noise, remove_tip_tilt, pupil_pixels, ...)\n")
     print("| parameter | " + " | ".join(ids) + " |")
     print("|---|" + "---:|" * len(ids))
     for k in keys:
-        print(f"| {k} | " + " | ".join(fmt(info[i].get(k, "-")) for i in ids) + " |")
+        print(f"| {units.get(k, k)} | " + " | ".join(fmt(info[i].get(k, "-")) for i in ids) + " |")
     return 0
 
 
 # ---------------------------------------------------------------------------- parser
-class _Formatter(argparse.RawDescriptionHelpFormatter, argparse.ArgumentDefaultsHelpFormatter):
+class _Formatter(argparse.RawDescriptionHelpFormatter):
     pass
+
+
+def _wrap(*paragraphs: str) -> str:
+    """Wrap prose paragraphs for the help text (pre-formatted blocks start with two spaces)."""
+    import textwrap
+
+    out = []
+    for para in paragraphs:
+        out.append(para if para.startswith("  ") else textwrap.fill(para, 90))
+    return "\n\n".join(out)
 
 
 def _add_run_options(p: argparse.ArgumentParser, out_default: Optional[str]) -> None:
@@ -712,14 +733,16 @@ def _add_run_options(p: argparse.ArgumentParser, out_default: Optional[str]) -> 
     p.add_argument("--steps", type=int, default=None, metavar="N",
                    help="dynamic protocol: length of the long episode (paper: 5000); static: steps per "
                         "episode (paper: 20)")
-    p.add_argument("--seed", type=int, default=0, help="episode k is reset with seed + k; every agent sees the same screens")
+    p.add_argument("--seed", type=int, default=0,
+                   help="episode k is reset with seed + k, so every agent sees the same screens (default 0)")
     p.add_argument("--discard", type=int, default=20, metavar="N",
-                   help="dynamic protocol: frames excluded from the summaries")
+                   help="dynamic protocol: frames excluded from the summaries (default 20)")
     p.add_argument("--set", action="append", metavar="KEY=VALUE",
                    help="env keyword for gymnasium.make, repeatable (e.g. --set r0=30 --set noise=true)")
-    p.add_argument("--out", default=out_default, metavar="DIR", help="output directory")
+    p.add_argument("--out", default=out_default, metavar="DIR",
+                   help=f"output directory (default {out_default or 'results/EXPERIMENT'})")
     p.add_argument("--threads", type=int, default=1, metavar="N",
-                   help="torch / BLAS threads (batch-1 control is fastest on one); 0 = library default")
+                   help="torch / BLAS threads (batch-1 control is fastest on one; default 1); 0 = library default")
     p.add_argument("--no-progress", action="store_true", help="no progress bars")
     p.add_argument("--no-figures", action="store_true", help="skip the PNG figures")
 
@@ -738,13 +761,18 @@ def build_parser() -> argparse.ArgumentParser:
     ref_list = "open-loop, fitting, fitting-delay, po4ncpa:PATH, ppo:PATH, sac:PATH, td3:PATH, a2c:PATH, ddpg:PATH"
     p = sub.add_parser(
         "compare", formatter_class=_Formatter, help="run agents side by side on one env (the default job)",
-        description="Run each agent under the env's protocol (static: episodes of 20 steps from fresh "
-                    "screens; dynamic: one long episode) with baselines.evaluation.evaluate, then write "
-                    "OUT/results.json, OUT/summary.md (the table printed here) and the figures "
-                    "traces.png, long_exposure.png, contrast.png, modal_rms.png.\n\n"
-                    f"Without --env/--agents: {DEFAULT_ENV} with open-loop, fitting, fitting-delay and the "
-                    f"shipped PO4NCPA checkpoint ({_display_path(DATA_DIR / 'po4ncpa_static_si.pt')}, "
-                    "when present), 500 episodes (the paper's protocol).")
+        description=_wrap(
+            "Run each agent under the env's protocol (static: episodes of 20 steps from fresh "
+            "screens; dynamic: one long episode) with baselines.evaluation.evaluate, then write "
+            "OUT/results.json, OUT/summary.md (the table printed here) and the figures "
+            "traces.png, long_exposure.png, contrast.png, modal_rms.png.",
+            f"Without --env/--agents (the default job): {DEFAULT_ENV} with open-loop, fitting, "
+            f"fitting-delay and the shipped PO4NCPA checkpoint "
+            f"({_display_path(DATA_DIR / 'po4ncpa_static_si.pt')}, when present), 500 episodes "
+            "(the paper's protocol).",
+            "  ncpa-bench compare\n"
+            "  ncpa-bench compare --env NCPA-StaticPC-v0 --agents open-loop,fitting,po4ncpa:ckpt.pt --episodes 50\n"
+            "  ncpa-bench compare --env NCPA-DynamicSI-v0 --set r0=30 --steps 1000 --out results/r0_30"))
     p.add_argument("--env", default=None, metavar="ID", help=f"env id (default {DEFAULT_ENV}); see `ncpa-bench envs`")
     p.add_argument("--agents", default=None, metavar="LIST",
                    help=f"comma-separated agent specs: {ref_list} (default: the references + the shipped "
@@ -755,9 +783,13 @@ def build_parser() -> argparse.ArgumentParser:
     lines = "\n".join(f"  {k:11s} {e.env_id}: {e.description}" for k, e in EXPERIMENTS.items())
     p = sub.add_parser(
         "paper", formatter_class=_Formatter, help="one of the paper's experiments, with its protocol",
-        description="Run one of the paper's experiments under its protocol (static: 500 episodes of 20 "
-                    "steps; dynamic: one 5000-step episode) and print the paper's numbers (SPEC section 4) "
-                    f"beside the measured ones.\n\nexperiments:\n{lines}")
+        description=_wrap(
+            "Run one of the paper's experiments under its protocol (static: 500 episodes of 20 "
+            "steps; dynamic: one 5000-step episode) and print the paper's numbers (SPEC section 4) "
+            "beside the measured ones. --episodes / --steps shorten the run.",
+            f"  experiments:\n{lines}",
+            "  ncpa-bench paper static-si --po4ncpa benchmarks/data/po4ncpa_static_si.pt\n"
+            "  ncpa-bench paper r0-sweep --steps 500"))
     p.add_argument("experiment", choices=list(EXPERIMENTS), metavar="EXPERIMENT",
                    help=f"one of {', '.join(EXPERIMENTS)}")
     p.add_argument("--agents", default=None, metavar="LIST",
@@ -769,17 +801,18 @@ def build_parser() -> argparse.ArgumentParser:
     p.set_defaults(func=cmd_paper)
 
     p = sub.add_parser("speed", formatter_class=_Formatter, help="env and agent throughput, one table",
-                       description="Env throughput (benchmarks.env_speed.speed_table: single env, native vector "
-                                   "env, reset, and the plain-HCIPy loop) and PO4NCPA agent speed "
-                                   "(benchmarks/agent_speed.py: policy latency, ensemble forward, training "
-                                   "episode cost) as one table.")
+                       description=_wrap("Env throughput (benchmarks.env_speed.speed_table: single env, native "
+                                         "vector env, reset, and the plain-HCIPy loop) and PO4NCPA agent speed "
+                                         "(benchmarks/agent_speed.py: policy latency, ensemble forward, training "
+                                         "episode cost) as one table."))
     p.add_argument("--quick", action="store_true", help="short timing blocks (a smoke run, ~1-2 min)")
-    p.add_argument("--num-envs", type=int, default=64, help="vector env size for the env table")
-    p.add_argument("--agent-env", default=DEFAULT_ENV, metavar="ID", help="env of the agent benchmark")
+    p.add_argument("--num-envs", type=int, default=64, help="vector env size for the env table (default 64)")
+    p.add_argument("--agent-env", default=DEFAULT_ENV, metavar="ID",
+                   help=f"env of the agent benchmark (default {DEFAULT_ENV})")
     p.add_argument("--checkpoint", default=None, metavar="PATH",
                    help="time this PO4NCPA checkpoint (default: the shipped one, if present)")
     p.add_argument("--fresh-agent", action="store_true", help="time fresh (untrained) networks")
-    p.add_argument("--threads", type=int, default=1, help="torch threads for the agent benchmark")
+    p.add_argument("--threads", type=int, default=1, help="torch threads for the agent benchmark (default 1)")
     p.add_argument("--skip-env", action="store_true", help="only the agent part")
     p.add_argument("--skip-agent", action="store_true", help="only the env part")
     p.add_argument("--out", default=None, metavar="DIR", help="also write DIR/speed.md and DIR/speed.json")
@@ -794,9 +827,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.set_defaults(func=cmd_plot)
 
     p = sub.add_parser("envs", formatter_class=_Formatter, help="the registered envs and their parameters",
-                       description="Make every registered NCPA env (ncpa_gym.ENV_IDS) and tabulate its config "
-                                   "(env.unwrapped.config), spaces and DM modes. The vortex envs take a while "
-                                   "the first time (their coronagraph operator is built and cached).")
+                       description=_wrap("Make every registered NCPA env (ncpa_gym.ENV_IDS) and tabulate its "
+                                         "config (env.unwrapped.config), spaces and DM modes. The vortex envs "
+                                         "take a while the first time (their coronagraph operator is built and "
+                                         "cached)."))
     p.add_argument("ids", nargs="*", metavar="ID", help="only these env ids")
     p.add_argument("--json", action="store_true", help="print JSON instead of a table")
     p.add_argument("--no-progress", action="store_true")
