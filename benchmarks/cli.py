@@ -128,13 +128,19 @@ def _build_agent(spec: str, env: Any, env_id: str) -> Any:
             warnings.simplefilter("ignore", FutureWarning)
             agent = make_agent(spec, env)
     except FileNotFoundError as exc:
-        raise CLIError(f"checkpoint file not found for agent {spec!r}: {exc}") from None
+        raise CLIError(f"checkpoint file not found for agent {spec!r}: {_first_line(exc)}") from None
     except (ValueError, ImportError, RuntimeError, KeyError, OSError) as exc:
-        raise CLIError(f"cannot load agent {spec!r}: {exc}") from None
+        raise CLIError(f"cannot load agent {spec!r}: {_first_line(exc)}") from None
     except Exception as exc:  # e.g. a corrupt file (pickle / zip errors)
-        raise CLIError(f"cannot load agent {spec!r}: {type(exc).__name__}: {exc}") from None
+        raise CLIError(f"cannot load agent {spec!r} (not a valid checkpoint?): "
+                       f"{type(exc).__name__}: {_first_line(exc)}") from None
     _check_agent_fits(agent, spec, env, env_id)
     return agent
+
+
+def _first_line(exc: BaseException, limit: int = 240) -> str:
+    text = (str(exc).strip().splitlines() or [""])[0]
+    return text if len(text) <= limit else text[: limit - 3] + "..."
 
 
 def _check_agent_fits(agent: Any, spec: str, env: Any, env_id: str) -> None:
