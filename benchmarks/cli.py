@@ -550,7 +550,13 @@ def agent_speed_rows(argv: Sequence[str]) -> tuple[str, list[tuple[str, str]]]:
         rc = agent_speed.main(list(argv))
     if rc not in (None, 0):
         raise RuntimeError(f"benchmarks.agent_speed exited with {rc}")
-    lines = buf.getvalue().splitlines()
+    return parse_agent_speed_output(buf.getvalue())
+
+
+def parse_agent_speed_output(text: str) -> tuple[str, list[tuple[str, str]]]:
+    """``(first line, [(what, value), ...])`` from the two-column table agent_speed prints
+    (a header line, a ``what  value`` line, a dashed rule, then rows split on 2+ spaces)."""
+    lines = text.splitlines()
     header = lines[0] if lines else ""
     rows, started = [], False
     for line in lines[1:]:

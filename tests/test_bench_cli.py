@@ -224,3 +224,16 @@ def test_paper_reference_numbers_match_spec():
     assert EXPERIMENTS["metis-vvc"].env_id == "NCPA-DynamicVVC-v0"
     assert EXPERIMENTS["r0-sweep"].env_kwargs == {"remove_tip_tilt": False}
     assert PAPER_R0_RMS_NM == (520.0, 1336.0, 1902.0, 2412.0, 3377.0)
+
+
+def test_agent_speed_output_parsing():
+    from benchmarks.cli import parse_agent_speed_output
+
+    text = ("PO4NCPA speed on x86_64, torch 2.3, 1 thread(s), device cpu\n"
+            "what                              value\n"
+            "--------------------------------  ----------\n"
+            "policy forward, batch 1 (median)  0.226 ms\n"
+            "training episode: total           1679 ms\n")
+    header, rows = parse_agent_speed_output(text)
+    assert header.startswith("PO4NCPA speed")
+    assert rows == [("policy forward, batch 1 (median)", "0.226 ms"), ("training episode: total", "1679 ms")]
