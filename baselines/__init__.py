@@ -10,7 +10,7 @@
   and training helpers for PPO, SAC, TD3, A2C, DDPG (CLI: ``ncpa-sb3``).
 """
 
-from baselines.interface import Agent, InfoConsumer
+from baselines.interface import Agent, InfoConsumer, SavableAgent
 from baselines.references import (
     AGENT_LOADERS,
     REFERENCES,
@@ -24,6 +24,7 @@ from baselines.evaluation import EvaluationResult, evaluate
 __all__ = [
     "Agent",
     "InfoConsumer",
+    "SavableAgent",
     "OpenLoop",
     "Fitting",
     "FittingDelay",

@@ -41,6 +41,19 @@ class Agent(Protocol):
 
 
 @runtime_checkable
+class SavableAgent(Agent, Protocol):
+    """An agent with parameters: ``save(path)`` and a class-level ``load(path, ...)``.
+
+    SB3 models (``model.save(path)``, ``PPO.load(path)``) and ``po4ncpa_agent.PO4NCPA`` satisfy it.
+    """
+
+    def save(self, path: Any, *args: Any, **kwargs: Any) -> Any: ...
+
+    @classmethod
+    def load(cls, path: Any, *args: Any, **kwargs: Any) -> Any: ...
+
+
+@runtime_checkable
 class InfoConsumer(Protocol):
     """Optional extension for agents that read the env's privileged ``info``.
 

@@ -15,7 +15,7 @@ import torch
 
 import ncpa_gym  # noqa: F401
 from baselines.evaluation import EvaluationResult, evaluate, make_eval_env
-from baselines.interface import Agent
+from baselines.interface import Agent, SavableAgent
 from baselines.references import make_agent
 from baselines.sb3 import HYPERPARAMS, NCPAFeaturesExtractor, TrainConfig, make_model, make_vec_env, train
 
@@ -60,7 +60,7 @@ def test_sb3_trains_and_passes_through_the_harness(algo, env_id):
     model = make_model(algo, venv, seed=0, **TINY[algo])
     model.learn(steps)
     assert model.num_timesteps >= steps
-    assert isinstance(model, Agent)
+    assert isinstance(model, Agent) and isinstance(model, SavableAgent)
     venv.close()
     env = make_eval_env(env_id, n_steps=6)
     res = evaluate(model, env, n_episodes=None if "Dynamic" in env_id else 2, n_steps=6, discard=2,
