@@ -111,13 +111,17 @@ def extrusion_matrices(generator: StaticScreenGenerator, pupil_pixels: int):
     return rows, cols, a, b
 
 
+# Keys (a = -0.5) cubic weights of the taps at offsets (-1, 0, 1, 2), as polynomials in the
+# fraction t: weights = [t^3, t^2, t, 1] @ _KEYS.
+_KEYS = np.array([[-0.5, 1.5, -1.5, 0.5],
+                  [1.0, -2.5, 2.0, -0.5],
+                  [-0.5, 0.0, 0.5, 0.0],
+                  [0.0, 1.0, 0.0, 0.0]])
+
+
 def keys_weights(t: np.ndarray) -> np.ndarray:
-    """Keys (a = -0.5) cubic weights of the taps at offsets (-1, 0, 1, 2) for fraction t in [0, 1]."""
-    t2, t3 = t * t, t * t * t
-    return np.stack([-0.5 * t3 + t2 - 0.5 * t,
-                     1.5 * t3 - 2.5 * t2 + 1.0,
-                     -1.5 * t3 + 2.0 * t2 + 0.5 * t,
-                     0.5 * t3 - 0.5 * t2], axis=-1)
+    """Keys cubic weights (..., 4) of the taps at offsets (-1, 0, 1, 2) for fractions t in [0, 1]."""
+    return (np.asarray(t)[..., None] ** np.arange(3, -1, -1)) @ _KEYS
 
 
 class FrozenFlowBatch:
@@ -164,7 +168,7 @@ class FrozenFlowBatch:
                 break
             # The stencil lies in the N leftmost (upwind) columns of the buffer.
             stencil_values = self.buffer.reshape(len(self.shift), -1)[due][:, self._stencil_flat].astype(np.float64)
-            noise = np.stack([rngs[i].standard_normal(self.b.shape[1]) for i in due])
+            noise = np.array([rngs[i].standard_normal(self.b.shape[1]) for i in due])
             new_cols = stencil_values @ self.a.T + noise @ self.b.T
             self.buffer[due, :, 1:] = self.buffer[due, :, :-1]
             self.buffer[due, :, 0] = new_cols
