@@ -37,38 +37,54 @@ def _start(*args: str) -> subprocess.Popen:
                             text=True)
 
 
-class _Run:
-    def __init__(self, proc: subprocess.Popen):
-        self.proc = proc
-        self._done = None
+class _Runs(dict):
+    """Lazily started commands: ``runs[key]`` is ``(returncode, stdout, stderr)``.
 
-    def result(self, timeout: float = 240.0):
-        if self._done is None:
-            out, err = self.proc.communicate(timeout=timeout)
-            self._done = (self.proc.returncode, out, err)
-        return self._done
+    Without pytest-xdist every command is started at once when the fixture is set up (they are
+    independent, so they overlap); under xdist (``-n``) each worker starts only the commands its
+    own tests need, so nothing runs twice.
+    """
+
+    def __init__(self, tmp: Path):
+        super().__init__()
+        self.tmp = tmp
+        missing = tmp / "no_such_checkpoint.pt"
+        self.commands = {
+            "pc": ("compare", "--env", "NCPA-StaticPC-v0", "--agents", "open-loop,fitting", "--episodes", "2",
+                   "--out", str(tmp / "pc"), "--no-progress"),
+            "dyn": ("paper", "dynamic-si", "--agents", "open-loop,fitting-delay", "--steps", "30",
+                    "--out", str(tmp / "dyn"), "--no-progress"),
+            "envs": ("envs", "--no-progress"),
+            "bad_env": ("compare", "--env", "NCPA-Nope-v0", "--agents", "open-loop", "--out", str(tmp / "x")),
+            "bad_agent": ("compare", "--agents", "open-loop,pid-controller", "--out", str(tmp / "x")),
+            "missing_ckpt": ("compare", "--agents", f"open-loop,po4ncpa:{missing}", "--out", str(tmp / "x")),
+        }
+        self.procs: dict[str, subprocess.Popen] = {}
+
+    def start(self, key: str) -> None:
+        if key not in self.procs:
+            self.procs[key] = _start(*self.commands[key])
+
+    def __missing__(self, key: str):
+        self.start(key)
+        out, err = self.procs[key].communicate(timeout=300)
+        self[key] = (self.procs[key].returncode, out, err)
+        return self[key]
+
+    def close(self) -> None:
+        for proc in self.procs.values():
+            if proc.poll() is None:
+                proc.kill()
 
 
 @pytest.fixture(scope="module")
 def runs(tmp_path_factory):
-    """Start every command at once (they are independent), return handles to wait on."""
-    tmp = tmp_path_factory.mktemp("bench")
-    missing = tmp / "no_such_checkpoint.pt"
-    handles = {
-        "pc": _Run(_start("compare", "--env", "NCPA-StaticPC-v0", "--agents", "open-loop,fitting",
-                          "--episodes", "2", "--out", str(tmp / "pc"), "--no-progress")),
-        "dyn": _Run(_start("paper", "dynamic-si", "--agents", "open-loop,fitting-delay", "--steps", "30",
-                           "--out", str(tmp / "dyn"), "--no-progress")),
-        "envs": _Run(_start("envs", "--no-progress")),
-        "bad_env": _Run(_start("compare", "--env", "NCPA-Nope-v0", "--agents", "open-loop", "--out", str(tmp / "x"))),
-        "bad_agent": _Run(_start("compare", "--agents", "open-loop,pid-controller", "--out", str(tmp / "x"))),
-        "missing_ckpt": _Run(_start("compare", "--agents", f"open-loop,po4ncpa:{missing}", "--out", str(tmp / "x"))),
-    }
-    handles["tmp"] = tmp
+    handles = _Runs(tmp_path_factory.mktemp("bench"))
+    if not os.environ.get("PYTEST_XDIST_WORKER"):
+        for key in handles.commands:
+            handles.start(key)
     yield handles
-    for h in handles.values():
-        if isinstance(h, _Run) and h.proc.poll() is None:
-            h.proc.kill()
+    handles.close()
 
 
 def _check_png(path: Path) -> None:
@@ -138,39 +154,35 @@ def _check_results(outdir: Path, env_id: str, agents: list[str], n_episodes: int
     return data
 
 
-def test_compare_static_pc(runs):
-    rc, out, err = runs["pc"].result()
+def test_compare_static_pc(runs, tmp_path):
+    rc, out, err = runs["pc"]
     assert rc == 0, err[-3000:]
     assert "| agent |" in out and "open-loop" in out and "fitting" in out
-    data = _check_results(runs["tmp"] / "pc", "NCPA-StaticPC-v0", ["open-loop", "fitting"], 2, 20, True, "static")
+    data = _check_results(runs.tmp / "pc", "NCPA-StaticPC-v0", ["open-loop", "fitting"], 2, 20, True, "static")
     ol, fit = data["agents"]["open-loop"], data["agents"]["fitting"]
     assert fit["coronagraphic_light_mean"] < ol["coronagraphic_light_mean"]
     assert fit["residual_rms_control_nm_median"] < 1.0 < ol["residual_rms_control_nm_median"]
     assert data["paper_reference"] is None
+    # `ncpa-bench plot` re-draws the same figures from results.json alone
+    from benchmarks.cli import main
+
+    assert main(["plot", str(runs.tmp / "pc"), "--out", str(tmp_path)]) == 0
+    for name in FIGURES:
+        _check_png(tmp_path / f"{name}.png")
 
 
 def test_paper_dynamic_si(runs):
-    rc, out, err = runs["dyn"].result()
+    rc, out, err = runs["dyn"]
     assert rc == 0, err[-3000:]
     assert "paper Strehl" in out and "95.40 %" in out and "99.60 %" in out  # SPEC section 4 beside measured
-    data = _check_results(runs["tmp"] / "dyn", "NCPA-DynamicSI-v0", ["open-loop", "fitting-delay"], 1, 30,
+    data = _check_results(runs.tmp / "dyn", "NCPA-DynamicSI-v0", ["open-loop", "fitting-delay"], 1, 30,
                           False, "dynamic")
     assert data["experiment"] == "dynamic-si"
     assert data["paper_reference"]["numbers"]["open-loop"]["strehl"] == pytest.approx(0.954)
 
 
-def test_plot_redraws_from_json(runs, tmp_path):
-    rc, _, err = runs["pc"].result()
-    assert rc == 0, err[-3000:]
-    from benchmarks.cli import main
-
-    assert main(["plot", str(runs["tmp"] / "pc"), "--out", str(tmp_path)]) == 0
-    for name in FIGURES:
-        _check_png(tmp_path / f"{name}.png")
-
-
 def test_envs_lists_the_six_ids(runs):
-    rc, out, err = runs["envs"].result()
+    rc, out, err = runs["envs"]
     assert rc == 0, err[-3000:]
     header = next(line for line in out.splitlines() if line.startswith("| parameter"))
     assert [c.strip() for c in header.strip("|").split("|")][1:] == list(ENV_IDS)
@@ -184,7 +196,7 @@ def test_envs_lists_the_six_ids(runs):
     ("missing_ckpt", "checkpoint file not found"),
 ])
 def test_bad_arguments_exit_nonzero_with_a_message(runs, case, needle):
-    rc, out, err = runs[case].result()
+    rc, out, err = runs[case]
     assert rc == 2, (rc, err)
     assert needle in err and "error:" in err
     assert "Traceback" not in err
