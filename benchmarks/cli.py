@@ -418,6 +418,9 @@ def _compare_and_write(command: str, argv, env_id, env_kwargs, specs, args, outd
     title = (f"{experiment.name}: {experiment.description}" if experiment is not None
              else f"{env_id}: comparison")
     lines = [f"{env_id}{kw}; {run}.", f"Agents: {', '.join(specs)}. Total wall time {wall:.1f} s."]
+    lines.append("Strehl and coronagraphic light: mean over the summary frames; residual RMS: median"
+                 + ("; best / median / worst: the last step of the episodes ranked by last-step reward."
+                    if r.protocol == "static" else "."))
     if experiment is not None:
         lines.append("Paper columns: the paper's numbers (SPEC section 4) for that kind of agent; "
                      "'-' where the paper gives none.")
