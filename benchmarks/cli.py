@@ -474,7 +474,10 @@ def _r0_sweep(args, exp, specs, env_kwargs, outdir: Path) -> int:
     from benchmarks import figures
     from benchmarks.experiments import PAPER_R0_RMS_NM, R0_SWEEP, sweep_table
 
-    values = R0_SWEEP if not args.r0 else tuple(float(v) for v in args.r0.split(",") if v.strip())
+    try:
+        values = R0_SWEEP if not args.r0 else tuple(float(v) for v in args.r0.split(",") if v.strip())
+    except ValueError:
+        raise CLIError(f"--r0 needs comma-separated numbers in m (e.g. 95,30,20), got {args.r0!r}") from None
     if not values or any(v <= 0 for v in values):
         raise CLIError(f"--r0 needs positive values in m, got {args.r0!r}")
     _make_outdir(outdir)
