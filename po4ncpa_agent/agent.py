@@ -109,7 +109,8 @@ class PO4NCPA:
         self.rng = np.random.default_rng(cfg.seed)
         size = self.image_shape[0]
         self.dynamics = EnsembleDynamics(size, self.action_dim, cfg.ensemble_size, cfg.dyn_channels,
-                                         cfg.dyn_hidden, cfg.activation, cfg.patch).to(self.device)
+                                         cfg.dyn_hidden, cfg.activation, cfg.patch,
+                                         cfg.dyn_joint_layers).to(self.device)
         self.policy = Policy(size, self.action_dim, cfg.policy_channels, cfg.policy_hidden,
                              cfg.activation, cfg.action_scale, cfg.patch).to(self.device)
         self.dynamics_optimizer = torch.optim.Adam(self.dynamics.parameters(), lr=cfg.lr_dynamics,
@@ -375,12 +376,36 @@ class PO4NCPA:
         assert self.reward_fn is not None
         o_t, o_prev, a_prev = images[:, 0], images[:, 1], prev_action
         ret = torch.zeros(images.shape[0], device=images.device)
+        if self.config.rollout == "member":
+            return self._imagine_members(o_t, o_prev, a_prev, horizon)
         for _ in range(horizon):
             state_images = torch.stack([o_t, o_prev], dim=1)
             action = self.policy(state_images, a_prev)
             pred = self.dynamics(state_images, a_prev, action)  # (B, E, H, W)
             ret = ret + self.reward_fn(pred).mean(dim=1)
             o_prev, o_t, a_prev = o_t, pred.mean(dim=1), action
+        return ret
+
+    def _imagine_members(self, o_t: torch.Tensor, o_prev: torch.Tensor, a_prev: torch.Tensor,
+                         horizon: int) -> torch.Tensor:
+        """``rollout="member"``: member i continues from its own prediction o_{t+1}^i."""
+        assert self.reward_fn is not None
+        B, E = o_t.shape[0], self.dynamics.n_members
+        ret = torch.zeros(B, device=o_t.device)
+        for t in range(horizon):
+            if t == 0:  # shared start state
+                state_images = torch.stack([o_t, o_prev], dim=1)
+                action = self.policy(state_images, a_prev)
+                pred = self.dynamics(state_images, a_prev, action)  # (B, E, H, W)
+                action = action.unsqueeze(1).expand(B, E, -1)
+            else:
+                state_images = torch.stack([o_t, o_prev], dim=2)  # (B, E, 2, H, W)
+                action = self.policy(state_images.flatten(0, 1), a_prev.flatten(0, 1))
+                action = action.reshape(B, E, -1)
+                pred = self.dynamics(state_images, a_prev, action)
+            ret = ret + self.reward_fn(pred).mean(dim=1)
+            o_prev = o_t if t > 0 else o_t.unsqueeze(1).expand_as(pred)
+            o_t, a_prev = pred, action
         return ret
 
     def train_policy(self, iterations: int) -> tuple[float, float]:
@@ -484,7 +509,7 @@ class PO4NCPA:
                          "flatten_option_ok": self._flatten_option_ok},
             "timings": dict(self.timings),
             "history": {k: [row.get(k, float("nan")) for row in self.history]
-                        for k in (self.history[0].keys() if self.history else [])},
+                        for k in dict.fromkeys(k for row in self.history for k in row)},
             "rng": {"numpy": self.rng.bit_generator.state, "torch": torch.get_rng_state()},
             "optimizers": None, "buffer": None,
         }

@@ -40,6 +40,9 @@ _OVERRIDES: dict[str, tuple[str, type]] = {
     "--lr-policy": ("lr_policy", float),
     "--grad-clip-policy": ("grad_clip_policy", float),
     "--dyn-hidden": ("dyn_hidden", int),
+    "--dyn-joint-layers": ("dyn_joint_layers", int),
+    "--action-scale": ("action_scale", float),
+    "--rollout": ("rollout", str),
     "--threads": ("num_threads", int),
     "--eval-every": ("eval_every", int),
     "--eval-episodes": ("eval_episodes", int),
@@ -193,8 +196,12 @@ def cmd_train(args: argparse.Namespace) -> int:
         def callback(agent_: Any, stats: dict[str, Any]) -> bool:
             return time.perf_counter() < deadline
 
+    eval_env = None
+    if agent.config.eval_every:
+        eval_env = gym.make(agent.env_id, **agent.env_kwargs) if agent.env_id else None
     agent.learn(remaining, callback=callback, checkpoint_path=args.checkpoint,
-                progress_bar=not args.no_progress, schedule_episodes=args.episodes)
+                progress_bar=not args.no_progress, schedule_episodes=args.episodes,
+                eval_env=eval_env)
     dt = time.perf_counter() - t0
     remaining = agent.num_episodes - (args.episodes - remaining)
     last = agent.history[-min(len(agent.history), 50):]

@@ -59,6 +59,12 @@ class PO4NCPAConfig:
     The paper flattens for the first 40k of ~50k episodes. Only used on envs whose ``reset``
     understands ``flatten_dm`` (the dynamic ones); static envs always start flat."""
 
+    rollout: str = "mean"
+    """Imagined roll-outs: "mean" continues from the ensemble-averaged next state (Alg. 1,
+    line 15, the paper); "member" lets every member continue its own prediction (PETS-style
+    trajectory sampling), which stops the policy from exploiting the blur of averaging members
+    that disagree (useful with a young model)."""
+
     exploration_std: float = 0.0
     """Std of Gaussian noise added to the policy's actions while collecting training episodes
     (the paper runs the deterministic policy: 0)."""
@@ -93,6 +99,11 @@ class PO4NCPAConfig:
 
     dyn_hidden: int = 128
     """Width of the dynamics fully connected bottleneck (where a_{t-1} and a_t join)."""
+
+    dyn_joint_layers: int = 1
+    """Fully connected layers after a_{t-1} and a_t join the image features (paper: 1, linear,
+    then the decoder; 2 adds a hidden layer so that the commands can interact non-linearly with
+    the state before decoding)."""
 
     policy_channels: tuple[int, ...] = (8, 16)
     """Channels of the policy convolutions (same geometry as the dynamics encoder)."""
@@ -161,6 +172,9 @@ class PO4NCPAConfig:
         need(self.activation in ("relu", "elu", "silu", "leaky_relu", "tanh"),
              f"unknown activation {self.activation!r}")
         need(self.patch >= 1, "patch must be >= 1")
+        need(self.dyn_joint_layers in (1, 2), "dyn_joint_layers must be 1 or 2")
+        need(self.rollout in ("mean", "member"), f"rollout must be 'mean' or 'member', "
+             f"got {self.rollout!r}")
         need(self.buffer_capacity is None or self.buffer_capacity >= self.batch_size,
              "buffer_capacity must be None or >= batch_size")
         need(self.device == "auto" or self.device == "cpu" or self.device.startswith("cuda"),
@@ -184,6 +198,11 @@ class PO4NCPAConfig:
 
     @classmethod
     def from_dict(cls, data: dict[str, Any]) -> "PO4NCPAConfig":
+        data = dict(data)
+        for name, default in _RETIRED_FIELDS.items():  # fields of earlier versions
+            if name in data and data.pop(name) != default:
+                raise ValueError(f"checkpoint config uses the retired option {name}; "
+                                 f"only {default!r} is supported by this version")
         return cls().replace(**data)
 
     @classmethod
@@ -198,6 +217,10 @@ class PO4NCPAConfig:
             doc = _FIELD_DOCS.get(f.name, "").replace("\n", " ").replace("|", "/")
             rows.append(f"| {f.name} | {getattr(self, f.name)!r} | {doc} |")
         return "\n".join(rows)
+
+
+#: options that existed in earlier development versions, with the only value still supported
+_RETIRED_FIELDS: dict[str, Any] = {"dyn_output": "direct"}
 
 
 def resolve_device(device: str) -> str:

@@ -124,9 +124,12 @@ class EnsembleDynamics(nn.Module):
 
     def __init__(self, image_size: int, action_dim: int, n_members: int = 5,
                  channels: Sequence[int] = (8, 16), hidden: int = 128, activation: str = "silu",
-                 patch: int = 3):
+                 patch: int = 3, joint_layers: int = 1):
         super().__init__()
         channels = tuple(int(c) for c in channels)
+        if joint_layers not in (1, 2):
+            raise ValueError("joint_layers must be 1 or 2")
+        self.joint_layers = int(joint_layers)
         if len(channels) < 1:
             raise ValueError("channels must not be empty")
         self.image_size = int(image_size)
@@ -156,7 +159,13 @@ class EnsembleDynamics(nn.Module):
         self.enc_w, self.enc_b = nn.ParameterList(enc_w), nn.ParameterList(enc_b)
         # bottleneck: FC(flat -> hidden), concat (a_{t-1}, a_t), FC(hidden + 2N -> flat)
         fc1 = [nn.Linear(self.flat, self.hidden) for _ in range(E)]
-        fc2 = [nn.Linear(self.hidden + 2 * self.action_dim, self.flat) for _ in range(E)]
+        joint_in = self.hidden + 2 * self.action_dim
+        if self.joint_layers == 2:  # optional hidden layer after the commands join
+            fcj = [nn.Linear(joint_in, self.hidden) for _ in range(E)]
+            self.fcj_w = nn.Parameter(torch.stack([m.weight.detach().t().clone() for m in fcj]))
+            self.fcj_b = stack(fcj, "bias")
+            joint_in = self.hidden
+        fc2 = [nn.Linear(joint_in, self.flat) for _ in range(E)]
         self.fc1_w = nn.Parameter(torch.stack([m.weight.detach().t().clone() for m in fc1]))  # (E, in, out)
         self.fc1_b = stack(fc1, "bias")
         self.fc2_w = nn.Parameter(torch.stack([m.weight.detach().t().clone() for m in fc2]))
@@ -183,14 +192,23 @@ class EnsembleDynamics(nn.Module):
     # ---------------------------------------------------------------- batched (grouped) forward
     def forward(self, images: torch.Tensor, prev_action: torch.Tensor,
                 action: torch.Tensor) -> torch.Tensor:
+        """Members' predictions (B, E, H, W).
+
+        ``images`` (B, 2, H, W) and actions (B, N) are shared by all members; per-member inputs
+        (images (B, E, 2, H, W), actions (B, E, N)) run member e on its own input (used by
+        member-wise imagined roll-outs).
+        """
         E, B = self.n_members, images.shape[0]
         act = self._act
+        per_member = images.dim() == 5
         # encoder; the first layer sees the same input for every member -> one ordinary conv
         feats = []
         h = images
         for i, (w, b) in enumerate(zip(self.enc_w, self.enc_b)):
             w_in = w.reshape(-1, *w.shape[2:])  # (E*c, c_in, k, k)
-            if i == 0 and self._gemm_patch:
+            if i == 0 and per_member:
+                h = self._first_layer_per_member(images, w, b)
+            elif i == 0 and self._gemm_patch:
                 h = act(patch_conv(h, w_in, b.reshape(-1), self.patch)).contiguous()
             else:
                 _, st, pd = _conv_geometry(i, self.patch)
@@ -203,6 +221,8 @@ class EnsembleDynamics(nn.Module):
         acts = torch.cat([prev_action, action], dim=-1)
         acts = acts.unsqueeze(0).expand(E, -1, -1) if acts.dim() == 2 else acts.transpose(0, 1)
         z = torch.cat([z, acts], dim=-1)
+        if self.joint_layers == 2:
+            z = act(torch.baddbmm(self.fcj_b.unsqueeze(1), z, self.fcj_w))
         z = torch.baddbmm(self.fc2_b.unsqueeze(1), z, self.fc2_w)  # (E, B, flat)
         c_last, s_last = self.channels[-1], self.sizes[-1]
         h = z.transpose(0, 1).reshape(B, E * c_last, s_last, s_last)
@@ -219,10 +239,27 @@ class EnsembleDynamics(nn.Module):
             h = F.conv_transpose2d(h, w_in, b.reshape(-1), stride=st, padding=pd,
                                    output_padding=out_pad, groups=E)
         # skip from the input level: per-member linear combination of o_t and o_{t-1}
-        skip = (images[:, None, 0] * self.skip_w[:, 0, None, None]
-                + images[:, None, 1] * self.skip_w[:, 1, None, None]
+        x = images if per_member else images[:, None]  # (B, E or 1, 2, H, W)
+        skip = (x[:, :, 0] * self.skip_w[:, 0, None, None]
+                + x[:, :, 1] * self.skip_w[:, 1, None, None]
                 + self.skip_b[:, None, None])
         return h + skip  # (B, E, H, W)
+
+    def _first_layer_per_member(self, images: torch.Tensor, w: torch.Tensor,
+                                b: torch.Tensor) -> torch.Tensor:
+        """First encoder layer on per-member inputs (B, E, 2, S, S) -> (B, E*c, n, n)."""
+        E, B, S = self.n_members, images.shape[0], images.shape[-1]
+        c = w.shape[1]
+        if self._gemm_patch:
+            p, n = self.patch, S // self.patch
+            cols = images.reshape(B, E, 2, n, p, n, p).permute(1, 0, 3, 5, 2, 4, 6)
+            cols = cols.reshape(E, B * n * n, 2 * p * p)
+            out = torch.baddbmm(b.unsqueeze(1), cols, w.reshape(E, c, -1).transpose(1, 2))
+            out = out.reshape(E, B, n, n, c).permute(1, 0, 4, 2, 3).reshape(B, E * c, n, n)
+            return self._act(out)
+        _, st, pd = _conv_geometry(0, self.patch)
+        return self._act(F.conv2d(images.reshape(B, E * 2, S, S), w.reshape(-1, *w.shape[2:]),
+                                  b.reshape(-1), stride=st, padding=pd, groups=E))
 
     # ---------------------------------------------------------------- reference: member by member
     def forward_member(self, e: int, images: torch.Tensor, prev_action: torch.Tensor,
@@ -236,7 +273,10 @@ class EnsembleDynamics(nn.Module):
             h = act(F.conv2d(h, w[e], b[e], stride=st, padding=pd))
             feats.append(h)
         z = act(h.flatten(1) @ self.fc1_w[e] + self.fc1_b[e])
-        z = torch.cat([z, prev_action, action], dim=-1) @ self.fc2_w[e] + self.fc2_b[e]
+        z = torch.cat([z, prev_action, action], dim=-1)
+        if self.joint_layers == 2:
+            z = act(z @ self.fcj_w[e] + self.fcj_b[e])
+        z = z @ self.fc2_w[e] + self.fc2_b[e]
         h = z.reshape(images.shape[0], self.channels[-1], self.sizes[-1], self.sizes[-1])
         for j, (w, b) in enumerate(zip(self.dec_w, self.dec_b)):
             h = act(h + feats[-1 - j])

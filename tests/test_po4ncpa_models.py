@@ -134,3 +134,20 @@ def test_config_defaults_are_the_paper_values_and_typos_raise():
     docs = PO4NCPAConfig.field_docs()
     assert set(docs) == set(cfg.to_dict()), "every field has a docstring"
     assert np.all([len(d) > 10 for d in docs.values()])
+
+
+def test_per_member_inputs_match_shared_inputs(batch):
+    """Member-wise roll-outs feed each member its own state; with equal inputs nothing changes."""
+    images, prev, act = batch
+    model = EnsembleDynamics(33, N, n_members=3, channels=(8, 16), hidden=32)
+    shared = model(images, prev, act)
+    per = model(images[:, None].expand(-1, 3, -1, -1, -1).contiguous(),
+                prev[:, None].expand(-1, 3, -1), act[:, None].expand(-1, 3, -1))
+    torch.testing.assert_close(per, shared, rtol=1e-5, atol=1e-5)
+    # and member e really reads input e
+    x = images[:, None].repeat(1, 3, 1, 1, 1)
+    x[:, 1] = 0.0
+    out = model(x, prev[:, None].expand(-1, 3, -1), act[:, None].expand(-1, 3, -1))
+    torch.testing.assert_close(out[:, 0], shared[:, 0], rtol=1e-5, atol=1e-5)
+    assert (out[:, 1] - shared[:, 1]).abs().max() > 1e-3
+
