@@ -194,6 +194,23 @@ def test_long_dynamic_episode_is_stable():
     assert np.mean(far) < 0.4
 
 
+def test_no_memory_growth_over_a_long_episode():
+    import tracemalloc
+
+    env = gym.make("NCPA-DynamicPC-v0", max_episode_steps=5000)
+    env.reset(seed=0)
+    action = np.zeros(55, np.float32)
+    for _ in range(200):  # warm caches and allocator pools
+        env.step(action)
+    tracemalloc.start()
+    before = tracemalloc.get_traced_memory()[0]
+    for _ in range(1500):
+        env.step(action)
+    growth = tracemalloc.get_traced_memory()[0] - before
+    tracemalloc.stop()
+    assert growth < 200_000  # bytes: nothing accumulates per step
+
+
 def test_vector_env_is_native_and_matches_single_envs():
     envs = gym.make_vec("NCPA-StaticPC-v0", num_envs=3)
     assert isinstance(envs.unwrapped, ncpa_gym.NCPAVectorEnv)
