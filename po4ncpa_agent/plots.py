@@ -59,7 +59,7 @@ def plot_learning_curve(history: Sequence[dict[str, Any]], path: str | Path, *,
     if len(wall) and wall[-1] > 0:
         sec = ax1.secondary_xaxis("top", functions=(
             lambda x: np.interp(x, ep, wall), lambda m: np.interp(m, wall, ep)))
-        sec.set_xlabel("training wall time [min]")
+        sec.set_xlabel("training time: env + dynamics + policy [min]")
     if title:
         fig.suptitle(title, fontsize=10)
     fig.tight_layout()
