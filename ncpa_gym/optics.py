@@ -81,6 +81,11 @@ def make_aperture(kind: str, grid: hcipy.CartesianGrid) -> hcipy.Field:
 
         def generator(g):
             return segments(g) * _spiders(_elt_spider_layout(), g)
+
+        # 798 hexagonal segments on a supersampled grid take seconds: cache the result on disk.
+        values = _disk_cached("elt_aperture", ("elt", grid.shape, grid.delta, _elt_spider_layout()),
+                              lambda: np.asarray(hcipy.evaluate_supersampled(generator, grid, SUPERSAMPLING)))
+        return hcipy.Field(values, grid)
     else:
         raise ValueError(f"unknown aperture {kind!r}; expected 'circular' or 'elt'")
     return hcipy.evaluate_supersampled(generator, grid, SUPERSAMPLING)
@@ -165,22 +170,20 @@ def _vortex_operator(pupil_grid, lyot_stop, m1, m2, pixels, chunk=64):
     return ops
 
 
-def _cached_vortex_operator(pupil_grid, aperture, lyot_stop, m1, m2, pixels):
-    key = hashlib.sha256()
-    for arr in (np.asarray(aperture), np.asarray(lyot_stop), m1, m2, pixels):
-        key.update(np.ascontiguousarray(arr).tobytes())
-    key.update(f"{hcipy.__version__}-q{VORTEX_Q}".encode())
-    path = cache_dir() / f"vvc_operator_{key.hexdigest()[:20]}.npy"
+def _disk_cached(name: str, key_parts, compute) -> np.ndarray:
+    """``compute()``, saved under ``cache_dir()`` by a hash of ``key_parts`` (arrays and strings)."""
+    key = hashlib.sha256(f"{hcipy.__version__}-q{VORTEX_Q}-ss{SUPERSAMPLING}".encode())
+    for part in key_parts:
+        key.update(np.ascontiguousarray(part).tobytes() if isinstance(part, np.ndarray) else str(part).encode())
+    path = cache_dir() / f"{name}_{key.hexdigest()[:20]}.npy"
     if path.exists():
-        ops = np.load(path)
-        if ops.shape == (2, m1.shape[0] * m2.shape[1], pixels.size):
-            return ops
-    ops = _vortex_operator(pupil_grid, lyot_stop, m1, m2, pixels)
+        return np.load(path)
+    value = compute()
     path.parent.mkdir(parents=True, exist_ok=True)
     tmp = path.with_suffix(f".{os.getpid()}.tmp.npy")
-    np.save(tmp, ops)
+    np.save(tmp, value)
     os.replace(tmp, path)  # atomic: parallel workers never read a half-written file
-    return ops
+    return value
 
 
 @functools.lru_cache(maxsize=16)
@@ -197,8 +200,10 @@ def build_optics(pupil_pixels: int, focal_type: str, pixels_per_lambda_d: float 
     vortex_operator = vortex_pixels = None
     if focal_type == "VVC":
         vortex_pixels = np.flatnonzero(np.asarray(aperture) > 0)
-        vortex_operator = _cached_vortex_operator(pupil_grid, aperture, make_lyot_stop(pupil_grid),
-                                                  m1, m2, vortex_pixels)
+        lyot_stop = make_lyot_stop(pupil_grid)
+        vortex_operator = _disk_cached(
+            "vvc_operator", (np.asarray(aperture), np.asarray(lyot_stop), m1, m2, vortex_pixels),
+            lambda: _vortex_operator(pupil_grid, lyot_stop, m1, m2, vortex_pixels))
     for arr in (m1, m2, ideal):
         arr.flags.writeable = False
     return Optics(
