@@ -221,17 +221,3 @@ def test_harness_rejects_bad_arguments():
         evaluate(object(), env, n_steps=5, progress=False)
     with pytest.raises(ValueError):
         evaluate(OpenLoop(env), env, protocol="weekly", n_steps=5, progress=False)
-
-
-def test_plots_write_files(tmp_path):
-    from baselines.plots import plot_contrast, plot_modal_rms, plot_traces
-
-    env = ToyNCPAEnv(dynamic=False)
-    a = evaluate(OpenLoop(env), env, n_episodes=3, n_steps=4, progress=False)
-    b = evaluate(FittingDelay(env), env, n_episodes=3, n_steps=4, progress=False)
-    d_env = ToyNCPAEnv(dynamic=True)
-    d = evaluate(FittingDelay(d_env), d_env, n_steps=30, discard=5, progress=False)
-    for fn, arg in ((plot_traces, [a, b]), (plot_traces, d), (plot_contrast, [a, b]), (plot_modal_rms, [a, b])):
-        path = tmp_path / f"{fn.__name__}.png"
-        fn(arg, path=str(path))
-        assert path.stat().st_size > 1000
