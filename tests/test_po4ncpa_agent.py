@@ -152,7 +152,7 @@ def test_policy_steps_improve_the_model_return():
         assert model_return() > start, rollout
 
 
-@pytest.mark.xfail(strict=False, reason=(
+@pytest.mark.xfail(strict=True, reason=(
     "known open problem: with CPU-sized budgets the learned dynamics explain too little of the "
     "command's effect and the policy exploits the model; the closed-loop reward falls below "
     "the untrained (near open-loop) policy. See po4ncpa_agent/README.md, 'Status'."))
