@@ -81,10 +81,10 @@ class PhysicsCore:
         # Least squares of the screen on [piston, DM modes]; the DM-mode rows are the coefficients.
         self._project_dm = _weighted_projector(np.vstack([np.ones_like(weights), modes]), weights)[1:]
         self._dm_modes = (modes * self.rad_per_nm).astype(np.float32)  # nm coefficients -> rad of phase
-        # Gram matrix of the piston-removed modes: control-space RMS^2 = r^T G r.
+        # Gram matrix of the piston-removed modes: control-space RMS^2 = r^T G r (r in nm).
         w = weights / weights.sum()
         centred = modes - (modes @ w)[:, None]
-        self._control_gram = (centred * w) @ centred.T  # control-space RMS^2 = r^T G r (r in nm)
+        self._control_gram = (centred * w) @ centred.T
         self._screen_functionals = np.vstack([self._project_dm, w]).T.astype(np.float32)
         self._weights = w
         self._weights32 = w.astype(np.float32)
@@ -114,15 +114,15 @@ class PhysicsCore:
         self.prev_action = np.zeros((b, k), dtype=np.float32)
         self.images = np.zeros((b, 2, *self.focal_shape), dtype=np.float32)
         shape = self.focal_shape
+        # Truth of each env's last observed frame (what ``info`` reports).
         self.metrics: dict[str, np.ndarray] = {
             "strehl": np.zeros(b), "residual_rms_nm": np.zeros(b), "residual_rms_control_nm": np.zeros(b),
             "ncpa_coeffs": np.zeros((b, k)), "dm_coeffs": np.zeros((b, k)),
             "image": np.zeros((b, *shape), dtype=np.float32), "psf": np.zeros((b, *shape), dtype=np.float32),
         }
         if cfg.focal_plane == "SI":
-            self.metrics["image"] = self.metrics["psf"]
-        """Truth of each env's last observed frame (what ``info`` reports)."""
-        if cfg.focal_plane != "SI":
+            self.metrics["image"] = self.metrics["psf"]  # no coronagraph: the image is the PSF
+        else:
             self.metrics["coronagraphic_light"] = np.zeros(b)
         self._next_phase = np.zeros((b, n * n), dtype=np.float32)
         self._next_coeffs = np.zeros((b, k))
