@@ -159,3 +159,11 @@ def test_vvc_unaberrated_residual_on_elt_pupil():
     # The thicker crane spider breaks the up-down symmetry of the pupil.
     pupil = core.optics.aperture.reshape(grid.shape)
     assert np.abs(pupil - pupil[::-1]).max() > 0.1
+
+
+@pytest.mark.parametrize("r0, paper_rms_nm", [(95.0, 520.0), (20.0, 1902.0), (10.0, 3377.0)])
+def test_screen_rms_with_tip_tilt_kept_matches_paper_r0_sweep(r0, paper_rms_nm):
+    """SPEC section 4: median piston-removed RMS of the r0 sweep (tip/tilt kept)."""
+    envs = gym.make_vec("NCPA-StaticSI-v0", num_envs=300, remove_tip_tilt=False, r0=r0)
+    _, infos = envs.reset(seed=0)
+    assert np.median(infos["residual_rms_nm"]) == pytest.approx(paper_rms_nm, rel=0.08)
