@@ -242,7 +242,8 @@ def test_sync_and_async_vector_envs(mode):
 
 
 def test_reward_fn_is_the_env_reward_and_differentiable():
-    torch = pytest.importorskip("torch")
+    import torch
+
     env = gym.make("NCPA-StaticSI-v0")
     env.reset(seed=0)
     obs, reward, *_ = env.step(np.zeros(55, np.float32))

@@ -11,9 +11,8 @@ import numpy as np
 import pytest
 import torch
 
-ncpa_gym = pytest.importorskip("ncpa_gym")
-
-from po4ncpa_agent import PO4NCPA, PO4NCPAConfig  # noqa: E402
+import ncpa_gym  # noqa: F401  (registers the envs)
+from po4ncpa_agent import PO4NCPA, PO4NCPAConfig
 from po4ncpa_agent.evaluation import run_episodes  # noqa: E402
 
 torch.set_num_threads(1)
