@@ -3,19 +3,22 @@
     python benchmarks/agent_speed.py                       # paper configuration, 1 torch thread
     python benchmarks/agent_speed.py --threads 2 --episodes 10
     python benchmarks/agent_speed.py --checkpoint benchmarks/data/po4ncpa_static_si.pt
+    python benchmarks/agent_speed.py --preset cpu-30min --set dyn_gate_channels=4
 
 Prints one table:
 - policy inference latency at batch 1 (median over many calls), both the raw network and the
   full ``predict`` (numpy in, numpy out);
 - the dynamics ensemble forward at batch 64: one batched computation (grouped convolutions and
   batched GEMMs) against a Python loop over the members;
-- one training episode of Algorithm 1 split into env (20 steps), dynamics (8 Adam steps) and
-  policy (5 Adam steps through H in [2, 7] imagined steps) time, averaged over ``--episodes``.
+- one training episode of Algorithm 1 split into env (20 steps), dynamics and policy Adam steps
+  (8 and 5 through H in [2, 7] imagined steps in the paper's configuration), averaged over
+  ``--episodes``.
 """
 
 from __future__ import annotations
 
 import argparse
+import json
 import platform
 import statistics
 import time
@@ -43,21 +46,39 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--calls", type=int, default=2000, help="policy calls for the latency")
     parser.add_argument("--device", default="cpu")
     parser.add_argument("--checkpoint", help="time this agent's networks instead of fresh ones")
+    parser.add_argument("--preset", default="paper", help="PO4NCPA configuration preset")
+    parser.add_argument("--set", action="append", default=[], metavar="FIELD=VALUE",
+                        help="config override, VALUE in JSON (repeatable), e.g. dyn_hidden=256")
     args = parser.parse_args(argv)
 
     import gymnasium as gym
     import ncpa_gym  # noqa: F401
 
-    from po4ncpa_agent import PO4NCPA, PO4NCPAConfig
+    from po4ncpa_agent import PO4NCPA, PRESETS
 
+    if args.preset not in PRESETS:
+        parser.error(f"--preset must be one of {sorted(PRESETS)}")
+    changes = {}
+    for item in args.set:
+        key, sep, value = item.partition("=")
+        if not sep:
+            parser.error(f"--set expects FIELD=VALUE, got {item!r}")
+        try:
+            changes[key] = json.loads(value)
+        except json.JSONDecodeError:
+            parser.error(f"--set {key}: {value!r} is not a JSON value")
     torch.set_num_threads(args.threads)
     env = gym.make(args.env)
     if args.checkpoint:
         agent = PO4NCPA.load(args.checkpoint, env=env, device=args.device, verbose=0)
         agent.config = agent.config.replace(num_threads=args.threads)
     else:
-        agent = PO4NCPA(env, PO4NCPAConfig(device=args.device, num_threads=args.threads),
-                        verbose=0)
+        try:
+            cfg = PRESETS[args.preset].replace(device=args.device, num_threads=args.threads,
+                                               **changes)
+        except (TypeError, ValueError) as exc:
+            parser.error(str(exc))
+        agent = PO4NCPA(env, cfg, verbose=0)
     cfg = agent.config
     rows: list[tuple[str, str]] = []
 
@@ -105,7 +126,8 @@ def main(argv: list[str] | None = None) -> int:
     rows.append(("training episodes per 30 min (this machine)", f"{1800 / total:.0f}"))
 
     width = max(len(r[0]) for r in rows)
-    print(f"PO4NCPA speed on {platform.processor() or platform.machine()}, torch "
+    what = args.checkpoint or f"preset {args.preset}" + "".join(f", {c}" for c in args.set)
+    print(f"PO4NCPA speed ({what}) on {platform.processor() or platform.machine()}, torch "
           f"{torch.__version__}, {args.threads} thread(s), device {agent.device}")
     print(f"{'what':<{width}}  value")
     print(f"{'-' * width}  {'-' * 10}")

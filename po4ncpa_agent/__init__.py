@@ -1,7 +1,7 @@
 """PO4NCPA: model-based policy optimisation for focal-plane control of NCPA.
 
 ``PO4NCPA`` (the agent, Algorithm 1 of the paper), ``PO4NCPAConfig`` (its hyper-parameters, the
-paper's values as defaults), ``EnsembleDynamics`` and ``Policy`` (the networks), ``ReplayBuffer``.
+paper's values as defaults), ``PRESETS`` (named configurations), ``EnsembleDynamics`` and ``Policy`` (the networks), ``ReplayBuffer``.
 Attributes are imported lazily so that ``po4ncpa --help`` does not pay for importing torch.
 """
 
@@ -10,9 +10,9 @@ from __future__ import annotations
 import importlib
 from typing import Any
 
-from .config import PO4NCPAConfig
+from .config import PRESETS, PO4NCPAConfig
 
-__all__ = ["PO4NCPA", "PO4NCPAConfig", "EnsembleDynamics", "Policy", "ReplayBuffer",
+__all__ = ["PO4NCPA", "PO4NCPAConfig", "PRESETS", "EnsembleDynamics", "Policy", "ReplayBuffer",
            "relative_loss"]
 __version__ = "0.1.0"
 

@@ -110,7 +110,9 @@ class PO4NCPA:
         size = self.image_shape[0]
         self.dynamics = EnsembleDynamics(size, self.action_dim, cfg.ensemble_size, cfg.dyn_channels,
                                          cfg.dyn_hidden, cfg.activation, cfg.patch,
-                                         cfg.dyn_joint_layers).to(self.device)
+                                         cfg.dyn_joint_layers, cfg.dyn_multiplicative,
+                                         cfg.dyn_gate_channels, cfg.dyn_gate_hidden
+                                         ).to(self.device)
         self.policy = Policy(size, self.action_dim, cfg.policy_channels, cfg.policy_hidden,
                              cfg.activation, cfg.action_scale, cfg.patch).to(self.device)
         self.dynamics_optimizer = torch.optim.Adam(self.dynamics.parameters(), lr=cfg.lr_dynamics,
@@ -370,7 +372,8 @@ class PO4NCPA:
         """Model return of an imagined roll-out: sum over t of the ensemble-mean model reward.
 
         s_1 = (images, prev_action); a_t = pi(s_t); the members predict o_{t+1}^i; R_t is the mean
-        of ``reward_fn(o_{t+1}^i)`` over members; s_{t+1} = (mean_i o_{t+1}^i, o_t, a_t).
+        of ``reward_fn(o_{t+1}^i)`` over members (minus the optional ``disagreement_penalty`` and
+        ``action_penalty`` terms); s_{t+1} = (mean_i o_{t+1}^i, o_t, a_t).
         Returns the per-start-state return (B,), differentiable w.r.t. the policy.
         """
         assert self.reward_fn is not None
@@ -382,9 +385,27 @@ class PO4NCPA:
             state_images = torch.stack([o_t, o_prev], dim=1)
             action = self.policy(state_images, a_prev)
             pred = self.dynamics(state_images, a_prev, action)  # (B, E, H, W)
-            ret = ret + self.reward_fn(pred).mean(dim=1)
+            ret = ret + self._model_reward(pred) - self._effort(action)
             o_prev, o_t, a_prev = o_t, pred.mean(dim=1), action
         return ret
+
+    def _model_reward(self, pred: torch.Tensor) -> torch.Tensor:
+        """Imagined reward (B,) of the members' predictions (B, E, H, W): the members' mean env
+        reward, minus ``disagreement_penalty`` times the summed per-pixel member variance."""
+        assert self.reward_fn is not None
+        reward = self.reward_fn(pred).mean(dim=1)
+        lam = self.config.disagreement_penalty
+        if lam > 0 and pred.shape[1] > 1:
+            reward = reward - lam * pred.var(dim=1, unbiased=False).sum(dim=(-2, -1))
+        return reward
+
+    def _effort(self, action: torch.Tensor) -> torch.Tensor:
+        """L1 control-effort penalty (B,) of actions (B, N) or (B, E, N) (mean over members)."""
+        c = self.config.action_penalty
+        if c == 0:
+            return torch.zeros(action.shape[0], device=action.device)
+        effort = action.abs().sum(dim=-1)
+        return c * (effort.mean(dim=1) if effort.dim() == 2 else effort)
 
     def _imagine_members(self, o_t: torch.Tensor, o_prev: torch.Tensor, a_prev: torch.Tensor,
                          horizon: int) -> torch.Tensor:
@@ -403,7 +424,7 @@ class PO4NCPA:
                 action = self.policy(state_images.flatten(0, 1), a_prev.flatten(0, 1))
                 action = action.reshape(B, E, -1)
                 pred = self.dynamics(state_images, a_prev, action)
-            ret = ret + self.reward_fn(pred).mean(dim=1)
+            ret = ret + self._model_reward(pred) - self._effort(action)
             o_prev = o_t if t > 0 else o_t.unsqueeze(1).expand_as(pred)
             o_t, a_prev = pred, action
         return ret
@@ -414,7 +435,7 @@ class PO4NCPA:
         losses, horizons = [], []
         with _frozen(self.dynamics):
             for _ in range(iterations):
-                idx = self.buffer.sample(cfg.batch_size, self.rng)
+                idx = self.buffer.sample(cfg.batch_size, self.rng, cfg.policy_start_recent)
                 images, prev = self.buffer.states(idx, self.device)
                 horizon = int(self.rng.integers(cfg.horizon_min, cfg.horizon_max + 1))
                 loss = -self.imagine(images, prev, horizon).mean()

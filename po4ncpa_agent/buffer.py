@@ -106,11 +106,14 @@ class ReplayBuffer:
         self.weights.set(self.weights.view()[keep])
 
     # ------------------------------------------------------------------------------- sampling
-    def sample(self, batch_size: int, rng: np.random.Generator) -> np.ndarray:
-        """Uniform indices of ``batch_size`` transitions (with replacement)."""
+    def sample(self, batch_size: int, rng: np.random.Generator, recent: int | None = None
+               ) -> np.ndarray:
+        """Uniform indices of ``batch_size`` transitions (with replacement), from the whole
+        buffer or from its ``recent`` newest transitions."""
         if len(self) == 0:
             raise RuntimeError("the replay buffer is empty")
-        return rng.integers(0, len(self), size=batch_size)
+        low = 0 if recent is None else max(len(self) - int(recent), 0)
+        return rng.integers(low, len(self), size=batch_size)
 
     def states(self, idx: np.ndarray, device: torch.device | str = "cpu"
                ) -> tuple[torch.Tensor, torch.Tensor]:

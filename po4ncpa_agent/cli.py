@@ -21,10 +21,20 @@ import time
 from pathlib import Path
 from typing import Any, Sequence
 
-from .config import PO4NCPAConfig
+from .config import PRESETS, PO4NCPAConfig
+
+
+def _bool(text: str) -> bool:
+    value = text.strip().lower()
+    if value in ("1", "true", "yes", "on"):
+        return True
+    if value in ("0", "false", "no", "off"):
+        return False
+    raise argparse.ArgumentTypeError(f"expected true/false, got {text!r}")
+
 
 # CLI flag -> config field, for the hyper-parameters one commonly overrides
-_OVERRIDES: dict[str, tuple[str, type]] = {
+_OVERRIDES: dict[str, tuple[str, Any]] = {
     "--ensemble-size": ("ensemble_size", int),
     "--dynamics-iterations": ("dynamics_iterations", int),
     "--policy-iterations": ("policy_iterations", int),
@@ -36,11 +46,17 @@ _OVERRIDES: dict[str, tuple[str, type]] = {
     "--dynamics-pretrain-iterations": ("dynamics_pretrain_iterations", int),
     "--flatten-dm-fraction": ("flatten_dm_fraction", float),
     "--exploration-std": ("exploration_std", float),
+    "--disagreement-penalty": ("disagreement_penalty", float),
+    "--policy-start-recent": ("policy_start_recent", int),
+    "--action-penalty": ("action_penalty", float),
     "--lr-dynamics": ("lr_dynamics", float),
     "--lr-policy": ("lr_policy", float),
     "--grad-clip-policy": ("grad_clip_policy", float),
     "--dyn-hidden": ("dyn_hidden", int),
     "--dyn-joint-layers": ("dyn_joint_layers", int),
+    "--dyn-multiplicative": ("dyn_multiplicative", _bool),
+    "--dyn-gate-channels": ("dyn_gate_channels", int),
+    "--dyn-gate-hidden": ("dyn_gate_hidden", int),
     "--action-scale": ("action_scale", float),
     "--rollout": ("rollout", str),
     "--threads": ("num_threads", int),
@@ -93,6 +109,9 @@ def build_parser() -> argparse.ArgumentParser:
     tr.add_argument("--small-checkpoint", metavar="PATH",
                     help="also write a small inference checkpoint (no replay data, no optimiser "
                          "state, float16 weights)")
+    tr.add_argument("--preset", choices=sorted(PRESETS), default=None,
+                    help="base configuration that the other options override: 'paper' (the "
+                         "default, Table 1) or 'cpu-30min' (measured for a 30-minute CPU budget)")
     tr.add_argument("--time-limit", type=float, default=None, metavar="MINUTES",
                     help="stop after this much training wall time (the checkpoint is written)")
     tr.add_argument("--no-progress", action="store_true", help="no progress bar")
@@ -150,9 +169,12 @@ def cmd_train(args: argparse.Namespace) -> int:
         if not args.env:
             raise SystemExit("po4ncpa train: --env is required (or --resume a checkpoint)")
         try:  # validate before the (slow) imports of torch and the envs
-            PO4NCPAConfig().replace(**changes)
+            cfg = PRESETS[args.preset or "paper"].replace(**changes)
         except (TypeError, ValueError) as exc:
             raise SystemExit(f"po4ncpa train: {exc}")
+    elif args.preset is not None:
+        raise SystemExit("po4ncpa train: --preset does not apply to --resume (the configuration "
+                         "comes from the checkpoint; options still override it)")
     elif not Path(args.resume).is_file():
         raise SystemExit(f"po4ncpa train: --resume {args.resume}: no such file")
 
@@ -178,7 +200,6 @@ def cmd_train(args: argparse.Namespace) -> int:
         agent.set_env(gym.make(env_id, **kwargs))
         agent.env_id, agent.env_kwargs = env_id, dict(kwargs)
     else:
-        cfg = PO4NCPAConfig().replace(**changes)
         try:
             agent = PO4NCPA(args.env, cfg, tensorboard_log=args.logdir,
                             env_kwargs=args.env_kwargs, verbose=0 if args.no_progress else 1)

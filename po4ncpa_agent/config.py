@@ -65,6 +65,23 @@ class PO4NCPAConfig:
     trajectory sampling), which stops the policy from exploiting the blur of averaging members
     that disagree (useful with a young model)."""
 
+    disagreement_penalty: float = 0.0
+    """Weight lambda of an ensemble-disagreement penalty in the imagined reward: every imagined
+    step scores ``mean_i r(o^i_{t+1}) - lambda * sum_pixels var_i(o^i_{t+1})`` (0 = the paper).
+    It keeps the policy where the members agree, i.e. where the model has data, and stops a
+    young model from being exploited (measured on StaticSI: see the package README)."""
+
+    action_penalty: float = 0.0
+    """Weight c of an L1 control-effort penalty in the imagined reward, ``- c * sum_k |a_t,k|``
+    per imagined step (0 = the paper). It acts as a dead band: a mode is only commanded where the
+    model's reward gradient exceeds c, so weak, spurious model gradients on modes that barely
+    change the image no longer accumulate on the DM (the commands are increments)."""
+
+    policy_start_recent: int | None = None
+    """Draw the start states of the imagined roll-outs from the newest this many transitions
+    (None: from the whole replay, as the paper). The newest transitions are the states the current
+    policy visits; the warm-up's random-command states are far from them."""
+
     exploration_std: float = 0.0
     """Std of Gaussian noise added to the policy's actions while collecting training episodes
     (the paper runs the deterministic policy: 0)."""
@@ -104,6 +121,19 @@ class PO4NCPAConfig:
     """Fully connected layers after a_{t-1} and a_t join the image features (paper: 1, linear,
     then the decoder; 2 adds a hidden layer so that the commands can interact non-linearly with
     the state before decoding)."""
+
+    dyn_multiplicative: bool = False
+    """Also join the commands multiplicatively (Oh et al. 2015): ``fc(z) * fc(a_{t-1}, a_t)`` is
+    added to the joint layer, so that a command's effect can scale with the state (False: the
+    concatenation alone). Measured on recorded StaticSI data: see the package README."""
+
+    dyn_gate_channels: int = 0
+    """K > 0: the decoder emits K maps that are summed with per-pixel weights computed by a
+    1x1-conv net from (o_t, o_{t-1}), so that a command's effect on a pixel depends on that
+    pixel's value; 0: the decoder emits the output map directly."""
+
+    dyn_gate_hidden: int = 16
+    """Width of the hidden 1x1-conv layer of the output gate (shared by the members)."""
 
     policy_channels: tuple[int, ...] = (8, 16)
     """Channels of the policy convolutions (same geometry as the dynamics encoder)."""
@@ -164,6 +194,10 @@ class PO4NCPAConfig:
         need(self.warmup_episodes >= 0, "warmup_episodes must be >= 0")
         need(self.warmup_action_std >= 0, "warmup_action_std must be >= 0")
         need(0.0 <= self.flatten_dm_fraction <= 1.0, "flatten_dm_fraction must be in [0, 1]")
+        need(self.disagreement_penalty >= 0, "disagreement_penalty must be >= 0")
+        need(self.action_penalty >= 0, "action_penalty must be >= 0")
+        need(self.policy_start_recent is None or self.policy_start_recent >= 1,
+             "policy_start_recent must be None or >= 1")
         need(self.lr_dynamics > 0 and self.lr_policy > 0, "learning rates must be > 0")
         need(len(self.dyn_channels) >= 1, "dyn_channels must not be empty")
         need(len(self.policy_channels) >= 1, "policy_channels must not be empty")
@@ -173,6 +207,8 @@ class PO4NCPAConfig:
              f"unknown activation {self.activation!r}")
         need(self.patch >= 1, "patch must be >= 1")
         need(self.dyn_joint_layers in (1, 2), "dyn_joint_layers must be 1 or 2")
+        need(self.dyn_gate_channels >= 0, "dyn_gate_channels must be >= 0")
+        need(self.dyn_gate_hidden >= 1, "dyn_gate_hidden must be >= 1")
         need(self.rollout in ("mean", "member"), f"rollout must be 'mean' or 'member', "
              f"got {self.rollout!r}")
         need(self.buffer_capacity is None or self.buffer_capacity >= self.batch_size,
@@ -221,6 +257,22 @@ class PO4NCPAConfig:
 
 #: options that existed in earlier development versions, with the only value still supported
 _RETIRED_FIELDS: dict[str, Any] = {"dyn_output": "direct"}
+
+
+PRESETS: dict[str, PO4NCPAConfig] = {
+    "paper": PO4NCPAConfig(),
+    # measured on NCPA-StaticSI-v0 with 30 minutes on one core of this project's 2-core CPU
+    # (package README): a short warm-up and a dynamics pre-fit replace the paper's 4000
+    # warm-up episodes; the three penalties/samplers keep the policy where the young model is
+    # right (disagreement), stop weak spurious gradients from accumulating on the DM (effort)
+    # and train it on the states it visits (recent starts).
+    "cpu-30min": PO4NCPAConfig(warmup_episodes=500, dynamics_pretrain_iterations=1500,
+                               dynamics_iterations=12, lr_dynamics=2e-3, lr_policy=3e-4,
+                               dyn_joint_layers=2, disagreement_penalty=30.0,
+                               action_penalty=0.2, policy_start_recent=2000),
+}
+"""Named configurations: ``"paper"`` (Table 1, the defaults) and ``"cpu-30min"`` (a short CPU
+budget); ``PRESETS[name].replace(...)`` changes single values."""
 
 
 def resolve_device(device: str) -> str:

@@ -14,6 +14,11 @@ cheaper on a CPU and loses nothing that the bottleneck keeps.
 The skips are additive (U-Net style): each decoder level adds the encoder feature map of the same
 resolution, and the output adds a learned per-pixel combination of the two input images.
 
+Two options (off by default, measured in the package README): ``multiplicative`` adds
+``fc(z) * fc(a_{t-1}, a_t)`` to the joint layer (Oh et al. 2015), and ``gate_channels = K`` makes
+the decoder emit K maps summed with per-pixel weights from a 1x1-conv net on (o_t, o_{t-1}), so
+that a command's effect on a pixel can scale with that pixel's value.
+
 The ensemble is evaluated as ONE batched computation: every member's parameters are stacked along
 a leading member axis; convolutions of all members run as one grouped convolution
 (``groups = n_members``) and fully connected layers as one batched matrix product. The first
@@ -75,15 +80,18 @@ def patch_conv(x: torch.Tensor, weight: torch.Tensor, bias: torch.Tensor, p: int
 
 def ensemble_patch_conv_transpose(h: torch.Tensor, weight: torch.Tensor, bias: torch.Tensor,
                                   n_members: int) -> torch.Tensor:
-    """Grouped ``conv_transpose2d(stride=p)`` of a p x p kernel to ONE output channel per member.
+    """Grouped ``conv_transpose2d(stride=p)`` of a p x p kernel to K output channels per member.
 
-    h (B, E*C, n, n), weight (E, C, 1, p, p), bias (E, 1) -> (B, E, n*p, n*p), as a batched GEMM.
+    h (B, E*C, n, n), weight (E, C, K, p, p), bias (E, K) -> (B, E, K, n*p, n*p), as a batched
+    GEMM.
     """
     B, _, n, _ = h.shape
-    E, C, _, p, _ = weight.shape
+    E, C, K, p, _ = weight.shape
     z = h.reshape(B, E, C, n * n).permute(1, 0, 3, 2).reshape(E, B * n * n, C)
-    out = torch.baddbmm(bias.reshape(E, 1, 1), z, weight.reshape(E, C, p * p))  # (E, B*n*n, p*p)
-    return out.reshape(E, B, n, n, p, p).permute(1, 0, 2, 4, 3, 5).reshape(B, E, n * p, n * p)
+    bias = bias.reshape(E, 1, K, 1).expand(E, 1, K, p * p).reshape(E, 1, K * p * p)
+    out = torch.baddbmm(bias, z, weight.reshape(E, C, K * p * p))  # (E, B*n*n, K*p*p)
+    out = out.reshape(E, B, n, n, K, p, p).permute(1, 0, 4, 2, 5, 3, 6)
+    return out.reshape(B, E, K, n * p, n * p)
 
 
 # ---------------------------------------------------------------------------------------- losses
@@ -124,7 +132,8 @@ class EnsembleDynamics(nn.Module):
 
     def __init__(self, image_size: int, action_dim: int, n_members: int = 5,
                  channels: Sequence[int] = (8, 16), hidden: int = 128, activation: str = "silu",
-                 patch: int = 3, joint_layers: int = 1):
+                 patch: int = 3, joint_layers: int = 1, multiplicative: bool = False,
+                 gate_channels: int = 0, gate_hidden: int = 16):
         super().__init__()
         channels = tuple(int(c) for c in channels)
         if joint_layers not in (1, 2):
@@ -165,14 +174,30 @@ class EnsembleDynamics(nn.Module):
             self.fcj_w = nn.Parameter(torch.stack([m.weight.detach().t().clone() for m in fcj]))
             self.fcj_b = stack(fcj, "bias")
             joint_in = self.hidden
+        # optional multiplicative join (Oh et al. 2015): fc(z) * fc(a) added to the joint layer's
+        # pre-activation, so that a command's effect can scale with the state
+        self.multiplicative = bool(multiplicative)
+        if self.multiplicative:
+            m_out = self.hidden if self.joint_layers == 2 else self.flat
+            fm = [nn.Linear(self.hidden, self.hidden) for _ in range(E)]
+            fa = [nn.Linear(2 * self.action_dim, self.hidden) for _ in range(E)]
+            fo = [nn.Linear(self.hidden, m_out, bias=False) for _ in range(E)]
+            self.fm_w = nn.Parameter(torch.stack([m.weight.detach().t().clone() for m in fm]))
+            self.fm_b = stack(fm, "bias")
+            self.fa_w = nn.Parameter(torch.stack([m.weight.detach().t().clone() for m in fa]))
+            self.fa_b = stack(fa, "bias")
+            self.fo_w = nn.Parameter(torch.stack([m.weight.detach().t().clone() for m in fo]))
         fc2 = [nn.Linear(joint_in, self.flat) for _ in range(E)]
         self.fc1_w = nn.Parameter(torch.stack([m.weight.detach().t().clone() for m in fc1]))  # (E, in, out)
         self.fc1_b = stack(fc1, "bias")
         self.fc2_w = nn.Parameter(torch.stack([m.weight.detach().t().clone() for m in fc2]))
         self.fc2_b = stack(fc2, "bias")
-        # decoder: transposed convs back up the encoder's resolutions (c_last -> ... -> 1)
+        # decoder: transposed convs back up the encoder's resolutions (c_last -> ... -> K or 1)
         dec_w, dec_b = [], []
-        outs = list(reversed(channels[:-1])) + [1]
+        self.gate_channels = K = int(gate_channels)
+        if K < 0:
+            raise ValueError("gate_channels must be >= 0")
+        outs = list(reversed(channels[:-1])) + [max(K, 1)]
         c_in = c_last
         for j, c in enumerate(outs):
             k, st, pd = _conv_geometry(len(channels) - 1 - j, self.patch)
@@ -181,6 +206,15 @@ class EnsembleDynamics(nn.Module):
             dec_b.append(stack(decs, "bias"))
             c_in = c
         self.dec_w, self.dec_b = nn.ParameterList(dec_w), nn.ParameterList(dec_b)
+        # optional output gate: the decoder emits K maps, summed with per-pixel weights that a
+        # 1x1-conv net computes from (o_t, o_{t-1}) (the observation is a pixel-wise non-linear
+        # function of intensity). The net's hidden layer is shared by the members (per-member
+        # ones cost 5x the memory traffic at full resolution); its output layer is per member.
+        if K:
+            self.gate_hidden = G = int(gate_hidden)
+            self.g1 = nn.Conv2d(2, G, 1)
+            self.g2_w = nn.Parameter(torch.zeros(E * K, G, 1, 1))  # gate starts closed: an
+            self.g2_b = nn.Parameter(torch.zeros(E * K))  # untrained member predicts o_t
         # skip from the input level: per-pixel linear combination of (o_t, o_{t-1}); starts as o_t
         skip = torch.zeros(E, 2)
         skip[:, 0] = 1.0
@@ -220,10 +254,14 @@ class EnsembleDynamics(nn.Module):
         z = act(torch.baddbmm(self.fc1_b.unsqueeze(1), z, self.fc1_w))
         acts = torch.cat([prev_action, action], dim=-1)
         acts = acts.unsqueeze(0).expand(E, -1, -1) if acts.dim() == 2 else acts.transpose(0, 1)
-        z = torch.cat([z, acts], dim=-1)
+        zc = torch.cat([z, acts], dim=-1)
+        fcj = (self.fcj_b, self.fcj_w) if self.joint_layers == 2 else (self.fc2_b, self.fc2_w)
+        h = torch.baddbmm(fcj[0].unsqueeze(1), zc, fcj[1])
+        if self.multiplicative:
+            h = h + self._product(z, acts)
         if self.joint_layers == 2:
-            z = act(torch.baddbmm(self.fcj_b.unsqueeze(1), z, self.fcj_w))
-        z = torch.baddbmm(self.fc2_b.unsqueeze(1), z, self.fc2_w)  # (E, B, flat)
+            h = torch.baddbmm(self.fc2_b.unsqueeze(1), act(h), self.fc2_w)
+        z = h  # (E, B, flat)
         c_last, s_last = self.channels[-1], self.sizes[-1]
         h = z.transpose(0, 1).reshape(B, E * c_last, s_last, s_last)
         # decoder with additive skips from the encoder
@@ -231,19 +269,39 @@ class EnsembleDynamics(nn.Module):
         for j, (w, b) in enumerate(zip(self.dec_w, self.dec_b)):
             h = act(h + feats[-1 - j])
             if j == n_dec - 1 and self._gemm_patch:
-                h = ensemble_patch_conv_transpose(h, w, b, E)  # (B, E, H, W)
+                h = ensemble_patch_conv_transpose(h, w, b, E)  # (B, E, K, H, W)
                 break
             k, st, pd = _conv_geometry(n_dec - 1 - j, self.patch)
             out_pad = self.sizes[-2 - j] - ((h.shape[-1] - 1) * st - 2 * pd + k)
             w_in = w.reshape(-1, *w.shape[2:])  # (E*c_in, c_out, k, k)
             h = F.conv_transpose2d(h, w_in, b.reshape(-1), stride=st, padding=pd,
                                    output_padding=out_pad, groups=E)
+        h = h.reshape(B, E, -1, *h.shape[-2:])  # (B, E, K, H, W)
         # skip from the input level: per-member linear combination of o_t and o_{t-1}
         x = images if per_member else images[:, None]  # (B, E or 1, 2, H, W)
         skip = (x[:, :, 0] * self.skip_w[:, 0, None, None]
                 + x[:, :, 1] * self.skip_w[:, 1, None, None]
                 + self.skip_b[:, None, None])
-        return h + skip  # (B, E, H, W)
+        if self.gate_channels:
+            return (h * self._gate(x)).sum(dim=2) + skip
+        return h[:, :, 0] + skip  # (B, E, H, W)
+
+    def _product(self, z: torch.Tensor, acts: torch.Tensor) -> torch.Tensor:
+        """Multiplicative join (E, B, out) of image features z (E, B, hidden) and commands."""
+        zm = torch.baddbmm(self.fm_b.unsqueeze(1), z, self.fm_w)
+        am = torch.baddbmm(self.fa_b.unsqueeze(1), acts, self.fa_w)
+        return torch.bmm(zm * am, self.fo_w)
+
+    def _gate(self, x: torch.Tensor) -> torch.Tensor:
+        """Per-pixel gate weights (B, E, K, H, W) from x (B, E or 1, 2, H, W)."""
+        B, Ex, _, H, W = x.shape
+        g = self._act(self.g1(x.reshape(B * Ex, 2, H, W))).reshape(B, Ex * self.gate_hidden, H, W)
+        w2 = self.g2_w
+        if Ex == 1:  # shared input: every member's output layer reads the same hidden maps
+            g = F.conv2d(g, w2, self.g2_b)
+        else:
+            g = F.conv2d(g, w2, self.g2_b, groups=Ex)
+        return g.reshape(B, self.n_members, -1, H, W)
 
     def _first_layer_per_member(self, images: torch.Tensor, w: torch.Tensor,
                                 b: torch.Tensor) -> torch.Tensor:
@@ -273,10 +331,14 @@ class EnsembleDynamics(nn.Module):
             h = act(F.conv2d(h, w[e], b[e], stride=st, padding=pd))
             feats.append(h)
         z = act(h.flatten(1) @ self.fc1_w[e] + self.fc1_b[e])
-        z = torch.cat([z, prev_action, action], dim=-1)
-        if self.joint_layers == 2:
-            z = act(z @ self.fcj_w[e] + self.fcj_b[e])
-        z = z @ self.fc2_w[e] + self.fc2_b[e]
+        acts = torch.cat([prev_action, action], dim=-1)
+        zc = torch.cat([z, acts], dim=-1)
+        h = zc @ self.fcj_w[e] + self.fcj_b[e] if self.joint_layers == 2 else \
+            zc @ self.fc2_w[e] + self.fc2_b[e]
+        if self.multiplicative:
+            h = h + ((z @ self.fm_w[e] + self.fm_b[e]) * (acts @ self.fa_w[e] + self.fa_b[e])) \
+                @ self.fo_w[e]
+        z = act(h) @ self.fc2_w[e] + self.fc2_b[e] if self.joint_layers == 2 else h
         h = z.reshape(images.shape[0], self.channels[-1], self.sizes[-1], self.sizes[-1])
         for j, (w, b) in enumerate(zip(self.dec_w, self.dec_b)):
             h = act(h + feats[-1 - j])
@@ -284,6 +346,11 @@ class EnsembleDynamics(nn.Module):
             out_pad = self.sizes[-2 - j] - ((h.shape[-1] - 1) * st - 2 * pd + k)
             h = F.conv_transpose2d(h, w[e], b[e], stride=st, padding=pd, output_padding=out_pad)
         skip = (images * self.skip_w[e].view(1, 2, 1, 1)).sum(1) + self.skip_b[e]
+        if self.gate_channels:
+            K = self.gate_channels
+            g = F.conv2d(act(self.g1(images)), self.g2_w[e * K:(e + 1) * K],
+                         self.g2_b[e * K:(e + 1) * K])
+            return (h * g).sum(1) + skip
         return h[:, 0] + skip
 
     def forward_loop(self, images: torch.Tensor, prev_action: torch.Tensor,
@@ -295,7 +362,8 @@ class EnsembleDynamics(nn.Module):
     def extra_repr(self) -> str:
         return (f"members={self.n_members}, image={self.image_size}, actions={self.action_dim}, "
                 f"channels={self.channels}, hidden={self.hidden}, sizes={self.sizes}, "
-                f"patch={self.patch}")
+                f"patch={self.patch}, joint_layers={self.joint_layers}, "
+                f"multiplicative={self.multiplicative}, gate_channels={self.gate_channels}")
 
 
 # ---------------------------------------------------------------------------------------- policy

@@ -7,7 +7,7 @@ import pytest
 import torch
 import torch.nn.functional as F
 
-from po4ncpa_agent.config import PO4NCPAConfig
+from po4ncpa_agent.config import PRESETS, PO4NCPAConfig
 from po4ncpa_agent.models import (EnsembleDynamics, Policy, patch_conv, relative_error,
                                   relative_loss)
 
@@ -131,6 +131,10 @@ def test_config_defaults_are_the_paper_values_and_typos_raise():
     with pytest.raises(Exception):
         cfg.ensemble_size = 3  # frozen
     assert PO4NCPAConfig.from_dict(cfg.to_dict()) == cfg
+    # the additions for short budgets are off in the paper's configuration
+    assert (cfg.disagreement_penalty, cfg.action_penalty, cfg.policy_start_recent) == (0, 0, None)
+    assert (cfg.dyn_multiplicative, cfg.dyn_gate_channels) == (False, 0)
+    assert PRESETS["paper"] == cfg and PRESETS["cpu-30min"] != cfg
     docs = PO4NCPAConfig.field_docs()
     assert set(docs) == set(cfg.to_dict()), "every field has a docstring"
     assert np.all([len(d) > 10 for d in docs.values()])
@@ -151,3 +155,40 @@ def test_per_member_inputs_match_shared_inputs(batch):
     torch.testing.assert_close(out[:, 0], shared[:, 0], rtol=1e-5, atol=1e-5)
     assert (out[:, 1] - shared[:, 1]).abs().max() > 1e-3
 
+
+
+@pytest.mark.parametrize("size", [33, 32])
+@pytest.mark.parametrize("joint_layers,multiplicative,gate", [(1, True, 0), (2, True, 0),
+                                                              (2, False, 4), (2, True, 4),
+                                                              (1, True, 3)])
+def test_action_join_and_gate_variants_batched_equals_loop(size, joint_layers, multiplicative,
+                                                           gate):
+    torch.manual_seed(0)
+    model = EnsembleDynamics(size, 7, n_members=3, channels=(4, 8), hidden=16,
+                             joint_layers=joint_layers, multiplicative=multiplicative,
+                             gate_channels=gate, gate_hidden=5)
+    if gate:  # open the gate (it starts closed) so that the decoder path is compared too
+        with torch.no_grad():
+            model.g2_w.normal_()
+            model.g2_b.normal_()
+    x, a, b = torch.randn(4, 2, size, size), torch.randn(4, 7), torch.randn(4, 7)
+    torch.testing.assert_close(model(x, a, b), model.forward_loop(x, a, b), rtol=1e-5, atol=1e-5)
+    xe, ae, be = torch.randn(4, 3, 2, size, size), torch.randn(4, 3, 7), torch.randn(4, 3, 7)
+    ref = torch.stack([model.forward_member(e, xe[:, e], ae[:, e], be[:, e]) for e in range(3)], 1)
+    torch.testing.assert_close(model(xe, ae, be), ref, rtol=1e-5, atol=1e-5)
+
+
+def test_gate_starts_closed_and_every_parameter_learns(batch):
+    images, prev, act = batch
+    model = EnsembleDynamics(33, N, n_members=2, channels=(8, 16), hidden=32, joint_layers=2,
+                             multiplicative=True, gate_channels=4)
+    # an untrained gated member predicts o_{t+1} = o_t: the skip alone
+    torch.testing.assert_close(model(images, prev, act), images[:, :1].expand(-1, 2, -1, -1))
+    with torch.no_grad():
+        model.g2_w.normal_()
+    images = images.clone().requires_grad_()
+    act = act.clone().requires_grad_()
+    model(images, prev, act).pow(2).sum().backward()
+    for name, p in model.named_parameters():
+        assert p.grad is not None and torch.isfinite(p.grad).all() and p.grad.abs().sum() > 0, name
+    assert images.grad.abs().sum() > 0 and act.grad.abs().sum() > 0
