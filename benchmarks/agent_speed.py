@@ -58,6 +58,8 @@ def main(argv: list[str] | None = None) -> int:
 
     if args.preset not in PRESETS:
         parser.error(f"--preset must be one of {sorted(PRESETS)}")
+    if args.checkpoint and args.set:
+        parser.error("--set applies to fresh agents; a --checkpoint brings its own config")
     changes = {}
     for item in args.set:
         key, sep, value = item.partition("=")
