@@ -249,3 +249,24 @@ def test_agent_speed_output_parsing():
     header, rows = parse_agent_speed_output(text)
     assert header.startswith("PO4NCPA speed")
     assert rows == [("policy forward, batch 1 (median)", "0.226 ms"), ("training episode: total", "1679 ms")]
+
+
+def test_sign_ambiguity_tables(tmp_path, capsys):
+    """The ceilings order as physics says, and the sign test's true rewards rank the commands."""
+    import ncpa_gym  # noqa: F401
+    from benchmarks.sign_ambiguity import main
+    from po4ncpa_agent import PO4NCPA, PO4NCPAConfig
+
+    agent = PO4NCPA("NCPA-StaticSI-v0", PO4NCPAConfig(ensemble_size=2, warmup_episodes=0), verbose=0)
+    agent.save(tmp_path / "fresh.pt", include_replay=False)
+    assert main(["--episodes", "3", "--checkpoint", str(tmp_path / "fresh.pt")]) == 0
+    lines = [line.split("|")[1:-1] for line in capsys.readouterr().out.splitlines()
+             if line.startswith("| ") and "%" in line]
+    strehl = {cells[0].strip(): float(cells[1].strip(" %")) for cells in lines if len(cells) == 2}
+    assert strehl["none (open loop)"] < strehl["odd orders"] < strehl["odd + order 2"]
+    assert strehl["odd + order 2"] < strehl["odd + orders 2, 4"] < strehl["all (fitting)"]
+    sign_rows = [cells for cells in lines if len(cells) == 7]
+    assert len(sign_rows) == 4
+    for cells in sign_rows:
+        plus, minus, zero = (float(v) for v in cells[3].split("/"))
+        assert plus > zero > minus  # correcting the even modes helps, doubling them hurts
