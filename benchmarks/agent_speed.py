@@ -18,13 +18,14 @@ Prints one table:
 from __future__ import annotations
 
 import argparse
-import json
 import platform
 import statistics
 import time
 
 import numpy as np
 import torch
+
+from benchmarks.config_args import add_config_arguments, config_from_args
 
 
 def _median_ms(fn, calls: int, warmup: int = 50) -> float:
@@ -46,40 +47,24 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--calls", type=int, default=2000, help="policy calls for the latency")
     parser.add_argument("--device", default="cpu")
     parser.add_argument("--checkpoint", help="time this agent's networks instead of fresh ones")
-    parser.add_argument("--preset", default="paper", help="PO4NCPA configuration preset")
-    parser.add_argument("--set", action="append", default=[], metavar="FIELD=VALUE",
-                        help="config override, VALUE in JSON (repeatable), e.g. dyn_hidden=256")
+    add_config_arguments(parser)
     args = parser.parse_args(argv)
 
     import gymnasium as gym
     import ncpa_gym  # noqa: F401
 
-    from po4ncpa_agent import PO4NCPA, PRESETS
+    from po4ncpa_agent import PO4NCPA
 
-    if args.preset not in PRESETS:
-        parser.error(f"--preset must be one of {sorted(PRESETS)}")
     if args.checkpoint and args.set:
         parser.error("--set applies to fresh agents; a --checkpoint brings its own config")
-    changes = {}
-    for item in args.set:
-        key, sep, value = item.partition("=")
-        if not sep:
-            parser.error(f"--set expects FIELD=VALUE, got {item!r}")
-        try:
-            changes[key] = json.loads(value)
-        except json.JSONDecodeError:
-            parser.error(f"--set {key}: {value!r} is not a JSON value")
+    cfg = None if args.checkpoint else config_from_args(parser, args, device=args.device,
+                                                        num_threads=args.threads)
     torch.set_num_threads(args.threads)
     env = gym.make(args.env)
     if args.checkpoint:
         agent = PO4NCPA.load(args.checkpoint, env=env, device=args.device, verbose=0)
         agent.config = agent.config.replace(num_threads=args.threads)
     else:
-        try:
-            cfg = PRESETS[args.preset].replace(device=args.device, num_threads=args.threads,
-                                               **changes)
-        except (TypeError, ValueError) as exc:
-            parser.error(str(exc))
         agent = PO4NCPA(env, cfg, verbose=0)
     cfg = agent.config
     rows: list[tuple[str, str]] = []

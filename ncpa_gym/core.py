@@ -262,6 +262,20 @@ class PhysicsCore:
         self._advance(sel, rngs)
         return -np.square(obs, dtype=np.float64).reshape(obs.shape[0], -1).sum(axis=1)
 
+    @property
+    def dm_modes_rad(self) -> np.ndarray:
+        """(K, N*N) phase in rad of 1 nm of each DM mode over the pupil grid (read-only view)."""
+        view = self._dm_modes.view()
+        view.flags.writeable = False
+        return view
+
+    @property
+    def screen_rad(self) -> np.ndarray:
+        """(B, N*N) NCPA phase in rad that the next observation sees (read-only view)."""
+        view = self._next_phase.view()
+        view.flags.writeable = False
+        return view
+
     def peek_next_ncpa_coeffs(self) -> np.ndarray:
         """NCPA DM-mode coefficients (nm) of the frame the next step will observe, (B, K)."""
         return self._next_coeffs.copy()
