@@ -45,6 +45,7 @@ class ExactOptics:
         self.z_max = torch.as_tensor(np.array(core.z_max), dtype=torch.float32)
         self.modes = torch.as_tensor(np.array(core.dm_modes_rad))  # (K, N*N)
         self.aperture = torch.as_tensor(optics.aperture.astype(np.float32))
+        self.aperture_norm = float((self.aperture ** 2).sum())
         self.m1, self.m2 = torch.as_tensor(optics.m1), torch.as_tensor(optics.m2)
         self.peak = float(optics.ideal_peak)
         self.ideal_image = torch.as_tensor(np.array(core.ideal_image))
@@ -70,7 +71,7 @@ class ExactOptics:
         if self.kind == "SI":
             image = psf
         elif self.kind == "PC":
-            alpha = (field @ self.aperture.to(field.dtype)) / float((self.aperture ** 2).sum())
+            alpha = (field @ self.aperture.to(field.dtype)) / self.aperture_norm
             coro = focal - alpha[:, None, None] * self.ideal_field
             image = (coro.real ** 2 + coro.imag ** 2) / self.peak
         else:
