@@ -32,7 +32,6 @@ layers, ``action_scale * tanh`` output of the N modal commands.
 
 from __future__ import annotations
 
-import math
 from typing import Callable, Sequence
 
 import torch
@@ -409,10 +408,3 @@ class Policy(nn.Module):
             h = self._act(fc(h))
         return self.action_scale * torch.tanh(self.out(h))
 
-
-def count_parameters(module: nn.Module) -> int:
-    return sum(p.numel() for p in module.parameters())
-
-
-def init_scale_check(module: nn.Module) -> float:  # pragma: no cover - debugging helper
-    return math.sqrt(sum(float(p.detach().pow(2).sum()) for p in module.parameters()))
