@@ -18,12 +18,11 @@ observation layout (``{"images": (2, H, W), "prev_action": (N,)}``) and such a r
 
 from __future__ import annotations
 
-import contextlib
 import math
 import time
 import warnings
 from pathlib import Path
-from typing import Any, Callable, Iterator
+from typing import Any, Callable
 
 import gymnasium as gym
 import numpy as np
@@ -31,7 +30,8 @@ import torch
 
 from .buffer import ReplayBuffer
 from .config import PO4NCPAConfig, resolve_device
-from .models import EnsembleDynamics, Policy, relative_loss
+from .models import EnsembleDynamics, Policy, frozen, relative_loss
+from .optics_model import OpticsDynamics, episode_offsets
 
 CHECKPOINT_FORMAT = "po4ncpa-checkpoint"
 CHECKPOINT_VERSION = 1
@@ -47,18 +47,6 @@ def _json_like(value: Any) -> bool:
     if isinstance(value, dict):
         return all(isinstance(k, str) and _json_like(v) for k, v in value.items())
     return False
-
-
-@contextlib.contextmanager
-def _frozen(module: torch.nn.Module) -> Iterator[None]:
-    """Disable parameter gradients of ``module`` (inputs still get theirs)."""
-    flags = [p.requires_grad for p in module.parameters()]
-    module.requires_grad_(False)
-    try:
-        yield
-    finally:
-        for p, f in zip(module.parameters(), flags):
-            p.requires_grad_(f)
 
 
 class PO4NCPA:
@@ -108,19 +96,27 @@ class PO4NCPA:
         torch.manual_seed(cfg.seed)
         self.rng = np.random.default_rng(cfg.seed)
         size = self.image_shape[0]
-        self.dynamics = EnsembleDynamics(size, self.action_dim, cfg.ensemble_size, cfg.dyn_channels,
-                                         cfg.dyn_hidden, cfg.activation, cfg.patch,
-                                         cfg.dyn_joint_layers, cfg.dyn_multiplicative,
-                                         cfg.dyn_gate_channels, cfg.dyn_gate_hidden
-                                         ).to(self.device)
+        self.optics = cfg.dynamics_model == "optics"
+        if self.optics:
+            # Built from the env's calibration; a predict-only load builds it from the checkpoint.
+            self.dynamics = (None if self.env is None else OpticsDynamics.from_env(
+                self.env, cfg.optics_extra_modes, iterations=cfg.optics_fit_iterations,
+                zonal_iterations=cfg.optics_zonal_iterations).to(self.device))
+        else:
+            self.dynamics = EnsembleDynamics(size, self.action_dim, cfg.ensemble_size,
+                                             cfg.dyn_channels, cfg.dyn_hidden, cfg.activation,
+                                             cfg.patch, cfg.dyn_joint_layers,
+                                             cfg.dyn_multiplicative, cfg.dyn_gate_channels,
+                                             cfg.dyn_gate_hidden).to(self.device)
         self.policy = Policy(size, self.action_dim, cfg.policy_channels, cfg.policy_hidden,
                              cfg.activation, cfg.action_scale, cfg.patch).to(self.device)
-        self.dynamics_optimizer = torch.optim.Adam(self.dynamics.parameters(), lr=cfg.lr_dynamics,
-                                                   weight_decay=cfg.weight_decay)
+        self.dynamics_optimizer = (None if self.dynamics is None else torch.optim.Adam(
+            self.dynamics.parameters(), lr=cfg.lr_dynamics, weight_decay=cfg.weight_decay))
         self.policy_optimizer = torch.optim.Adam(self.policy.parameters(), lr=cfg.lr_policy,
                                                  weight_decay=cfg.weight_decay)
+        latent_dim = self.dynamics.n_latent if self.optics and self.dynamics is not None else 0
         self.buffer = ReplayBuffer(self.image_shape, self.action_dim, cfg.ensemble_size,
-                                   cfg.buffer_capacity, cfg.bootstrap)
+                                   cfg.buffer_capacity, cfg.bootstrap, latent_dim)
         self.num_episodes = 0  # training episodes played (warm-up included)
         self.num_timesteps = 0
         self.schedule_total = 0  # episode count the flatten-DM schedule refers to
@@ -184,8 +180,14 @@ class PO4NCPA:
             self._flatten_option_ok = True
             return out
         except (TypeError, ValueError, KeyError) as exc:
-            warnings.warn(f"env does not accept reset(options={{'flatten_dm': False}}) ({exc}); "
-                          "every episode starts with a flat DM", stacklevel=2)
+            # A static env always starts flat; the default schedule is then moot, so only a
+            # fraction the user chose is worth a warning.
+            default = PO4NCPAConfig.__dataclass_fields__["flatten_dm_fraction"].default
+            if self.config.flatten_dm_fraction != default:
+                warnings.warn(f"flatten_dm_fraction={self.config.flatten_dm_fraction} asks for "
+                              f"continuing episodes, but the env does not accept "
+                              f"reset(options={{'flatten_dm': False}}) ({exc}); every episode "
+                              "starts with a flat DM", stacklevel=2)
             self._flatten_option_ok = False
             return self.env.reset(seed=seed)
 
@@ -265,6 +267,10 @@ class PO4NCPA:
 
                 dyn_loss = pol_loss = horizon = float("nan")
                 t_dyn = t_pol = 0.0
+                if self.optics:  # the optics model's state of the new episode (phase diversity)
+                    t0 = time.perf_counter()
+                    self.fit_episode_states(ep["steps"])
+                    t_dyn += time.perf_counter() - t0
                 if not warmup or cfg.train_during_warmup:
                     if self.num_episodes == cfg.warmup_episodes and cfg.dynamics_pretrain_iterations:
                         t0 = time.perf_counter()
@@ -348,10 +354,30 @@ class PO4NCPA:
                 "strehl_last": strehls[-1] if strehls else float("nan"),
                 "strehl_mean": float(np.mean(strehls)) if strehls else float("nan")}
 
+    def fit_episode_states(self, steps: int) -> None:
+        """Fit the optics model's state to the newest episode's frames o_0..o_J (J + 1 =
+        ``optics_fit_frames``), each at its known DM position, and store every transition's
+        latent z_t and DM position d_t (action units, clipped as the env clips its DM)."""
+        assert isinstance(self.dynamics, OpticsDynamics)
+        buf = self.buffer
+        idx = np.arange(len(buf) - steps, len(buf))
+        frame_ids = buf.index.data[idx]
+        frames = np.concatenate([buf.frames.data[frame_ids[:1, 1]], buf.frames.data[frame_ids[:, 2]]])
+        actions = torch.from_numpy(buf.action.data[idx]).to(self.device)
+        position = episode_offsets(actions)  # (T + 1, K): d_0 = 0 (static envs reset a flat DM)
+        j = min(self.config.optics_fit_frames, len(frames))
+        frames_t = torch.from_numpy(frames[:j]).to(self.device)
+        z0 = self.dynamics.infer(frames_t[None], position[None, :j])[0]
+        latent = z0[None] + self.dynamics.pad(position[:-1])
+        buf.set_latent(idx, latent.cpu().numpy(), position[:-1].cpu().numpy())
+
     def train_dynamics(self, iterations: int) -> float:
-        """``iterations`` Adam steps of every member on its bootstrap-weighted relative loss."""
+        """``iterations`` Adam steps of every member on its bootstrap-weighted relative loss
+        (optics model: of the calibration on the prediction error from the stored states)."""
         cfg = self.config
         losses = []
+        if self.optics:
+            return self._refine_optics(iterations)
         self.dynamics.train()
         for _ in range(iterations):
             batch = self.buffer.transitions(self.buffer.sample(cfg.batch_size, self.rng), self.device)
@@ -366,6 +392,39 @@ class PO4NCPA:
             self.dynamics_optimizer.step()
             losses.append(float(per_member.detach().mean()))
         return float(np.mean(losses)) if losses else float("nan")
+
+    def _refine_optics(self, iterations: int) -> float:
+        """Adam steps on the optics model's calibration: the observation error of o_t and
+        o_{t+1} rendered from the stored states z_t and z_t + (d_{t+1} - d_t)."""
+        assert isinstance(self.dynamics, OpticsDynamics)
+        losses = []
+        for _ in range(iterations):
+            idx = self.buffer.sample(self.config.batch_size, self.rng)
+            batch = self.buffer.transitions(idx, self.device)
+            z, d = self.buffer.model_states(idx, self.device)
+            step = torch.clamp(d + batch["action"], -1.0, 1.0) - d
+            frames = torch.stack([batch["images"][:, 0], batch["next_image"]], dim=1)
+            loss = self.dynamics.refine_loss(z, frames, torch.stack([torch.zeros_like(step), step], 1))
+            self.dynamics_optimizer.zero_grad(set_to_none=True)
+            loss.backward()
+            self.dynamics_optimizer.step()
+            losses.append(float(loss.detach()))
+        return float(np.mean(losses)) if losses else float("nan")
+
+    def _imagine_optics(self, images: torch.Tensor, prev_action: torch.Tensor, z: torch.Tensor,
+                        position: torch.Tensor, horizon: int) -> torch.Tensor:
+        """Imagined return with the optics model: the latent moves by the clipped DM step."""
+        assert self.reward_fn is not None and isinstance(self.dynamics, OpticsDynamics)
+        o_t, o_prev, a_prev = images[:, 0], images[:, 1], prev_action
+        ret = torch.zeros(images.shape[0], device=images.device)
+        for _ in range(horizon):
+            action = self.policy(torch.stack([o_t, o_prev], dim=1), a_prev)
+            new_position = torch.clamp(position + action, -1.0, 1.0)
+            z = z + self.dynamics.pad(new_position - position)
+            pred = self.dynamics.render(z)
+            ret = ret + self.reward_fn(pred) - self._effort(action)
+            o_prev, o_t, a_prev, position = o_t, pred, action, new_position
+        return ret
 
     def imagine(self, images: torch.Tensor, prev_action: torch.Tensor, horizon: int
                 ) -> torch.Tensor:
@@ -433,12 +492,17 @@ class PO4NCPA:
         """``iterations`` Adam steps of the policy on the model return (eq. 13)."""
         cfg = self.config
         losses, horizons = [], []
-        with _frozen(self.dynamics):
+        with frozen(self.dynamics):
             for _ in range(iterations):
                 idx = self.buffer.sample(cfg.batch_size, self.rng, cfg.policy_start_recent)
                 images, prev = self.buffer.states(idx, self.device)
                 horizon = int(self.rng.integers(cfg.horizon_min, cfg.horizon_max + 1))
-                loss = -self.imagine(images, prev, horizon).mean()
+                if self.optics:
+                    z, position = self.buffer.model_states(idx, self.device)
+                    ret = self._imagine_optics(images, prev, z, position, horizon)
+                else:
+                    ret = self.imagine(images, prev, horizon)
+                loss = -ret.mean()
                 self.policy_optimizer.zero_grad(set_to_none=True)
                 loss.backward()
                 if cfg.grad_clip_policy is not None:
@@ -524,7 +588,9 @@ class PO4NCPA:
             "action_high": torch.from_numpy(self.action_high.copy()),
             "env_id": self.env_id, "env_kwargs": self.env_kwargs,
             "policy": sd(self.policy),
-            "dynamics": sd(self.dynamics) if include_dynamics else None,
+            "dynamics": sd(self.dynamics) if include_dynamics and self.dynamics is not None else None,
+            "dynamics_meta": ({"coronagraph": self.dynamics.coronagraph}
+                              if isinstance(self.dynamics, OpticsDynamics) else None),
             "counters": {"num_episodes": self.num_episodes, "num_timesteps": self.num_timesteps,
                          "schedule_total": self.schedule_total,
                          "flatten_option_ok": self._flatten_option_ok},
@@ -581,7 +647,15 @@ class PO4NCPA:
 
         agent.policy.load_state_dict(fp32(data["policy"]))
         if data["dynamics"] is not None:
-            agent.dynamics.load_state_dict(fp32(data["dynamics"]))
+            state = fp32(data["dynamics"])
+            if agent.optics and agent.dynamics is None:
+                agent.dynamics = OpticsDynamics.from_state_dict(
+                    state, data["dynamics_meta"]["coronagraph"],
+                    iterations=cfg.optics_fit_iterations,
+                    zonal_iterations=cfg.optics_zonal_iterations).to(agent.device)
+                agent.dynamics_optimizer = torch.optim.Adam(
+                    agent.dynamics.parameters(), lr=cfg.lr_dynamics, weight_decay=cfg.weight_decay)
+            agent.dynamics.load_state_dict(state)
         if data["optimizers"] is not None:
             agent.dynamics_optimizer.load_state_dict(data["optimizers"]["dynamics"])
             agent.policy_optimizer.load_state_dict(data["optimizers"]["policy"])

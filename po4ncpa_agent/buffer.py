@@ -48,7 +48,7 @@ class ReplayBuffer:
     """Transitions ((o_t, o_{t-1}, a_{t-1}), a_t, o_{t+1}) with per-member bootstrap weights."""
 
     def __init__(self, image_shape: tuple[int, int], action_dim: int, n_members: int,
-                 capacity: int | None = None, bootstrap: bool = True):
+                 capacity: int | None = None, bootstrap: bool = True, latent_dim: int = 0):
         self.image_shape = tuple(int(s) for s in image_shape)
         self.action_dim = int(action_dim)
         self.n_members = int(n_members)
@@ -60,6 +60,11 @@ class ReplayBuffer:
         self.prev_action = _Grow((self.action_dim,), np.float32)
         self.action = _Grow((self.action_dim,), np.float32)
         self.weights = _Grow((self.n_members,), np.uint8)
+        # Optional per-transition model state (the optics model's fitted latent z_t, and the DM
+        # position d_t in action units), written by the agent after each episode.
+        self.latent_dim = int(latent_dim)
+        self.latent = _Grow((self.latent_dim,), np.float32)
+        self.position = _Grow((self.action_dim if self.latent_dim else 0,), np.float32)
         self.num_episodes = 0
 
     def __len__(self) -> int:
@@ -91,6 +96,9 @@ class ReplayBuffer:
         else:
             w = np.ones((T, self.n_members), np.uint8)
         self.weights.extend(w)
+        if self.latent_dim:
+            self.latent.extend(np.zeros((T, self.latent_dim), np.float32))
+            self.position.extend(np.zeros((T, self.action_dim), np.float32))
         self.num_episodes += 1
         if self.capacity is not None and len(self) > self.capacity * 1.1:
             self._drop_oldest(len(self) - self.capacity)
@@ -104,6 +112,9 @@ class ReplayBuffer:
         self.prev_action.set(self.prev_action.view()[keep])
         self.action.set(self.action.view()[keep])
         self.weights.set(self.weights.view()[keep])
+        if self.latent_dim:
+            self.latent.set(self.latent.view()[keep])
+            self.position.set(self.position.view()[keep])
 
     # ------------------------------------------------------------------------------- sampling
     def sample(self, batch_size: int, rng: np.random.Generator, recent: int | None = None
@@ -137,6 +148,16 @@ class ReplayBuffer:
             "weights": torch.from_numpy(self.weights.data[idx].astype(np.float32)).to(device),
         }
 
+    def set_latent(self, idx: np.ndarray, latent: np.ndarray, position: np.ndarray) -> None:
+        self.latent.data[idx] = latent
+        self.position.data[idx] = position
+
+    def model_states(self, idx: np.ndarray, device: torch.device | str = "cpu"
+                     ) -> tuple[torch.Tensor, torch.Tensor]:
+        """The stored model latents z_t and DM positions d_t of the transitions ``idx``."""
+        return (torch.from_numpy(self.latent.data[idx]).to(device),
+                torch.from_numpy(self.position.data[idx]).to(device))
+
     # ------------------------------------------------------------------------------- persistence
     def state_dict(self) -> dict[str, Any]:
         """Plain tensors and ints (loadable with ``torch.load(weights_only=True)``)."""
@@ -149,20 +170,27 @@ class ReplayBuffer:
             "prev_action": torch.from_numpy(self.prev_action.view().copy()),
             "action": torch.from_numpy(self.action.view().copy()),
             "weights": torch.from_numpy(self.weights.view().copy()),
+            "latent_dim": self.latent_dim,
+            "latent": torch.from_numpy(self.latent.view().copy()),
+            "position": torch.from_numpy(self.position.view().copy()),
         }
 
     @classmethod
     def from_state_dict(cls, state: dict[str, Any]) -> "ReplayBuffer":
         buf = cls(tuple(state["image_shape"]), state["action_dim"], state["n_members"],
-                  state["capacity"], state["bootstrap"])
+                  state["capacity"], state["bootstrap"], state.get("latent_dim", 0))
         buf.frames.set(state["frames"].numpy())
         buf.index.set(state["index"].numpy())
         buf.prev_action.set(state["prev_action"].numpy())
         buf.action.set(state["action"].numpy())
         buf.weights.set(state["weights"].numpy())
+        if buf.latent_dim:
+            buf.latent.set(state["latent"].numpy())
+            buf.position.set(state["position"].numpy())
         buf.num_episodes = int(state["num_episodes"])
         return buf
 
     def nbytes(self) -> int:
         return sum(a.view().nbytes for a in (self.frames, self.index, self.prev_action,
-                                              self.action, self.weights))
+                                              self.action, self.weights, self.latent,
+                                              self.position))

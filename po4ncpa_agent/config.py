@@ -110,6 +110,29 @@ class PO4NCPAConfig:
     multiplicities) of the collected transitions, as in the paper."""
 
     # ------------------------------------------------------------------ networks
+    dynamics_model: str = "ensemble"
+    """"ensemble": the paper's CNN ensemble (the fields ``dyn_*``, ``ensemble_size``).
+    "optics" (beyond the paper; SI and PC static envs): ``optics_model.OpticsDynamics``, images
+    from a latent modal phase through Fourier optics started at the bench calibration, the state
+    of every stored episode fitted to its frames (sequential phase diversity), the calibration
+    refined by ``dynamics_iterations`` Adam steps per episode at ``lr_dynamics``."""
+
+    optics_extra_modes: int = 50
+    """``dynamics_model="optics"``: latent Zernike modes beyond the DM's (the uncorrectable
+    aberration the images still show)."""
+
+    optics_fit_iterations: int = 10
+    """``dynamics_model="optics"``: Gauss-Newton iterations per state fit (run twice: from zero
+    and from the twin of the first solution, the lower cost wins)."""
+
+    optics_zonal_iterations: int = 0
+    """``dynamics_model="optics"``: L-BFGS iterations of a second fit stage that adds a zonal
+    pupil phase map to the latent (the high-order speckle no mode holds, which the cube-root
+    observation magnifies); 0 = modal latent only."""
+
+    optics_fit_frames: int = 12
+    """``dynamics_model="optics"``: frames o_0.. of an episode its state is fitted to."""
+
     dyn_channels: tuple[int, ...] = (8, 16)
     """Channels of the dynamics encoder convolutions (a ``patch`` x ``patch`` stride-``patch``
     convolution, then 3x3 stride-2 ones); the decoder mirrors them with additive skips."""
@@ -206,6 +229,12 @@ class PO4NCPAConfig:
         need(self.activation in ("relu", "elu", "silu", "leaky_relu", "tanh"),
              f"unknown activation {self.activation!r}")
         need(self.patch >= 1, "patch must be >= 1")
+        need(self.dynamics_model in ("ensemble", "optics"),
+             f"dynamics_model must be 'ensemble' or 'optics', got {self.dynamics_model!r}")
+        need(self.optics_extra_modes >= 0, "optics_extra_modes must be >= 0")
+        need(self.optics_fit_iterations >= 1, "optics_fit_iterations must be >= 1")
+        need(self.optics_fit_frames >= 2, "optics_fit_frames must be >= 2")
+        need(self.optics_zonal_iterations >= 0, "optics_zonal_iterations must be >= 0")
         need(self.dyn_joint_layers in (1, 2), "dyn_joint_layers must be 1 or 2")
         need(self.dyn_gate_channels >= 0, "dyn_gate_channels must be >= 0")
         need(self.dyn_gate_hidden >= 1, "dyn_gate_hidden must be >= 1")
@@ -270,9 +299,17 @@ PRESETS: dict[str, PO4NCPAConfig] = {
                                dynamics_iterations=12, lr_dynamics=2e-3, lr_policy=3e-4,
                                dyn_joint_layers=2, disagreement_penalty=30.0,
                                action_penalty=0.2, policy_start_recent=2000),
+    # beyond the paper: the optics-structured model (one model, no bootstrap), a short random
+    # warm-up for diversity, more and faster policy steps (lr as in the exact-model benchmark),
+    # a gentle refinement of the calibration.
+    "optics": PO4NCPAConfig(dynamics_model="optics", ensemble_size=1, bootstrap=False,
+                            warmup_episodes=20, dynamics_iterations=1, lr_dynamics=3e-5,
+                            policy_iterations=10, lr_policy=1e-3, policy_start_recent=2000,
+                            optics_zonal_iterations=100),
 }
-"""Named configurations: ``"paper"`` (Table 1, the defaults) and ``"cpu-30min"`` (a short CPU
-budget); ``PRESETS[name].replace(...)`` changes single values."""
+"""Named configurations: ``"paper"`` (Table 1, the defaults), ``"cpu-30min"`` (a short CPU
+budget) and ``"optics"`` (the optics-structured model, beyond the paper);
+``PRESETS[name].replace(...)`` changes single values."""
 
 
 def resolve_device(device: str) -> str:

@@ -32,7 +32,8 @@ layers, ``action_scale * tanh`` output of the N modal commands.
 
 from __future__ import annotations
 
-from typing import Callable, Sequence
+import contextlib
+from typing import Callable, Iterator, Sequence
 
 import torch
 import torch.nn.functional as F
@@ -408,3 +409,14 @@ class Policy(nn.Module):
             h = self._act(fc(h))
         return self.action_scale * torch.tanh(self.out(h))
 
+
+@contextlib.contextmanager
+def frozen(module: nn.Module) -> Iterator[None]:
+    """Disable parameter gradients of ``module`` (inputs still get theirs)."""
+    flags = [p.requires_grad for p in module.parameters()]
+    module.requires_grad_(False)
+    try:
+        yield
+    finally:
+        for p, f in zip(module.parameters(), flags):
+            p.requires_grad_(f)

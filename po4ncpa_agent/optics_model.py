@@ -1,0 +1,340 @@
+"""An optics-structured dynamics model: ``dynamics_model="optics"`` (an option beyond the paper).
+
+The paper's dynamics model is a CNN ensemble (``models.EnsembleDynamics``). This one has the
+structure of the instrument instead: the image is the squared modulus of a Fourier transform of
+the pupil field ``A exp(i phi)`` (through a perfect coronagraph on PC envs), with the residual
+phase ``phi = sum_k z_k B_k`` carried by a latent modal state ``z``. A command moves the state
+exactly, ``z_{t+1} = z_t + a_t`` on the commanded modes, so the model is non-linear in the
+command to all orders (EFC's linear field response is its first-order term).
+
+What it learns and what it is given:
+
+- **Given (the bench calibration)**: the focal sampling (pixels per lambda/D and field of view,
+  as Fourier matrices), the starting values of the pupil amplitude ``A`` and of the phase maps of
+  the commanded modes (the DM's calibrated mode maps times its stroke), and ``M`` extra Zernike
+  maps beyond the DM for the aberration the DM cannot reach. This is the same knowledge the
+  classical focal-plane methods use.
+- **Learned from the recorded transitions**: ``A`` and every map, refined by Adam on the
+  prediction error (:meth:`refine_loss`).
+- **Inferred, not encoded**: the state ``z`` of a transition is the damped Gauss-Newton
+  least-squares fit of the model's images to the observed frames, each frame offset by the known
+  command history (:meth:`infer`). With two frames and the command between them this is
+  sequential phase diversity: a single frame cannot tell a phase from its twin (even part
+  negated), the pair can, which is how the model knows the sign of the even modes.
+
+The model has no reward of its own; the agent scores its images with ``env.reward_fn``.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import torch
+from torch import nn
+
+from .models import frozen
+
+__all__ = ["OpticsDynamics", "cube_root", "episode_offsets"]
+
+
+def cube_root(x: torch.Tensor) -> torch.Tensor:
+    """``sign(x) (|x| + 1e-9)^(1/3)``: the observation transform with a finite gradient at 0."""
+    return torch.sign(x) * (x.abs() + 1e-9) ** (1.0 / 3.0)
+
+
+class OpticsDynamics(nn.Module):
+    """Images from a latent modal phase; the state fitted to frames by Gauss-Newton.
+
+    Parameters
+    ----------
+    aperture:
+        (n, n) starting pupil amplitude.
+    command_maps:
+        (K, n, n) starting phase (rad) of a unit action on each commanded mode.
+    extra_maps:
+        (M, n, n) starting phase maps of the uncommanded latent modes (may be empty).
+    m1, m2:
+        Fourier matrices, focal field ``F = m1 @ E @ m2`` for a pupil field E (n, n).
+    coronagraph:
+        ``"none"`` (standard imaging) or ``"perfect"`` (the field's projection on the unaberrated
+        pupil field is removed before imaging).
+    iterations:
+        Gauss-Newton iterations of :meth:`infer` from a zero state.
+    ridge:
+        Tikhonov weight on ``z`` in the fit, relative to the mean curvature.
+    """
+
+    CORONAGRAPHS = ("none", "perfect")
+
+    def __init__(self, aperture: torch.Tensor, command_maps: torch.Tensor,
+                 extra_maps: torch.Tensor, m1: torch.Tensor, m2: torch.Tensor,
+                 coronagraph: str = "none", iterations: int = 8, ridge: float = 1e-4,
+                 floor: float = 1e-3, zonal_iterations: int = 0):
+        super().__init__()
+        if coronagraph not in self.CORONAGRAPHS:
+            raise ValueError(f"coronagraph must be one of {self.CORONAGRAPHS}, got {coronagraph!r}")
+        n = aperture.shape[-1]
+        if command_maps.shape[1:] != (n, n) or extra_maps.shape[1:] != (n, n):
+            raise ValueError("the maps must have the aperture's (n, n) shape")
+        if iterations < 1:
+            raise ValueError("iterations must be >= 1")
+        self.coronagraph = coronagraph
+        self.iterations = int(iterations)
+        self.ridge = float(ridge)
+        self.floor = float(floor)
+        self.n_commands = int(command_maps.shape[0])
+        self.n_extra = int(extra_maps.shape[0])
+        self.n_modal = self.n_commands + self.n_extra
+        self.zonal_iterations = int(zonal_iterations)
+        self.n_pixels = n * n if self.zonal_iterations else 0
+        self.amplitude = nn.Parameter(aperture.float().clone())
+        self.command_maps = nn.Parameter(command_maps.float().clone())
+        self.extra_maps = nn.Parameter(extra_maps.float().clone())
+        self.register_buffer("m1", m1.to(torch.complex64).clone())
+        self.register_buffer("m2", m2.to(torch.complex64).clone())
+
+    @property
+    def n_latent(self) -> int:
+        """Modal coefficients, then (with ``zonal_iterations``) a pupil phase map of n*n pixels."""
+        return self.n_modal + self.n_pixels
+
+    @property
+    def n_members(self) -> int:
+        return 1
+
+    # ------------------------------------------------------------------------------- building
+    @classmethod
+    def from_env(cls, env, extra_modes: int = 50, **kwargs) -> "OpticsDynamics":
+        """The model started at the calibration of an ``ncpa_gym`` env (SI or PC).
+
+        Reads what a bench has calibrated: the pupil amplitude, the DM mode maps and stroke, the
+        focal sampling and the kind of coronagraph; never the aberration.
+        """
+        core = getattr(env.unwrapped, "core", None)
+        if core is None:
+            raise ValueError("the optics model needs an ncpa_gym env (env.unwrapped.core)")
+        kind = core.optics.focal_type
+        if kind not in ("SI", "PC"):
+            raise ValueError(f"the optics model supports standard imaging and the perfect "
+                             f"coronagraph (SI, PC envs), not {kind}")
+        if core.config.dynamic:
+            raise ValueError("the optics model's state is static within an episode: use a static env")
+        if extra_modes < 0:
+            raise ValueError("extra_modes must be >= 0")
+        from ncpa_gym.optics import make_pupil_grid, zernike_modes
+
+        cfg, n = core.config, core.config.pupil_pixels
+        aperture = torch.as_tensor(core.optics.aperture, dtype=torch.float32).reshape(n, n)
+        # phase = screen - dm @ modes and dm += a * z_max: a unit action adds -z_max * mode.
+        modes = torch.as_tensor(np.array(core.dm_modes_rad), dtype=torch.float32)
+        z_max = torch.as_tensor(np.array(core.z_max), dtype=torch.float32)
+        command_maps = (-z_max[:, None] * modes).reshape(-1, n, n)
+        # Extra maps at 10 mrad RMS per unit, the scale of the fitting error's coefficients.
+        extra = (zernike_modes(make_pupil_grid(n), cfg.first_noll + cfg.num_modes, extra_modes)
+                 if extra_modes else np.zeros((0, n * n)))
+        extra_maps = torch.as_tensor(0.01 * extra, dtype=torch.float32).reshape(-1, n, n)
+        return cls(aperture, command_maps, extra_maps, torch.as_tensor(core.optics.m1),
+                   torch.as_tensor(core.optics.m2),
+                   coronagraph="none" if kind == "SI" else "perfect", **kwargs)
+
+    @classmethod
+    def from_state_dict(cls, state: dict[str, torch.Tensor], coronagraph: str, **kwargs
+                        ) -> "OpticsDynamics":
+        """A model with the shapes and values of a saved ``state_dict`` (no env needed)."""
+        return cls(state["amplitude"], state["command_maps"], state["extra_maps"], state["m1"],
+                   state["m2"], coronagraph=coronagraph, **kwargs)
+
+    # ------------------------------------------------------------------------------- imaging
+    def _focal(self, field: torch.Tensor) -> torch.Tensor:
+        return self.m1 @ field @ self.m2
+
+    def _ideal(self) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """Unaberrated focal field, its peak intensity and the ideal image of this path."""
+        field = self.amplitude.to(torch.complex64)
+        focal = self._focal(field)
+        peak = (focal.real ** 2 + focal.imag ** 2).max()
+        if self.coronagraph == "none":
+            ideal_image = (focal.real ** 2 + focal.imag ** 2) / peak
+        else:
+            ideal_image = torch.zeros_like(peak).expand(focal.shape)
+        return focal, peak, ideal_image
+
+    def phase(self, z: torch.Tensor) -> torch.Tensor:
+        """Pupil phase (..., n, n) of latent states z (..., K + M [+ n*n]): the modal part, plus
+        the zonal map where z has one."""
+        k, p = self.n_commands, self.n_modal
+        out = torch.einsum("...k,kij->...ij", z[..., :k], self.command_maps)
+        if self.n_extra:
+            out = out + torch.einsum("...k,kij->...ij", z[..., k:p], self.extra_maps)
+        if z.shape[-1] > p:
+            out = out + z[..., p:].reshape(out.shape)
+        return out
+
+    def _image_parts(self, phase: torch.Tensor, ideal=None):
+        """(pupil field, focal field after the coronagraph, image / peak, ideal parts)."""
+        ideal_focal, peak, ideal_image = self._ideal() if ideal is None else ideal
+        field = torch.polar(self.amplitude.expand_as(phase), phase)
+        focal = self._focal(field)
+        if self.coronagraph == "perfect":
+            amp = self.amplitude.to(field.dtype)
+            alpha = (field * amp).sum(dim=(-2, -1)) / (amp.real ** 2).sum()
+            focal = focal - alpha[..., None, None] * ideal_focal
+        image = (focal.real ** 2 + focal.imag ** 2) / peak
+        return field, focal, image, (ideal_focal, peak, ideal_image)
+
+    def image(self, z: torch.Tensor) -> torch.Tensor:
+        """Normalised image (..., m, m) of latent states z, minus nothing (intensity)."""
+        return self._image_parts(self.phase(z))[2]
+
+    def render(self, z: torch.Tensor) -> torch.Tensor:
+        """Observation ``cbrt(image - ideal image)`` (..., m, m) of latent states z."""
+        _, _, image, (_, _, ideal_image) = self._image_parts(self.phase(z))
+        return cube_root(image - ideal_image)
+
+    def intensity(self, observation: torch.Tensor) -> torch.Tensor:
+        """Invert the observation transform: ``o^3 + ideal image``."""
+        return observation ** 3 + self._ideal()[2]
+
+    def pad(self, commands: torch.Tensor, size: int | None = None) -> torch.Tensor:
+        """Commands (..., K) as latent offsets (..., size) (zero beyond the commanded modes;
+        ``size`` defaults to the whole latent)."""
+        size = self.n_latent if size is None else size
+        return torch.nn.functional.pad(commands, (0, size - self.n_commands))
+
+    # ------------------------------------------------------------------------------- inference
+    def _jacobian(self, z: torch.Tensor, ideal) -> tuple[torch.Tensor, torch.Tensor]:
+        """Images (B, J, m*m) and their Jacobian (B, J, m*m, P) at latent states z (B, J, P)."""
+        maps = torch.cat([self.command_maps, self.extra_maps], dim=0)  # (P, n, n)
+        field, focal, image, (ideal_focal, peak, _) = self._image_parts(self.phase(z), ideal)
+        d_field = (1j * field).unsqueeze(2) * maps.to(field.dtype)  # (B, J, P, n, n)
+        d_focal = self._focal(d_field)
+        if self.coronagraph == "perfect":
+            amp = self.amplitude.to(field.dtype)
+            d_alpha = (d_field * amp).sum(dim=(-2, -1)) / (amp.real ** 2).sum()
+            d_focal = d_focal - d_alpha[..., None, None] * ideal_focal
+        jac = 2 * (focal.conj().unsqueeze(2) * d_focal).real / peak  # (B, J, P, m, m)
+        b, j = z.shape[:2]
+        return image.reshape(b, j, -1), jac.reshape(b, j, self.n_modal, -1).transpose(-1, -2)
+
+    def twin_matrix(self) -> torch.Tensor:
+        """(P, P) map of a latent state to its twin's, the phase ``-phi(-x)`` (even part negated):
+        the state a single frame of a symmetric pupil cannot tell from it."""
+        maps = torch.cat([self.command_maps, self.extra_maps], dim=0).detach()
+        twin = -maps.flip(-1, -2)
+        return torch.linalg.lstsq(maps.flatten(1).T, twin.flatten(1).T).solution.T
+
+    @torch.no_grad()
+    def infer(self, frames: torch.Tensor, offsets: torch.Tensor, z0: torch.Tensor | None = None,
+              iterations: int | None = None, twin_restart: bool = True, chunk: int = 16
+              ) -> torch.Tensor:
+        """Latent state z (B, K + M) whose images best fit observed frames.
+
+        ``frames`` (B, J, m, m) are observations; frame j is modelled as the image of
+        ``z + offsets[:, j]`` (``offsets`` (B, J, K), in action units: the known command history
+        relative to the state being fitted). Damped Gauss-Newton on the intensity residual
+        (Poisson-like weights) from ``z0`` (default zero), the damping adapted per sample; with
+        ``twin_restart`` a second fit starts from the twin of the first solution and the lower
+        cost wins (the twin is a local minimum whenever the diversity is weak).
+        """
+        if frames.dim() != 4 or offsets.dim() != 3 or offsets.shape[:2] != frames.shape[:2]:
+            raise ValueError(f"frames (B, J, m, m) and offsets (B, J, K) expected, got "
+                             f"{tuple(frames.shape)} and {tuple(offsets.shape)}")
+        iterations = self.iterations if iterations is None else int(iterations)
+        twin = self.twin_matrix() if twin_restart else None
+        out = []
+        for s in range(0, frames.shape[0], chunk):
+            f, o = frames[s: s + chunk], offsets[s: s + chunk]
+            z, cost = self._gauss_newton(f, o, None if z0 is None else z0[s: s + chunk], iterations)
+            if twin is not None:
+                z2, cost2 = self._gauss_newton(f, o, z @ twin.T, iterations)
+                z = torch.where((cost2 < cost)[:, None], z2, z)
+            if self.zonal_iterations:
+                z = self._zonal(f, o, z)
+            out.append(z)
+        return torch.cat(out, dim=0)
+
+    def _zonal(self, frames, offsets, z):
+        """Second stage: the modal state and a pupil phase map (what no mode of the basis holds:
+        the high-order speckle the cube-root observation magnifies) fitted jointly by L-BFGS to
+        the observations themselves, from the Gauss-Newton solution."""
+        mask = (self.amplitude.detach() > 0).to(z.dtype).flatten()
+        x = torch.cat([z, torch.zeros(z.shape[0], self.n_pixels, dtype=z.dtype,
+                                      device=z.device)], dim=1).requires_grad_(True)
+        off = self.pad(offsets)
+        optimizer = torch.optim.LBFGS([x], lr=1.0, max_iter=self.zonal_iterations,
+                                      history_size=20, line_search_fn="strong_wolfe")
+
+        def closure():
+            optimizer.zero_grad()
+            zonal = x[:, self.n_modal:] * mask
+            latent = torch.cat([x[:, :self.n_modal], zonal], dim=1)
+            loss = ((self.render(latent[:, None] + off) - frames) ** 2).sum()
+            loss.backward()
+            return loss
+
+        with torch.enable_grad(), frozen(self):
+            optimizer.step(closure)
+        x = x.detach()
+        return torch.cat([x[:, :self.n_modal], x[:, self.n_modal:] * mask], dim=1)
+
+    def _gauss_newton(self, frames, offsets, z, iterations):
+        ideal = self._ideal()
+        target = (frames ** 3 + ideal[2]).flatten(2)  # (B, J, m*m)
+        # Poisson-like weights: the faint halo, where the high-order modes show, counts too.
+        weight = (target.clamp_min(0) + self.floor).rsqrt()
+        off = self.pad(offsets, self.n_modal)
+        b, p = frames.shape[0], self.n_modal
+        z = torch.zeros(b, p, dtype=frames.dtype, device=frames.device) if z is None else z.clone()
+        damping = torch.full((b,), 1e-3, dtype=frames.dtype, device=frames.device)
+        eye = torch.eye(p, dtype=frames.dtype, device=frames.device)
+
+        def cost(z):
+            image = self._image_parts(self.phase(z[:, None] + off), ideal)[2].flatten(2)
+            return (((image - target) * weight) ** 2).sum(dim=(1, 2))
+
+        current = cost(z)
+        for _ in range(iterations):
+            image, jac = self._jacobian(z[:, None] + off, ideal)
+            residual = ((image - target) * weight).flatten(1)  # (B, J*m*m)
+            jac = (jac * weight[..., None]).flatten(1, 2)  # (B, J*m*m, P)
+            jtj = jac.transpose(1, 2) @ jac
+            grad = (jac.transpose(1, 2) @ residual[..., None])[..., 0]
+            scale = jtj.diagonal(dim1=1, dim2=2).mean(dim=1).clamp_min(1e-12)
+            lhs = jtj + (damping * scale)[:, None, None] * eye + (self.ridge * scale)[:, None, None] * eye
+            step = torch.linalg.solve(lhs, -(grad + self.ridge * scale[:, None] * z))
+            trial = z + step
+            new = cost(trial)
+            better = new <= current
+            z = torch.where(better[:, None], trial, z)
+            current = torch.where(better, new, current)
+            damping = torch.where(better, damping / 3, damping * 10).clamp(1e-6, 1e6)
+        return z, current
+
+    # ------------------------------------------------------------------------------- as a model
+    def forward(self, images: torch.Tensor, prev_action: torch.Tensor, action: torch.Tensor
+                ) -> torch.Tensor:
+        """o_{t+1} (B, 1, m, m) from ``images`` (B, 2, m, m) = (o_t, o_{t-1}), a_{t-1} and a_t:
+        the EnsembleDynamics signature, an ensemble of one. The state is fitted to the two frames
+        (frame t-1 sits at ``-a_{t-1}`` from it); gradients flow through the command only."""
+        offsets = torch.stack([torch.zeros_like(prev_action), -prev_action], dim=1)
+        z = self.infer(images.detach(), offsets.detach())
+        return self.render(z + self.pad(action)).unsqueeze(1)
+
+    def refine_loss(self, z: torch.Tensor, frames: torch.Tensor, offsets: torch.Tensor
+                    ) -> torch.Tensor:
+        """Mean squared observation error of frames (B, J, m, m) rendered from fitted states z
+        (B, P) at ``offsets`` (B, J, K): the loss that refines the calibration (z held fixed)."""
+        pred = self.render(z.detach()[:, None] + self.pad(offsets))
+        return ((pred - frames) ** 2).mean()
+
+
+def episode_offsets(actions: torch.Tensor, limit: float = 1.0) -> torch.Tensor:
+    """Latent offsets (T + 1, K) of the frames o_0..o_T of an episode started on a flat DM,
+    relative to the state of o_0: the cumulative DM position in action units, clipped at
+    ``+-limit`` per step as the env clips its DM (``actions`` (T, K) as applied)."""
+    position = torch.zeros(actions.shape[-1], dtype=actions.dtype, device=actions.device)
+    out = [position]
+    for a in actions:
+        position = torch.clamp(position + a, -limit, limit)
+        out.append(position)
+    return torch.stack(out)
+

@@ -1,0 +1,131 @@
+"""The optics-structured dynamics model: its images against the env's, the even-mode sign from
+sequential diversity, and the agent training with it."""
+
+from __future__ import annotations
+
+import gymnasium as gym
+import numpy as np
+import pytest
+import torch
+
+import ncpa_gym  # noqa: F401  (registers the envs)
+from po4ncpa_agent import PO4NCPA, PRESETS
+from po4ncpa_agent.optics_model import OpticsDynamics, episode_offsets
+
+torch.set_num_threads(1)
+
+
+def _true_latent(model: OpticsDynamics, env, zonal: bool) -> torch.Tensor:
+    """The state of the env's last frame: DM position on the modes (phase = screen - dm @ modes,
+    a unit action adds -z_max * mode) and the whole screen as the zonal map."""
+    core = env.unwrapped.core
+    z = torch.zeros(model.n_latent)
+    z[: model.n_commands] = torch.as_tensor(core.dm[0] / core.z_max, dtype=torch.float32)
+    if zonal:
+        z[model.n_modal:] = torch.as_tensor(np.array(core.screen_rad[0]))
+    return z
+
+
+@pytest.mark.parametrize("env_id", ["NCPA-StaticSI-v0", "NCPA-StaticPC-v0"])
+def test_images_match_the_env(env_id):
+    env = gym.make(env_id)
+    model = OpticsDynamics.from_env(env, zonal_iterations=1)
+    obs, _ = env.reset(seed=4)
+    action = np.random.default_rng(0).normal(0, 0.1, env.action_space.shape).astype(np.float32)
+    obs, *_ = env.step(action)
+    with torch.no_grad():
+        rendered = model.render(_true_latent(model, env, zonal=True)[None])[0].numpy()
+    np.testing.assert_allclose(rendered, obs["images"][0], atol=2e-3)
+    # without the high-order part the core is still right, the faint halo is not
+    with torch.no_grad():
+        modal = model.render(_true_latent(model, env, zonal=False)[None])[0].numpy()
+    assert np.abs(modal - obs["images"][0]).max() > 10 * np.abs(rendered - obs["images"][0]).max()
+
+
+def _defocus_episode(env, amplitude: float, diversity: np.ndarray):
+    """Frames of a pure defocus aberration of known sign: (o_0, o_1) after one command."""
+    u = env.unwrapped
+    obs, _ = env.reset(seed=0)
+    core = u.core
+    modes = np.array(core.dm_modes_rad)
+    core._next_phase[0] = amplitude * core.z_max[0] * modes[0]  # Noll 4 (defocus), no screen
+    core.dm[0] = 0.0
+    first = core._observe(slice(None), [np.random.default_rng(0)])[0]
+    core.images[0, :] = first
+    obs, *_ = env.step(diversity)
+    return first, obs["images"][0]
+
+
+def test_the_sign_of_an_even_mode_comes_from_one_diversity_step():
+    env = gym.make("NCPA-StaticSI-v0")
+    model = OpticsDynamics.from_env(env, extra_modes=0)
+    diversity = np.zeros(env.action_space.shape, np.float32)
+    diversity[[1, 2]] = 0.3  # astigmatisms: an even diversity, orthogonal to the defocus
+    diversity[3] = 0.2  # and a coma
+    for sign in (+1.0, -1.0):
+        o0, o1 = _defocus_episode(env, 0.4 * sign, diversity)
+        # the state of o_1 is z_1 = z_0 + a_0; the defocus itself is -0.4 * sign in z units
+        frames = torch.as_tensor(np.stack([o1, o0]))[None]
+        offsets = torch.stack([torch.zeros(55), -torch.as_tensor(diversity)])[None]
+        z = model.infer(frames, offsets)[0]
+        assert z[0].item() == pytest.approx(-0.4 * sign, abs=0.05)
+        # a single frame cannot tell the defocus from its twin: both fit it equally
+        single = model.infer(frames[:, :1], offsets[:, :1])[0]
+        twin = single @ model.twin_matrix().T
+        with torch.no_grad():
+            np.testing.assert_allclose(model.render(single[None]).numpy(),
+                                       model.render(twin[None]).numpy(), atol=2e-3)
+
+
+def test_odd_modes_come_from_a_single_frame():
+    env = gym.make("NCPA-StaticSI-v0")
+    model = OpticsDynamics.from_env(env, extra_modes=0)
+    u = env.unwrapped
+    env.reset(seed=0)
+    core = u.core
+    coma = int(np.flatnonzero(u.mode_indices == 7)[0])
+    core._next_phase[0] = 0.3 * core.z_max[coma] * np.array(core.dm_modes_rad)[coma]
+    o0 = core._observe(slice(None), [np.random.default_rng(0)])[0]
+    z = model.infer(torch.as_tensor(o0)[None, None], torch.zeros(1, 1, 55))[0]
+    assert z[coma].item() == pytest.approx(-0.3, abs=0.03)
+
+
+def test_bad_envs_and_inputs_are_refused():
+    with pytest.raises(ValueError, match="SI, PC"):
+        OpticsDynamics.from_env(gym.make("NCPA-StaticVVC-v0", noise=False))
+    with pytest.raises(ValueError, match="static"):
+        OpticsDynamics.from_env(gym.make("NCPA-DynamicSI-v0"))
+    model = OpticsDynamics.from_env(gym.make("NCPA-StaticSI-v0"), extra_modes=0)
+    with pytest.raises(ValueError, match="offsets"):
+        model.infer(torch.zeros(1, 2, 33, 33), torch.zeros(1, 3, 55))
+
+
+def test_episode_offsets_clip_like_the_dm():
+    actions = torch.tensor([[0.7], [0.7], [-0.2]])
+    np.testing.assert_allclose(episode_offsets(actions)[:, 0].numpy(), [0.0, 0.7, 1.0, 0.8],
+                               atol=1e-6)
+
+
+def test_agent_trains_with_the_optics_model_and_reloads(tmp_path):
+    env = gym.make("NCPA-StaticSI-v0", max_episode_steps=5)
+    cfg = PRESETS["optics"].replace(warmup_episodes=1, policy_iterations=2, batch_size=8,
+                                    horizon_max=3, optics_fit_iterations=3,
+                                    optics_zonal_iterations=5, optics_extra_modes=10,
+                                    device="cpu", seed=1)
+    calls = []
+    true_reward = env.unwrapped.reward_fn
+    env.unwrapped.reward_fn = lambda images: (calls.append(1), true_reward(images))[1]
+    agent = PO4NCPA(env, cfg, verbose=0)
+    agent.learn(3)
+    assert calls, "the imagined roll-outs must be scored by env.unwrapped.reward_fn"
+    latent, position = agent.buffer.model_states(np.arange(len(agent.buffer)))
+    assert latent.shape == (15, agent.dynamics.n_latent) and latent.abs().sum() > 0
+    # positions are the cumulative clipped commands of each episode
+    np.testing.assert_allclose(position[1].numpy(), np.clip(agent.buffer.action.data[0], -1, 1),
+                               atol=1e-6)
+    path = agent.save(tmp_path / "small.pt", include_replay=False, include_optimizers=False,
+                      half_precision=True)
+    again = PO4NCPA.load(path, verbose=0)
+    obs, _ = env.reset(seed=9)
+    np.testing.assert_allclose(again.predict(obs)[0], agent.predict(obs)[0], atol=1e-3)
+    assert isinstance(again.dynamics, OpticsDynamics)
