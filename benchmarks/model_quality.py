@@ -11,15 +11,21 @@ its dynamics model trained on the training episodes with the agent's own code fo
 ``--train-minutes``, then scored on the held-out ones:
 
 - **explained**: ``1 - MSE(pred, o_{t+1}) / MSE(o_t, o_{t+1})`` (0: predicting no change; 1:
-  exact), over all transitions, at step 0 (no diversity yet: the even modes' sign is unknowable),
-  at steps >= 1, on the closed-loop episodes, and in the PSF core (< 2 lambda/D);
+  exact), from the model's inputs ``(o_t, o_{t-1}, a_{t-1}, a_t)``: over all transitions, at step
+  0 (no diversity yet: the even modes' sign is unknowable), at steps >= 1, at steps >= 1 where
+  the DM stroke limit cut no command (the inputs do not hold the DM position), on the
+  closed-loop episodes, and in the PSF core (< 2 lambda/D). For the optics model also from the
+  state the agent stores for its roll-outs ("episode state": one fit to the episode's first
+  ``optics_fit_frames`` frames at their known DM positions);
 - **sign test**: held-out states after >= 1 random command; ``e`` is the residual of the even
   modes of radial order <= 2 (or <= 4) in action units, ``+e`` corrects them, ``-e`` doubles them
   (a twin for a sign-blind model). "Right sign" is the fraction of states where the model's
   reward for ``+e`` beats its reward for ``-e``; the gains are the rewards of ``+e`` minus those of
   no command, predicted and true (the env's exact optics);
-- **cost**: forward + backward of one batch of 64 (milliseconds, median of 5), and the
-  training wall time.
+- **cost**: one imagined step of the policy's roll-out, forward + backward at batch 64
+  (milliseconds, median of 5; the optics model renders a known state), the optics model's
+  two-frame state fit per sample, and the training wall time (the optics model's is its state
+  fits of the training episodes, then the refinement steps).
 
 The ensemble's prediction is the mean over its members (what the imagined roll-outs use).
 """
@@ -36,6 +42,8 @@ from typing import Any, Callable
 
 import numpy as np
 
+from po4ncpa_agent.optics_model import OpticsDynamics
+
 EVAL_SEED = 2_000_000  # held-out episodes; the training episodes use seeds below it
 KINDS = ("random", "closed")
 
@@ -51,6 +59,7 @@ class Dataset:
     ncpa: np.ndarray  # (E, K) NCPA coefficients (nm)
     seeds: np.ndarray  # (E,) the env seed of each episode
     closed: np.ndarray  # (E,) bool, closed-loop-like episode
+    z_max: np.ndarray  # (K,) the DM stroke (nm) per mode
 
     def __len__(self) -> int:
         return len(self.seeds)
@@ -68,7 +77,14 @@ class Dataset:
                 "action": self.actions.reshape(e * t, -1),
                 "next_image": self.frames[:, 1:].reshape(e * t, *self.frames.shape[2:]),
                 "step": np.tile(steps, e), "closed": np.repeat(self.closed, t),
-                "episode": np.repeat(np.arange(e), t)}
+                "episode": np.repeat(np.arange(e), t), "clipped": self.clipped().reshape(-1)}
+
+    def clipped(self) -> np.ndarray:
+        """(E, T) True where the DM stroke limit cut the command a_t or a_{t-1} on some mode:
+        what a model that sees only the commands, not the DM position, cannot predict."""
+        step = self.dm[:, 1:] - self.dm[:, :-1]
+        cut = (np.abs(step - self.actions * self.z_max) > 1e-4 * self.z_max).any(axis=-1)
+        return cut | np.concatenate([np.zeros_like(cut[:, :1]), cut[:, :-1]], axis=1)
 
 
 def record(env_id: str, episodes: int, closed_fraction: float, seed: int, steps: int = 20,
@@ -111,7 +127,7 @@ def record(env_id: str, episodes: int, closed_fraction: float, seed: int, steps:
         out["ncpa"].append(ncpa[:k])
     envs.close()
     return Dataset(**{k: np.concatenate(v) for k, v in out.items()},
-                   seeds=seed + np.arange(episodes), closed=closed)
+                   seeds=seed + np.arange(episodes), closed=closed, z_max=z_max)
 
 
 def cached_dataset(env_id: str, episodes: int, closed_fraction: float, seed: int,
@@ -119,7 +135,7 @@ def cached_dataset(env_id: str, episodes: int, closed_fraction: float, seed: int
     """:func:`record`, memoised in ``cache`` (None: no cache) under a key of its arguments."""
     if cache is None:
         return record(env_id, episodes, closed_fraction, seed)
-    key = hashlib.sha1(json.dumps([env_id, episodes, closed_fraction, seed, 1]).encode()).hexdigest()
+    key = hashlib.sha1(json.dumps([env_id, episodes, closed_fraction, seed, 2]).encode()).hexdigest()
     path = Path(cache) / f"model_quality-{env_id}-{key[:12]}.npz"
     if path.exists():
         with np.load(path) as f:
@@ -203,8 +219,26 @@ def predict_batched(model: Predictor, images, prev, action, batch: int = 256) ->
     return np.concatenate(out)
 
 
+def episode_state_predictions(model: OpticsDynamics, data: Dataset, fit_frames: int
+                              ) -> np.ndarray:
+    """(E * T, m, m) predictions of the optics model from the states the agent stores: one fit
+    per episode to its first ``fit_frames`` frames (hindsight within the episode, not causal)."""
+    import torch
+
+    from po4ncpa_agent.optics_model import fit_episode
+
+    out = []
+    for e in range(len(data)):
+        actions = torch.as_tensor(data.actions[e])
+        latent, position = fit_episode(model, torch.as_tensor(data.frames[e]), actions, fit_frames)
+        step = torch.clamp(position + actions, -1.0, 1.0) - position
+        with torch.no_grad():
+            out.append(model.render(latent + model.pad(step)).numpy())
+    return np.concatenate(out)
+
+
 def score(model: Predictor, reward_fn, data: Dataset, core_mask: np.ndarray,
-          sign: dict[str, dict[str, np.ndarray]]) -> dict[str, float]:
+          sign: dict[str, dict[str, np.ndarray]], fit_frames: int = 12) -> dict[str, float]:
     """Every quality figure of one model on held-out data (see the module doc)."""
     import torch
 
@@ -213,19 +247,20 @@ def score(model: Predictor, reward_fn, data: Dataset, core_mask: np.ndarray,
     cur, nxt = tr["images"][:, 0], tr["next_image"]
     res: dict[str, float] = {}
     for name, sel in (("all", np.ones(len(cur), bool)), ("step0", tr["step"] == 0),
-                      ("step1+", tr["step"] >= 1), ("closed", tr["closed"])):
+                      ("step1+", tr["step"] >= 1), ("closed", tr["closed"]),
+                      ("unclipped", (tr["step"] >= 1) & ~tr["clipped"])):
         if sel.any():
             res[f"explained_{name}"] = explained(pred[sel], cur[sel], nxt[sel])
     res["explained_core"] = explained(pred, cur, nxt, core_mask)
+    if isinstance(model, OpticsDynamics):  # the states the agent's roll-outs start from
+        pred = episode_state_predictions(model, data, fit_frames)
+        step1 = tr["step"] >= 1
+        res["explained_episode"] = explained(pred[step1], cur[step1], nxt[step1])
     for label, test in sign.items():
         s, cand = test["states"], test["candidates"]
         images = tr["images"].reshape(len(data), -1, *tr["images"].shape[1:])[s[:, 0], s[:, 1]]
         prev = data.actions[s[:, 0], s[:, 1] - 1]
-        rewards = []
-        for j in range(cand.shape[1]):
-            p = predict_batched(model, images, prev, cand[:, j])
-            rewards.append(reward_fn(torch.as_tensor(p)).numpy())
-        model_r = np.stack(rewards, axis=1)
+        model_r = candidate_rewards(model, reward_fn, images, prev, cand)
         true_gain, model_gain = test["true"][:, 0] - test["true"][:, 2], model_r[:, 0] - model_r[:, 2]
         res[f"right_sign_{label}"] = float(np.mean(model_r[:, 0] > model_r[:, 1]))
         res[f"true_gain_{label}"] = float(true_gain.mean())
@@ -233,18 +268,58 @@ def score(model: Predictor, reward_fn, data: Dataset, core_mask: np.ndarray,
     return res
 
 
-def step_cost_ms(model, batch: dict[str, Any], repeats: int = 5) -> float:
-    """Median milliseconds of one forward + backward of a batch (gradient w.r.t. the model's
-    parameters and the command, as the dynamics and policy steps need)."""
+def candidate_rewards(model, reward_fn, images, prev, candidates) -> np.ndarray:
+    """(S, C) model rewards of C candidate commands (S, C, K) from each state. The optics model
+    takes them in one call (one state fit); the ensemble one candidate at a time."""
     import torch
 
+    if isinstance(model, OpticsDynamics):
+        out = []
+        with torch.no_grad():
+            for s in range(0, len(images), 64):
+                pred = model(torch.as_tensor(images[s:s + 64]), torch.as_tensor(prev[s:s + 64]),
+                             torch.as_tensor(candidates[s:s + 64]))
+                out.append(reward_fn(pred).numpy())
+        return np.concatenate(out)
+    rewards = []
+    for j in range(candidates.shape[1]):
+        p = predict_batched(model, images, prev, candidates[:, j])
+        rewards.append(reward_fn(torch.as_tensor(p)).numpy())
+    return np.stack(rewards, axis=1)
+
+
+def imagined_step_ms(model, batch: dict[str, Any], repeats: int = 5) -> float:
+    """Median milliseconds of one imagined step of the policy's roll-out (forward + backward,
+    batch 64): the ensemble on the state images, the optics model rendering a known state."""
+    import torch
+
+    if isinstance(model, OpticsDynamics):
+        z = torch.zeros(len(batch["action"]), model.n_latent)
+
+        def step(action):
+            return model.render(z + model.pad(action))
+    else:
+        def step(action):
+            return model(batch["images"], batch["prev_action"], action)
     times = []
     for _ in range(repeats + 1):
         action = batch["action"].clone().requires_grad_(True)
         t0 = time.perf_counter()
-        model(batch["images"], batch["prev_action"], action).square().sum().backward()
+        step(action).square().sum().backward()
         times.append(time.perf_counter() - t0)
     return 1e3 * float(np.median(times[1:]))
+
+
+def state_fit_ms(model, batch: dict[str, Any]) -> float:
+    """Milliseconds per sample of the optics model's two-frame state fit (0 for a network)."""
+    if not isinstance(model, OpticsDynamics):
+        return 0.0
+    import torch
+
+    t0 = time.perf_counter()
+    offsets = torch.stack([torch.zeros_like(batch["prev_action"]), -batch["prev_action"]], dim=1)
+    model.infer(batch["images"][:16], offsets[:16])
+    return 1e3 * (time.perf_counter() - t0) / 16
 
 
 # ============================================================================ training
@@ -302,11 +377,13 @@ def train(env, config, data: Dataset, minutes: float, max_steps: int | None = No
 
 # ============================================================================ the command
 COLUMNS = [("explained_all", "expl. all", "%"), ("explained_step0", "step 0", "%"),
-           ("explained_step1+", "step >= 1", "%"), ("explained_closed", "closed-loop", "%"),
-           ("explained_core", "core", "%"),
+           ("explained_step1+", "step >= 1", "%"), ("explained_unclipped", "unclipped", "%"),
+           ("explained_closed", "closed-loop", "%"),
+           ("explained_core", "core", "%"), ("explained_episode", "episode state, step >= 1", "%"),
            ("right_sign_n<=2", "right sign n<=2", "%"), ("model_gain_n<=2", "gain n<=2", "g"),
            ("right_sign_n<=4", "right sign n<=4", "%"), ("model_gain_n<=4", "gain n<=4", "g"),
-           ("cost_ms", "fwd+bwd ms", "f"), ("steps", "train steps", "d"),
+           ("step_ms", "imagined step ms", "f"), ("fit_ms", "state fit ms", "f"),
+           ("steps", "train steps", "d"),
            ("seconds", "train s", "d")]
 
 
@@ -391,8 +468,9 @@ def main(argv: list[str] | None = None) -> int:
     for label, cfg in configs:
         model, info = train(env, cfg, train_set, args.train_minutes, args.max_steps,
                             progress=not args.no_progress)
-        res = score(model, u.reward_fn, test_set, core_mask, sign)
-        res.update(info, cost_ms=step_cost_ms(model, cost_batch))
+        res = score(model, u.reward_fn, test_set, core_mask, sign, cfg.optics_fit_frames)
+        res.update(info, step_ms=imagined_step_ms(model, cost_batch),
+                   fit_ms=state_fit_ms(model, cost_batch))
         rows.append((label, res))
         results[label] = res
         print(f"  {label}: explained {100 * res['explained_step1+']:.1f} % at steps >= 1, right "

@@ -31,7 +31,7 @@ import torch
 from .buffer import ReplayBuffer
 from .config import PO4NCPAConfig, resolve_device
 from .models import EnsembleDynamics, Policy, frozen, relative_loss
-from .optics_model import OpticsDynamics, episode_offsets
+from .optics_model import OpticsDynamics, fit_episode
 
 CHECKPOINT_FORMAT = "po4ncpa-checkpoint"
 CHECKPOINT_VERSION = 1
@@ -364,12 +364,9 @@ class PO4NCPA:
         frame_ids = buf.index.data[idx]
         frames = np.concatenate([buf.frames.data[frame_ids[:1, 1]], buf.frames.data[frame_ids[:, 2]]])
         actions = torch.from_numpy(buf.action.data[idx]).to(self.device)
-        position = episode_offsets(actions)  # (T + 1, K): d_0 = 0 (static envs reset a flat DM)
-        j = min(self.config.optics_fit_frames, len(frames))
-        frames_t = torch.from_numpy(frames[:j]).to(self.device)
-        z0 = self.dynamics.infer(frames_t[None], position[None, :j])[0]
-        latent = z0[None] + self.dynamics.pad(position[:-1])
-        buf.set_latent(idx, latent.cpu().numpy(), position[:-1].cpu().numpy())
+        latent, position = fit_episode(self.dynamics, torch.from_numpy(frames).to(self.device),
+                                       actions, self.config.optics_fit_frames)
+        buf.set_latent(idx, latent.cpu().numpy(), position.cpu().numpy())
 
     def train_dynamics(self, iterations: int) -> float:
         """``iterations`` Adam steps of every member on its bootstrap-weighted relative loss

@@ -33,7 +33,7 @@ from torch import nn
 
 from .models import frozen
 
-__all__ = ["OpticsDynamics", "cube_root", "episode_offsets"]
+__all__ = ["OpticsDynamics", "cube_root", "episode_offsets", "fit_episode"]
 
 
 def cube_root(x: torch.Tensor) -> torch.Tensor:
@@ -313,11 +313,15 @@ class OpticsDynamics(nn.Module):
     def forward(self, images: torch.Tensor, prev_action: torch.Tensor, action: torch.Tensor
                 ) -> torch.Tensor:
         """o_{t+1} (B, 1, m, m) from ``images`` (B, 2, m, m) = (o_t, o_{t-1}), a_{t-1} and a_t:
-        the EnsembleDynamics signature, an ensemble of one. The state is fitted to the two frames
-        (frame t-1 sits at ``-a_{t-1}`` from it); gradients flow through the command only."""
+        the EnsembleDynamics signature, an ensemble of one. ``action`` (B, C, K) gives C
+        candidate commands per state (B, C, m, m) for the price of one state fit. The state is
+        fitted to the two frames (frame t-1 sits at ``-a_{t-1}`` from it); gradients flow
+        through the command only."""
         offsets = torch.stack([torch.zeros_like(prev_action), -prev_action], dim=1)
         z = self.infer(images.detach(), offsets.detach())
-        return self.render(z + self.pad(action)).unsqueeze(1)
+        if action.dim() == 2:
+            return self.render(z + self.pad(action)).unsqueeze(1)
+        return self.render(z[:, None] + self.pad(action))
 
     def refine_loss(self, z: torch.Tensor, frames: torch.Tensor, offsets: torch.Tensor
                     ) -> torch.Tensor:
@@ -325,6 +329,17 @@ class OpticsDynamics(nn.Module):
         (B, P) at ``offsets`` (B, J, K): the loss that refines the calibration (z held fixed)."""
         pred = self.render(z.detach()[:, None] + self.pad(offsets))
         return ((pred - frames) ** 2).mean()
+
+
+def fit_episode(model: OpticsDynamics, frames: torch.Tensor, actions: torch.Tensor,
+                max_frames: int) -> tuple[torch.Tensor, torch.Tensor]:
+    """The states of a static episode from a flat DM: one fit of its first ``max_frames`` frames
+    o_0.. (``frames`` (T + 1, m, m)), each at its known DM position (``actions`` (T, K) as
+    applied). Returns the latent z_t (T, P) and the DM position d_t (T, K) of every step."""
+    position = episode_offsets(actions)
+    j = min(max_frames, len(frames))
+    z0 = model.infer(frames[None, :j], position[None, :j])[0]
+    return z0[None] + model.pad(position[:-1]), position[:-1]
 
 
 def episode_offsets(actions: torch.Tensor, limit: float = 1.0) -> torch.Tensor:
