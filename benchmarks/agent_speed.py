@@ -4,12 +4,13 @@
     python benchmarks/agent_speed.py --threads 2 --episodes 10
     python benchmarks/agent_speed.py --checkpoint benchmarks/data/po4ncpa_static_si.pt
     python benchmarks/agent_speed.py --preset cpu-30min --set dyn_gate_channels=4
+    python benchmarks/agent_speed.py --preset optics      # the optics-structured model
 
 Prints one table:
 - policy inference latency at batch 1 (median over many calls), both the raw network and the
   full ``predict`` (numpy in, numpy out);
 - the dynamics ensemble forward at batch 64: one batched computation (grouped convolutions and
-  batched GEMMs) against a Python loop over the members;
+  batched GEMMs) against a Python loop over the members (the optics model: its render);
 - one training episode of Algorithm 1 split into env (20 steps), dynamics and policy Adam steps
   (8 and 5 through H in [2, 7] imagined steps in the paper's configuration), averaged over
   ``--episodes``.
@@ -86,11 +87,19 @@ def main(argv: list[str] | None = None) -> int:
     B = cfg.batch_size
     x = images.expand(B, -1, -1, -1).contiguous()
     a = prev.expand(B, -1).contiguous()
-    with torch.no_grad():
-        t_b = _median_ms(lambda: agent.dynamics(x, a, a), 30, 5)
-        t_l = _median_ms(lambda: agent.dynamics.forward_loop(x, a, a), 30, 5)
-    rows.append((f"ensemble ({cfg.ensemble_size}) forward, batch {B}: batched", f"{t_b:.2f} ms"))
-    rows.append((f"ensemble ({cfg.ensemble_size}) forward, batch {B}: member loop", f"{t_l:.2f} ms"))
+    if agent.optics:  # the model renders a known state; fitting the state is per episode
+        z = torch.zeros(B, agent.dynamics.n_latent, device=agent.device)
+        with torch.no_grad():
+            t_r = _median_ms(lambda: agent.dynamics.render(z + agent.dynamics.pad(a)), 30, 5)
+        rows.append((f"optics model render, batch {B}", f"{t_r:.2f} ms"))
+    else:
+        with torch.no_grad():
+            t_b = _median_ms(lambda: agent.dynamics(x, a, a), 30, 5)
+            t_l = _median_ms(lambda: agent.dynamics.forward_loop(x, a, a), 30, 5)
+        rows.append((f"ensemble ({cfg.ensemble_size}) forward, batch {B}: batched",
+                     f"{t_b:.2f} ms"))
+        rows.append((f"ensemble ({cfg.ensemble_size}) forward, batch {B}: member loop",
+                     f"{t_l:.2f} ms"))
 
     # ---- one training episode: env / dynamics / policy
     if len(agent.buffer) < B:
@@ -105,10 +114,14 @@ def main(argv: list[str] | None = None) -> int:
     total = sum(per.values())
     steps = agent.env.spec.max_episode_steps if agent.env.spec else "?"
     rows.append((f"training episode: env ({steps} steps)", f"{per['env'] * 1e3:.0f} ms"))
-    rows.append((f"training episode: dynamics ({cfg.dynamics_iterations} steps)",
-                 f"{per['dynamics'] * 1e3:.0f} ms"))
+    what_dyn = (f"state fit of {cfg.optics_fit_frames} frames + {cfg.dynamics_iterations} "
+                "refinement steps" if agent.optics else f"{cfg.dynamics_iterations} steps")
+    rows.append((f"training episode: dynamics ({what_dyn})", f"{per['dynamics'] * 1e3:.0f} ms"))
     rows.append((f"training episode: policy ({cfg.policy_iterations} steps, "
                  f"H in [{cfg.horizon_min}, {cfg.horizon_max}])", f"{per['policy'] * 1e3:.0f} ms"))
+    if cfg.policy_iterations:
+        rows.append(("one policy step (mean)",
+                     f"{per['policy'] * 1e3 / cfg.policy_iterations:.0f} ms"))
     rows.append(("training episode: total", f"{total * 1e3:.0f} ms"))
     rows.append(("training episodes per 30 min (this machine)", f"{1800 / total:.0f}"))
 

@@ -120,7 +120,7 @@ class PO4NCPA:
         self.num_episodes = 0  # training episodes played (warm-up included)
         self.num_timesteps = 0
         self.schedule_total = 0  # episode count the flatten-DM schedule refers to
-        self.timings = {"env": 0.0, "dynamics": 0.0, "policy": 0.0}
+        self.timings = {"env": 0.0, "dynamics": 0.0, "policy": 0.0, "pretrain": 0.0}
         self.history: list[dict[str, float]] = []  # one row per training episode
         self._writer = None
         self._flatten_option_ok: bool | None = None
@@ -256,6 +256,10 @@ class PO4NCPA:
             from tqdm.auto import tqdm
             bar = tqdm(total=int(total_episodes), desc="PO4NCPA", unit="ep", dynamic_ncols=True)
 
+        if cfg.pretrain_episodes and self.num_episodes == 0 and len(self.buffer) == 0:
+            t0 = time.perf_counter()
+            self.pretrain_dynamics(cfg.pretrain_episodes)
+            self.timings["pretrain"] = self.timings.get("pretrain", 0.0) + time.perf_counter() - t0
         try:
             while self.num_episodes < target:
                 warmup = self.num_episodes < cfg.warmup_episodes
@@ -353,6 +357,44 @@ class PO4NCPA:
         return {"episode_reward": total, "steps": steps,
                 "strehl_last": strehls[-1] if strehls else float("nan"),
                 "strehl_mean": float(np.mean(strehls)) if strehls else float("nan")}
+
+    def pretrain_dynamics(self, episodes: int, batch: int = 64) -> float:
+        """Beyond the paper: record ``episodes`` random-command episodes (Gaussian, std
+        ``warmup_action_std``) with the native vector env of the agent's env id, store them in D
+        (they are not counted as training episodes) and fit the model: the optics model's state
+        fits, then ``dynamics_pretrain_iterations`` dynamics steps. Returns the last loss."""
+        if self.env_id is None:
+            raise RuntimeError("pre-training records with gymnasium.make_vec: the agent needs an env id")
+        if episodes < 1:
+            raise ValueError("episodes must be >= 1")
+        cfg = self.config
+        steps = self.env.spec.max_episode_steps if self.env.spec is not None else None
+        kwargs = {k: v for k, v in self.env_kwargs.items() if k != "max_episode_steps"}
+        envs = gym.make_vec(self.env_id, num_envs=min(batch, episodes),
+                            max_episode_steps=steps or 20, **kwargs)
+        n, t = envs.num_envs, steps or 20
+        seeds = np.random.SeedSequence([cfg.seed, 4409]).generate_state(episodes)
+        done = 0
+        while done < episodes:
+            obs, _ = envs.reset(seed=[int(s) for s in seeds[done: done + n]])
+            first = obs["images"].copy()
+            frames, prevs, acts = [], [], []
+            for _ in range(t):
+                action = np.clip(self.rng.normal(0.0, cfg.warmup_action_std, (n, self.action_dim)),
+                                 self.action_low, self.action_high).astype(np.float32)
+                prevs.append(obs["prev_action"].copy())
+                acts.append(action)
+                obs, *_ = envs.step(action)
+                frames.append(obs["images"][:, 0].copy())
+            for i in range(min(n, episodes - done)):
+                self.buffer.add_episode(first[i], np.stack([f[i] for f in frames]),
+                                        np.stack([p[i] for p in prevs]),
+                                        np.stack([a[i] for a in acts]), self.rng)
+                if self.optics:
+                    self.fit_episode_states(t)
+            done += n
+        envs.close()
+        return self.train_dynamics(cfg.dynamics_pretrain_iterations)
 
     def fit_episode_states(self, steps: int) -> None:
         """Fit the optics model's state to the newest episode's frames o_0..o_J (J + 1 =

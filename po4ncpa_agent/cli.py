@@ -44,6 +44,9 @@ _OVERRIDES: dict[str, tuple[str, Any]] = {
     "--warmup-episodes": ("warmup_episodes", int),
     "--warmup-action-std": ("warmup_action_std", float),
     "--dynamics-pretrain-iterations": ("dynamics_pretrain_iterations", int),
+    "--pretrain-episodes": ("pretrain_episodes", int),
+    "--dynamics-model": ("dynamics_model", str),
+    "--optics-zonal-iterations": ("optics_zonal_iterations", int),
     "--flatten-dm-fraction": ("flatten_dm_fraction", float),
     "--exploration-std": ("exploration_std", float),
     "--disagreement-penalty": ("disagreement_penalty", float),
@@ -111,7 +114,8 @@ def build_parser() -> argparse.ArgumentParser:
                          "state, float16 weights)")
     tr.add_argument("--preset", choices=sorted(PRESETS), default=None,
                     help="base configuration that the other options override: 'paper' (the "
-                         "default, Table 1) or 'cpu-30min' (measured for a 30-minute CPU budget)")
+                         "default, Table 1), 'cpu-30min' (measured for a 30-minute CPU budget) "
+                         "or 'optics' (the optics-structured model, beyond the paper)")
     tr.add_argument("--time-limit", type=float, default=None, metavar="MINUTES",
                     help="stop after this much training wall time (the checkpoint is written)")
     tr.add_argument("--no-progress", action="store_true", help="no progress bar")
@@ -230,7 +234,8 @@ def cmd_train(args: argparse.Namespace) -> int:
     print(f"trained {remaining} episodes in {dt:.0f} s (total {agent.num_episodes}); "
           f"mean last-step Strehl of the last {len(last)} training episodes: {sr:.4f}")
     t = agent.timings
-    print(f"time: env {t['env']:.0f} s, dynamics {t['dynamics']:.0f} s, policy {t['policy']:.0f} s")
+    print(f"time: env {t['env']:.0f} s, dynamics {t['dynamics']:.0f} s, policy {t['policy']:.0f} s"
+          + (f", pre-training {t['pretrain']:.0f} s" if t.get("pretrain") else ""))
     if args.checkpoint:
         print(f"checkpoint: {args.checkpoint}")
     if args.small_checkpoint:

@@ -53,6 +53,12 @@ class PO4NCPAConfig:
     dynamics_pretrain_iterations: int = 0
     """Extra dynamics gradient steps run once, right after the warm-up (0 = none, as the paper)."""
 
+    pretrain_episodes: int = 0
+    """Beyond the paper (its conclusion proposes pre-training in simulation): before the first
+    episode, record this many random-command episodes (std ``warmup_action_std``) with the env's
+    native vector env, store them in D and fit the model to them (``dynamics_pretrain_iterations``
+    ensemble steps; the optics model's state fits and refinement). 0 = the paper."""
+
     flatten_dm_fraction: float = 0.8
     """Fraction of the training episodes that start with a flattened DM; afterwards episodes are
     started with ``reset(options={"flatten_dm": False})`` (continue where the last one ended).
@@ -215,6 +221,7 @@ class PO4NCPAConfig:
         need(self.batch_size >= 1, "batch_size must be >= 1")
         need(1 <= self.horizon_min <= self.horizon_max, "need 1 <= horizon_min <= horizon_max")
         need(self.warmup_episodes >= 0, "warmup_episodes must be >= 0")
+        need(self.pretrain_episodes >= 0, "pretrain_episodes must be >= 0")
         need(self.warmup_action_std >= 0, "warmup_action_std must be >= 0")
         need(0.0 <= self.flatten_dm_fraction <= 1.0, "flatten_dm_fraction must be in [0, 1]")
         need(self.disagreement_penalty >= 0, "disagreement_penalty must be >= 0")

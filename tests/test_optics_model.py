@@ -129,3 +129,18 @@ def test_agent_trains_with_the_optics_model_and_reloads(tmp_path):
     obs, _ = env.reset(seed=9)
     np.testing.assert_allclose(again.predict(obs)[0], agent.predict(obs)[0], atol=1e-3)
     assert isinstance(again.dynamics, OpticsDynamics)
+
+
+@pytest.mark.parametrize("preset", ["cpu-30min", "optics"])
+def test_pretraining_on_recorded_vector_env_episodes(preset):
+    cfg = PRESETS[preset].replace(pretrain_episodes=3, dynamics_pretrain_iterations=2,
+                                  warmup_episodes=0, policy_iterations=1, batch_size=8,
+                                  horizon_max=2, optics_fit_iterations=2, optics_extra_modes=5,
+                                  optics_zonal_iterations=0, ensemble_size=1, device="cpu")
+    agent = PO4NCPA("NCPA-StaticSI-v0", cfg, verbose=0, env_kwargs={"max_episode_steps": 4})
+    agent.learn(1)
+    # three pre-training episodes of 4 steps, then the one training episode
+    assert len(agent.buffer) == 16 and agent.num_episodes == 1
+    assert agent.timings["pretrain"] > 0
+    if agent.optics:
+        assert agent.buffer.latent.view()[:12].any(axis=1).all()
