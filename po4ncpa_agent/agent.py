@@ -350,13 +350,17 @@ class PO4NCPA:
             steps += 1
             if "strehl" in info:
                 strehls.append(float(info["strehl"]))
+            light = info.get("coronagraphic_light")
             if terminated or truncated or steps >= limit:
                 break
         self.buffer.add_episode(first_images, np.stack(frames), np.stack(prevs), np.stack(acts),
                                 self.rng)
-        return {"episode_reward": total, "steps": steps,
-                "strehl_last": strehls[-1] if strehls else float("nan"),
-                "strehl_mean": float(np.mean(strehls)) if strehls else float("nan")}
+        out = {"episode_reward": total, "steps": steps,
+               "strehl_last": strehls[-1] if strehls else float("nan"),
+               "strehl_mean": float(np.mean(strehls)) if strehls else float("nan")}
+        if light is not None:  # coronagraphic envs: the paper's metric, last step
+            out["coronagraphic_light_last"] = float(light)
+        return out
 
     def pretrain_dynamics(self, episodes: int, batch: int = 64) -> float:
         """Beyond the paper: record ``episodes`` random-command episodes (Gaussian, std
@@ -479,6 +483,8 @@ class PO4NCPA:
         ret = torch.zeros(images.shape[0], device=images.device)
         if self.config.rollout == "member":
             return self._imagine_members(o_t, o_prev, a_prev, horizon)
+        if self.config.rollout == "split":
+            return self._imagine_split(o_t, o_prev, a_prev, horizon)
         for _ in range(horizon):
             state_images = torch.stack([o_t, o_prev], dim=1)
             action = self.policy(state_images, a_prev)
@@ -526,6 +532,29 @@ class PO4NCPA:
             o_prev = o_t if t > 0 else o_t.unsqueeze(1).expand_as(pred)
             o_t, a_prev = pred, action
         return ret
+
+    def _imagine_split(self, o_t: torch.Tensor, o_prev: torch.Tensor, a_prev: torch.Tensor,
+                       horizon: int) -> torch.Tensor:
+        """``rollout="split"``: every start state is imagined by one member (round robin), so a
+        roll-out costs one member's forward and backward instead of the whole ensemble's."""
+        assert self.reward_fn is not None
+        B, E = o_t.shape[0], self.dynamics.n_members
+        rows = -(-B // E)
+        wrap = torch.arange(rows * E, device=o_t.device) % B  # pads the last row by wrapping
+
+        def per_member(x: torch.Tensor) -> torch.Tensor:
+            return x[wrap].reshape(rows, E, *x.shape[1:])
+
+        o_t, o_prev, a_prev = per_member(o_t), per_member(o_prev), per_member(a_prev)
+        ret = torch.zeros(rows, E, device=o_t.device)
+        for _ in range(horizon):
+            state_images = torch.stack([o_t, o_prev], dim=2)  # (rows, E, 2, H, W)
+            action = self.policy(state_images.flatten(0, 1), a_prev.flatten(0, 1))
+            action = action.reshape(rows, E, -1)
+            pred = self.dynamics(state_images, a_prev, action)  # (rows, E, H, W)
+            ret = ret + self.reward_fn(pred) - self.config.action_penalty * action.abs().sum(-1)
+            o_prev, o_t, a_prev = o_t, pred, action
+        return ret.flatten()[:B]
 
     def train_policy(self, iterations: int) -> tuple[float, float]:
         """``iterations`` Adam steps of the policy on the model return (eq. 13)."""
@@ -580,6 +609,8 @@ class PO4NCPA:
         writer.add_scalar("train/episode_reward", s["episode_reward"], step)
         writer.add_scalar("train/strehl_last", s["strehl_last"], step)
         writer.add_scalar("train/strehl_mean", s["strehl_mean"], step)
+        if "coronagraphic_light_last" in s:
+            writer.add_scalar("train/coronagraphic_light_last", s["coronagraphic_light_last"], step)
         writer.add_scalar("train/warmup", s["warmup"], step)
         writer.add_scalar("train/timesteps", self.num_timesteps, step)
         if not math.isnan(s["dynamics_loss"]):

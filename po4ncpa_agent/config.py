@@ -69,7 +69,9 @@ class PO4NCPAConfig:
     """Imagined roll-outs: "mean" continues from the ensemble-averaged next state (Alg. 1,
     line 15, the paper); "member" lets every member continue its own prediction (PETS-style
     trajectory sampling), which stops the policy from exploiting the blur of averaging members
-    that disagree (useful with a young model)."""
+    that disagree (useful with a young model); "split" (beyond the paper) gives every start state
+    to one member (round robin), a roll-out at the cost of one member instead of the ensemble
+    (no disagreement penalty: one member per trajectory)."""
 
     disagreement_penalty: float = 0.0
     """Weight lambda of an ensemble-disagreement penalty in the imagined reward: every imagined
@@ -245,8 +247,8 @@ class PO4NCPAConfig:
         need(self.dyn_joint_layers in (1, 2), "dyn_joint_layers must be 1 or 2")
         need(self.dyn_gate_channels >= 0, "dyn_gate_channels must be >= 0")
         need(self.dyn_gate_hidden >= 1, "dyn_gate_hidden must be >= 1")
-        need(self.rollout in ("mean", "member"), f"rollout must be 'mean' or 'member', "
-             f"got {self.rollout!r}")
+        need(self.rollout in ("mean", "member", "split"),
+             f"rollout must be 'mean', 'member' or 'split', got {self.rollout!r}")
         need(self.buffer_capacity is None or self.buffer_capacity >= self.batch_size,
              "buffer_capacity must be None or >= batch_size")
         need(self.device == "auto" or self.device == "cpu" or self.device.startswith("cuda"),

@@ -145,11 +145,29 @@ def test_policy_steps_improve_the_model_return():
     agent.train_policy(30)
     after = model_return()
     assert after > before + 0.02 * abs(before), (before, after)
-    for rollout in ("member",):
+    for rollout in ("member", "split"):
         agent.config = agent.config.replace(rollout=rollout)
         start = model_return()
         agent.train_policy(30)
         assert model_return() > start, rollout
+
+
+def test_split_rollout_gives_each_state_one_member():
+    """With identical members, one member per start state is the ensemble mean: the round-robin
+    split (and its wrapped last row, 7 states over 2 members) changes nothing."""
+    agent = PO4NCPA(small_env(), TINY.replace(ensemble_size=2, action_penalty=0.1), verbose=0)
+    with torch.no_grad():
+        for p in agent.dynamics.parameters():
+            if p.shape[0] == 2:
+                p[1] = p[0]
+    agent.learn(2)
+    images, prev = agent.buffer.states(np.arange(7))
+    with torch.no_grad():
+        mean = agent.imagine(images, prev, 3)
+        agent.config = agent.config.replace(rollout="split")
+        split = agent.imagine(images, prev, 3)
+    assert split.shape == (7,)
+    torch.testing.assert_close(split, mean, rtol=1e-5, atol=1e-5)
 
 
 def test_disagreement_penalty_scores_the_member_variance():
