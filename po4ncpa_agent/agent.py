@@ -377,7 +377,7 @@ class PO4NCPA:
         envs = gym.make_vec(self.env_id, num_envs=min(batch, episodes),
                             max_episode_steps=steps or 20, **kwargs)
         n, t = envs.num_envs, steps or 20
-        seeds = np.random.SeedSequence([cfg.seed, 4409]).generate_state(episodes)
+        seeds = np.random.SeedSequence([cfg.seed, 4409]).generate_state(-(-episodes // n) * n)
         done = 0
         while done < episodes:
             obs, _ = envs.reset(seed=[int(s) for s in seeds[done: done + n]])
@@ -469,9 +469,12 @@ class PO4NCPA:
             o_prev, o_t, a_prev, position = o_t, pred, action, new_position
         return ret
 
-    def imagine(self, images: torch.Tensor, prev_action: torch.Tensor, horizon: int
+    def imagine(self, images: torch.Tensor, prev_action: torch.Tensor, horizon: int,
+                latent: torch.Tensor | None = None, position: torch.Tensor | None = None
                 ) -> torch.Tensor:
         """Model return of an imagined roll-out: sum over t of the ensemble-mean model reward.
+        (The optics model starts from the stored states ``latent`` and DM ``position`` of the
+        start states, ``ReplayBuffer.model_states``.)
 
         s_1 = (images, prev_action); a_t = pi(s_t); the members predict o_{t+1}^i; R_t is the mean
         of ``reward_fn(o_{t+1}^i)`` over members (minus the optional ``disagreement_penalty`` and
@@ -479,6 +482,11 @@ class PO4NCPA:
         Returns the per-start-state return (B,), differentiable w.r.t. the policy.
         """
         assert self.reward_fn is not None
+        if self.optics:
+            if latent is None or position is None:
+                raise ValueError("the optics model imagines from stored states: pass latent and "
+                                 "position (ReplayBuffer.model_states)")
+            return self._imagine_optics(images, prev_action, latent, position, horizon)
         o_t, o_prev, a_prev = images[:, 0], images[:, 1], prev_action
         ret = torch.zeros(images.shape[0], device=images.device)
         if self.config.rollout == "member":
@@ -565,12 +573,8 @@ class PO4NCPA:
                 idx = self.buffer.sample(cfg.batch_size, self.rng, cfg.policy_start_recent)
                 images, prev = self.buffer.states(idx, self.device)
                 horizon = int(self.rng.integers(cfg.horizon_min, cfg.horizon_max + 1))
-                if self.optics:
-                    z, position = self.buffer.model_states(idx, self.device)
-                    ret = self._imagine_optics(images, prev, z, position, horizon)
-                else:
-                    ret = self.imagine(images, prev, horizon)
-                loss = -ret.mean()
+                states = self.buffer.model_states(idx, self.device) if self.optics else (None, None)
+                loss = -self.imagine(images, prev, horizon, *states).mean()
                 self.policy_optimizer.zero_grad(set_to_none=True)
                 loss.backward()
                 if cfg.grad_clip_policy is not None:
