@@ -456,13 +456,19 @@ class PO4NCPA:
 
     def _imagine_optics(self, images: torch.Tensor, prev_action: torch.Tensor, z: torch.Tensor,
                         position: torch.Tensor, horizon: int) -> torch.Tensor:
-        """Imagined return with the optics model: the latent moves by the clipped DM step."""
+        """Imagined return with the optics model: the latent moves by the clipped DM step
+        (``optics_clip_leak``: the gradient through a saturated mode)."""
         assert self.reward_fn is not None and isinstance(self.dynamics, OpticsDynamics)
         o_t, o_prev, a_prev = images[:, 0], images[:, 1], prev_action
         ret = torch.zeros(images.shape[0], device=images.device)
+        leak = self.config.optics_clip_leak
         for _ in range(horizon):
             action = self.policy(torch.stack([o_t, o_prev], dim=1), a_prev)
-            new_position = torch.clamp(position + action, -1.0, 1.0)
+            raw = position + action
+            new_position = torch.clamp(raw, -1.0, 1.0)
+            if leak:  # same value; gradient ``leak`` instead of 0 through a saturated mode
+                excess = raw - new_position
+                new_position = new_position + leak * (excess - excess.detach())
             z = z + self.dynamics.pad(new_position - position)
             pred = self.dynamics.render(z)
             ret = ret + self.reward_fn(pred) - self._effort(action)

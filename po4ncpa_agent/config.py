@@ -138,6 +138,12 @@ class PO4NCPAConfig:
     pupil phase map to the latent (the high-order speckle no mode holds, which the cube-root
     observation magnifies); 0 = modal latent only."""
 
+    optics_clip_leak: float = 0.0
+    """``dynamics_model="optics"``: gradient passed through the DM stroke clip of the imagined
+    roll-outs where a mode is saturated (0: the clip's own zero gradient, as the env; 1:
+    straight-through). With 0 a policy gets no signal to pull a saturated mode back, and some
+    episodes drift into saturation."""
+
     optics_fit_frames: int = 12
     """``dynamics_model="optics"``: frames o_0.. of an episode its state is fitted to."""
 
@@ -244,6 +250,7 @@ class PO4NCPAConfig:
         need(self.optics_fit_iterations >= 1, "optics_fit_iterations must be >= 1")
         need(self.optics_fit_frames >= 2, "optics_fit_frames must be >= 2")
         need(self.optics_zonal_iterations >= 0, "optics_zonal_iterations must be >= 0")
+        need(0.0 <= self.optics_clip_leak <= 1.0, "optics_clip_leak must be in [0, 1]")
         need(self.dyn_joint_layers in (1, 2), "dyn_joint_layers must be 1 or 2")
         need(self.dyn_gate_channels >= 0, "dyn_gate_channels must be >= 0")
         need(self.dyn_gate_hidden >= 1, "dyn_gate_hidden must be >= 1")
@@ -314,7 +321,7 @@ PRESETS: dict[str, PO4NCPAConfig] = {
     "optics": PO4NCPAConfig(dynamics_model="optics", ensemble_size=1, bootstrap=False,
                             warmup_episodes=20, dynamics_iterations=1, lr_dynamics=3e-5,
                             policy_iterations=10, lr_policy=1e-3, policy_start_recent=2000,
-                            optics_zonal_iterations=100),
+                            optics_zonal_iterations=100, optics_clip_leak=1.0),
 }
 """Named configurations: ``"paper"`` (Table 1, the defaults), ``"cpu-30min"`` (a short CPU
 budget) and ``"optics"`` (the optics-structured model, beyond the paper);

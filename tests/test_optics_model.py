@@ -144,3 +144,37 @@ def test_pretraining_on_recorded_vector_env_episodes(preset):
     assert agent.timings["pretrain"] > 0
     if agent.optics:
         assert agent.buffer.latent.view()[:12].any(axis=1).all()
+
+
+def test_clip_leak_passes_gradient_through_a_saturated_mode_only():
+    env = gym.make("NCPA-StaticSI-v0", max_episode_steps=3)
+    grads = {}
+    for leak in (0.0, 0.5):
+        cfg = PRESETS["optics"].replace(warmup_episodes=1, optics_extra_modes=0,
+                                        optics_zonal_iterations=0, optics_fit_iterations=2,
+                                        optics_clip_leak=leak, device="cpu")
+        agent = PO4NCPA(env, cfg, verbose=0)
+        agent.learn(1)
+        images, prev = agent.buffer.states(np.arange(2))
+        z, _ = agent.buffer.model_states(np.arange(2))
+        with torch.no_grad():  # mode 0 saturated on the side the policy pushes it to
+            push = torch.sign(agent.policy(images, prev)[:, 0])
+        position = torch.zeros(2, 55)
+        position[:, 0] = push
+        with torch.no_grad():
+            base = agent._imagine_optics(images, prev, z, position, 1)
+        action_grad = []
+
+        def hook(module, inputs, output):
+            output.retain_grad()
+            action_grad.append(output)
+
+        handle = agent.policy.register_forward_hook(hook)
+        ret = agent._imagine_optics(images, prev, z, position, 1)
+        handle.remove()
+        ret.sum().backward()
+        grads[leak] = action_grad[0].grad
+        torch.testing.assert_close(ret.detach(), base)  # the leak changes no value
+    assert (grads[0.0][:, 0] == 0).all()
+    assert (grads[0.5][:, 0] != 0).all()
+    torch.testing.assert_close(grads[0.0][:, 1:], grads[0.5][:, 1:])
