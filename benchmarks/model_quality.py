@@ -41,8 +41,9 @@ from pathlib import Path
 from typing import Any, Callable
 
 import numpy as np
+import torch
 
-from po4ncpa_agent.optics_model import OpticsDynamics
+from po4ncpa_agent.optics_model import OpticsDynamics, fit_episode
 
 EVAL_SEED = 2_000_000  # held-out episodes; the training episodes use seeds below it
 KINDS = ("random", "closed")
@@ -187,8 +188,6 @@ def sign_candidates(data: Dataset, states: np.ndarray, z_max: np.ndarray, even: 
 
 def true_rewards(env, data: Dataset, states: np.ndarray, candidates: np.ndarray) -> np.ndarray:
     """(S, 3) env rewards of each candidate command from each state (the exact optics)."""
-    import torch
-
     from benchmarks.exact_model_policy import ExactOptics
 
     optics = ExactOptics(env)
@@ -207,8 +206,6 @@ Predictor = Callable[[Any, Any, Any], Any]  # (images, prev_action, action) -> (
 
 def predict_batched(model: Predictor, images, prev, action, batch: int = 256) -> np.ndarray:
     """Member-mean predictions (N, m, m) in batches, without gradients."""
-    import torch
-
     out = []
     with torch.no_grad():
         for s in range(0, len(images), batch):
@@ -223,10 +220,6 @@ def episode_state_predictions(model: OpticsDynamics, data: Dataset, fit_frames: 
                               ) -> np.ndarray:
     """(E * T, m, m) predictions of the optics model from the states the agent stores: one fit
     per episode to its first ``fit_frames`` frames (hindsight within the episode, not causal)."""
-    import torch
-
-    from po4ncpa_agent.optics_model import fit_episode
-
     out = []
     for e in range(len(data)):
         actions = torch.as_tensor(data.actions[e])
@@ -240,8 +233,6 @@ def episode_state_predictions(model: OpticsDynamics, data: Dataset, fit_frames: 
 def score(model: Predictor, reward_fn, data: Dataset, core_mask: np.ndarray,
           sign: dict[str, dict[str, np.ndarray]], fit_frames: int = 12) -> dict[str, float]:
     """Every quality figure of one model on held-out data (see the module doc)."""
-    import torch
-
     tr = data.transitions()
     pred = predict_batched(model, tr["images"], tr["prev_action"], tr["action"])
     cur, nxt = tr["images"][:, 0], tr["next_image"]
@@ -271,8 +262,6 @@ def score(model: Predictor, reward_fn, data: Dataset, core_mask: np.ndarray,
 def candidate_rewards(model, reward_fn, images, prev, candidates) -> np.ndarray:
     """(S, C) model rewards of C candidate commands (S, C, K) from each state. The optics model
     takes them in one call (one state fit); the ensemble one candidate at a time."""
-    import torch
-
     if isinstance(model, OpticsDynamics):
         out = []
         with torch.no_grad():
@@ -291,8 +280,6 @@ def candidate_rewards(model, reward_fn, images, prev, candidates) -> np.ndarray:
 def imagined_step_ms(model, batch: dict[str, Any], repeats: int = 5) -> float:
     """Median milliseconds of one imagined step of the policy's roll-out (forward + backward,
     batch 64): the ensemble on the state images, the optics model rendering a known state."""
-    import torch
-
     if isinstance(model, OpticsDynamics):
         z = torch.zeros(len(batch["action"]), model.n_latent)
 
@@ -314,8 +301,6 @@ def state_fit_ms(model, batch: dict[str, Any]) -> float:
     """Milliseconds per sample of the optics model's two-frame state fit (0 for a network)."""
     if not isinstance(model, OpticsDynamics):
         return 0.0
-    import torch
-
     t0 = time.perf_counter()
     offsets = torch.stack([torch.zeros_like(batch["prev_action"]), -batch["prev_action"]], dim=1)
     model.infer(batch["images"][:16], offsets[:16])
@@ -340,27 +325,35 @@ def parse_config(spec: str):
 
 
 def train(env, config, data: Dataset, minutes: float, max_steps: int | None = None,
-          progress: bool = True) -> tuple[Any, dict[str, float]]:
+          progress: bool = True, dm_gain_error: float = 0.0) -> tuple[Any, dict[str, float]]:
     """A dynamics model of ``config`` trained on ``data`` with the agent's own code: the
     ensemble's Adam steps on the relative loss (eq. 11), or the optics model's state fits of
-    every episode and its calibration refinement. Returns (model, {steps, seconds})."""
+    every episode and its calibration refinement. ``dm_gain_error`` (optics model): start from a
+    wrong calibration, each DM mode map scaled by ``1 + dm_gain_error * N(0, 1)`` (seeded), to
+    measure what the refinement learns. Returns (model, {steps, episodes, seconds})."""
     from tqdm.auto import tqdm
 
     from po4ncpa_agent import PO4NCPA
 
     agent = PO4NCPA(env, config, verbose=0)
+    if dm_gain_error and agent.optics:
+        gain = 1 + dm_gain_error * torch.randn(agent.action_dim,
+                                               generator=torch.Generator().manual_seed(0))
+        with torch.no_grad():
+            agent.dynamics.command_maps.mul_(gain[:, None, None])
     start = time.perf_counter()
     empty = np.zeros_like(data.actions[0, :1])
     bar = tqdm(total=len(data), desc="store", unit="ep", disable=not progress, leave=False)
-    limit = 60.0 * minutes
+    limit, stored = 60.0 * minutes, 0
     for e in range(len(data)):
-        if time.perf_counter() - start > limit:  # the optics model's state fits take time too
-            break
+        if time.perf_counter() - start > limit / 2:  # the optics model's state fits take time:
+            break  # half of the budget, the other half refines
         first = np.stack([data.frames[e, 0], data.frames[e, 0]])
         prev = np.concatenate([empty, data.actions[e, :-1]])
         agent.buffer.add_episode(first, data.frames[e, 1:], prev, data.actions[e], agent.rng)
         if agent.optics:  # the model's state of each episode, as the agent fits it
             agent.fit_episode_states(data.actions.shape[1])
+        stored += 1
         bar.update(1)
     bar.close()
     steps, chunk = 0, 25
@@ -372,7 +365,12 @@ def train(env, config, data: Dataset, minutes: float, max_steps: int | None = No
         bar.update(n)
     bar.close()
     agent.dynamics.eval()
-    return agent.dynamics, {"steps": steps, "episodes": e + 1, "seconds": time.perf_counter() - start}
+    info = {"steps": steps, "episodes": stored, "seconds": time.perf_counter() - start}
+    if agent.optics:  # how far the refined DM gains are from the env's calibration
+        true = OpticsDynamics.from_env(env, 0).command_maps
+        gain = (agent.dynamics.command_maps.detach() * true).sum((1, 2)) / (true ** 2).sum((1, 2))
+        info["gain_error"] = float((gain - 1).abs().mean())
+    return agent.dynamics, info
 
 
 # ============================================================================ the command
@@ -383,8 +381,8 @@ COLUMNS = [("explained_all", "expl. all", "%"), ("explained_step0", "step 0", "%
            ("right_sign_n<=2", "right sign n<=2", "%"), ("model_gain_n<=2", "gain n<=2", "g"),
            ("right_sign_n<=4", "right sign n<=4", "%"), ("model_gain_n<=4", "gain n<=4", "g"),
            ("step_ms", "imagined step ms", "f"), ("fit_ms", "state fit ms", "f"),
-           ("steps", "train steps", "d"),
-           ("seconds", "train s", "d")]
+           ("episodes", "train episodes", "d"), ("steps", "train steps", "d"),
+           ("seconds", "train s", "d"), ("gain_error", "DM gain error", "%")]
 
 
 def table(rows: list[tuple[str, dict[str, float]]], true_gain: dict[str, float]) -> str:
@@ -416,6 +414,9 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--train-minutes", type=float, default=5.0,
                         help="training wall time per config")
     parser.add_argument("--max-steps", type=int, default=None, help="cap on training steps")
+    parser.add_argument("--dm-gain-error", type=float, default=0.0,
+                        help="optics model: start from DM mode maps with this relative gain "
+                             "error (std per mode), to measure what the refinement learns")
     parser.add_argument("--threads", type=int, default=1)
     parser.add_argument("--cache", default=None,
                         help="dataset cache folder (default: ncpa_gym's cache; 'none' to disable)")
@@ -426,14 +427,14 @@ def main(argv: list[str] | None = None) -> int:
         parser.error("--train-episodes, --eval-episodes and --sign-states must be >= 1")
     if not 0.0 <= args.closed_fraction < 1.0:
         parser.error("--closed-fraction must be in [0, 1)")
+    if args.dm_gain_error < 0:
+        parser.error("--dm-gain-error must be >= 0")
     try:
         configs = [parse_config(c) for c in args.configs]
     except (ValueError, TypeError, json.JSONDecodeError) as exc:
         parser.error(str(exc))
 
     import gymnasium as gym
-    import torch
-
     import ncpa_gym
     from ncpa_gym.optics import cache_dir
 
@@ -467,7 +468,7 @@ def main(argv: list[str] | None = None) -> int:
     rows, results = [], {}
     for label, cfg in configs:
         model, info = train(env, cfg, train_set, args.train_minutes, args.max_steps,
-                            progress=not args.no_progress)
+                            progress=not args.no_progress, dm_gain_error=args.dm_gain_error)
         res = score(model, u.reward_fn, test_set, core_mask, sign, cfg.optics_fit_frames)
         res.update(info, step_ms=imagined_step_ms(model, cost_batch),
                    fit_ms=state_fit_ms(model, cost_batch))
