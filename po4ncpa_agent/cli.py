@@ -47,6 +47,7 @@ _OVERRIDES: dict[str, tuple[str, Any]] = {
     "--pretrain-episodes": ("pretrain_episodes", int),
     "--dynamics-model": ("dynamics_model", str),
     "--optics-zonal-iterations": ("optics_zonal_iterations", int),
+    "--optics-clip-leak": ("optics_clip_leak", float),
     "--flatten-dm-fraction": ("flatten_dm_fraction", float),
     "--exploration-std": ("exploration_std", float),
     "--disagreement-penalty": ("disagreement_penalty", float),
