@@ -367,7 +367,7 @@ def train(env, config, data: Dataset, minutes: float, max_steps: int | None = No
     agent.dynamics.eval()
     info = {"steps": steps, "episodes": stored, "seconds": time.perf_counter() - start}
     if agent.optics:  # how far the refined DM gains are from the env's calibration
-        true = OpticsDynamics.from_env(env, 0).command_maps
+        true = OpticsDynamics.from_env(env, 0).command_maps.detach()
         gain = (agent.dynamics.command_maps.detach() * true).sum((1, 2)) / (true ** 2).sum((1, 2))
         info["gain_error"] = float((gain - 1).abs().mean())
     return agent.dynamics, info
@@ -392,6 +392,9 @@ def table(rows: list[tuple[str, dict[str, float]]], true_gain: dict[str, float])
         cells = []
         for key, _, fmt in COLUMNS:
             v = res.get(key, float("nan"))
+            if v != v:  # does not apply to this model
+                cells.append("-")
+                continue
             cells.append({"%": f"{100 * v:.1f} %", "g": f"{v:+.2f}", "f": f"{v:.1f}",
                           "d": f"{v:.0f}"}[fmt])
         lines.append(f"| {label} | " + " | ".join(cells) + " |")
