@@ -315,17 +315,21 @@ PRESETS: dict[str, PO4NCPAConfig] = {
                                dynamics_iterations=12, lr_dynamics=2e-3, lr_policy=3e-4,
                                dyn_joint_layers=2, disagreement_penalty=30.0,
                                action_penalty=0.2, policy_start_recent=2000),
-    # beyond the paper: the optics-structured model (one model, no bootstrap), a short random
-    # warm-up for diversity, more and faster policy steps (lr as in the exact-model benchmark),
-    # a gentle refinement of the calibration.
-    "optics": PO4NCPAConfig(dynamics_model="optics", ensemble_size=1, bootstrap=False,
-                            warmup_episodes=20, dynamics_iterations=1, lr_dynamics=3e-5,
-                            policy_iterations=10, lr_policy=1e-3, policy_start_recent=2000,
-                            optics_zonal_iterations=100, optics_clip_leak=1.0),
+    # beyond the paper, measured on NCPA-StaticSI-v0 with up to 2 hours of one core of this
+    # project's 2-core CPU (package README): the optics-structured model (one model, no
+    # bootstrap), a short random warm-up for diversity, more policy steps at the exact-model
+    # benchmark's lr, a gentle refinement of the calibration. "optics-si-2h" is the shipped
+    # agent's configuration (99.18 % after 115 min); "optics" adds the zonal map and the
+    # straight-through stroke clip (fewer drifting episodes, 1.5x the cost of an episode).
+    "optics-si-2h": PO4NCPAConfig(dynamics_model="optics", ensemble_size=1, bootstrap=False,
+                                  warmup_episodes=20, dynamics_iterations=1, lr_dynamics=3e-5,
+                                  policy_iterations=10, lr_policy=1e-3, policy_start_recent=2000),
 }
 """Named configurations: ``"paper"`` (Table 1, the defaults), ``"cpu-30min"`` (a short CPU
-budget) and ``"optics"`` (the optics-structured model, beyond the paper);
+budget), ``"optics-si-2h"`` and ``"optics"`` (the optics-structured model, beyond the paper);
 ``PRESETS[name].replace(...)`` changes single values."""
+PRESETS["optics"] = PRESETS["optics-si-2h"].replace(optics_zonal_iterations=100,
+                                                    optics_clip_leak=1.0)
 
 
 def resolve_device(device: str) -> str:
