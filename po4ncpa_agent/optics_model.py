@@ -97,10 +97,6 @@ class OpticsDynamics(nn.Module):
         """Modal coefficients, then (with ``zonal_iterations``) a pupil phase map of n*n pixels."""
         return self.n_modal + self.n_pixels
 
-    @property
-    def n_members(self) -> int:
-        return 1
-
     # ------------------------------------------------------------------------------- building
     @classmethod
     def from_env(cls, env, extra_modes: int = 50, **kwargs) -> "OpticsDynamics":
@@ -181,18 +177,10 @@ class OpticsDynamics(nn.Module):
         image = (focal.real ** 2 + focal.imag ** 2) / peak
         return field, focal, image, (ideal_focal, peak, ideal_image)
 
-    def image(self, z: torch.Tensor) -> torch.Tensor:
-        """Normalised image (..., m, m) of latent states z, minus nothing (intensity)."""
-        return self._image_parts(self.phase(z))[2]
-
     def render(self, z: torch.Tensor) -> torch.Tensor:
         """Observation ``cbrt(image - ideal image)`` (..., m, m) of latent states z."""
         _, _, image, (_, _, ideal_image) = self._image_parts(self.phase(z))
         return cube_root(image - ideal_image)
-
-    def intensity(self, observation: torch.Tensor) -> torch.Tensor:
-        """Invert the observation transform: ``o^3 + ideal image``."""
-        return observation ** 3 + self._ideal()[2]
 
     def pad(self, commands: torch.Tensor, size: int | None = None) -> torch.Tensor:
         """Commands (..., K) as latent offsets (..., size) (zero beyond the commanded modes;
