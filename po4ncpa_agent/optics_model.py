@@ -214,14 +214,16 @@ class OpticsDynamics(nn.Module):
     def infer(self, frames: torch.Tensor, offsets: torch.Tensor, z0: torch.Tensor | None = None,
               iterations: int | None = None, twin_restart: bool = True, chunk: int = 16
               ) -> torch.Tensor:
-        """Latent state z (B, K + M) whose images best fit observed frames.
+        """Latent state z (B, n_latent) whose images best fit observed frames.
 
         ``frames`` (B, J, m, m) are observations; frame j is modelled as the image of
         ``z + offsets[:, j]`` (``offsets`` (B, J, K), in action units: the known command history
         relative to the state being fitted). Damped Gauss-Newton on the intensity residual
-        (Poisson-like weights) from ``z0`` (default zero), the damping adapted per sample; with
+        (Poisson-like weights) from the modal state ``z0`` (B, K + M; default zero), the damping
+        adapted per sample; with
         ``twin_restart`` a second fit starts from the twin of the first solution and the lower
-        cost wins (the twin is a local minimum whenever the diversity is weak).
+        cost wins (the twin is a local minimum whenever the diversity is weak); with
+        ``zonal_iterations`` the zonal stage follows.
         """
         if frames.dim() != 4 or offsets.dim() != 3 or offsets.shape[:2] != frames.shape[:2]:
             raise ValueError(f"frames (B, J, m, m) and offsets (B, J, K) expected, got "
