@@ -1,0 +1,123 @@
+"""Which agents ``ncpa-bench`` runs: the default agent lists of ``compare`` / ``paper``
+(:func:`default_agents`), the PO4NCPA checkpoints shipped in ``benchmarks/data``
+(:func:`shipped_checkpoint`), agent-spec parsing and loading.
+
+An agent spec is a reference name (``open-loop``) or ``algo:PATH`` (``po4ncpa:ckpt.pt``, ``ppo:model.zip``).
+"""
+
+from __future__ import annotations
+
+import os
+import re
+import warnings
+from pathlib import Path
+from typing import Any, Optional, Sequence
+
+from benchmarks.cli_common import CLIError, _display_path, _first_line, _log
+
+__all__ = ["DATA_DIR", "REFERENCE_SPECS", "AGENT_SPECS_HELP", "shipped_checkpoint", "default_agents",
+           "parse_agent_specs", "agent_labels", "build_agent"]
+
+DATA_DIR = Path(__file__).resolve().parent / "data"
+REFERENCE_SPECS = ("open-loop", "fitting", "fitting-delay")
+#: the agent specs listed in the ``--agents`` help of compare / paper
+AGENT_SPECS_HELP = ", ".join(REFERENCE_SPECS) + ", po4ncpa:PATH, ppo:PATH, sac:PATH, td3:PATH, a2c:PATH, ddpg:PATH"
+
+
+def shipped_checkpoint(env_id: str) -> Optional[Path]:
+    """The PO4NCPA checkpoint shipped for ``env_id`` (``benchmarks/data/po4ncpa_static_si.pt`` for
+    NCPA-StaticSI-v0, ...), or None when the file is not there."""
+    m = re.fullmatch(r"NCPA-(Static|Dynamic)(SI|PC|VVC)-v\d+", env_id)
+    if not m:
+        return None
+    path = DATA_DIR / f"po4ncpa_{m.group(1).lower()}_{m.group(2).lower()}.pt"
+    return path if path.is_file() else None
+
+
+def default_agents(env_id: str, po4ncpa: Optional[str] = None) -> list[str]:
+    """The references, plus ``po4ncpa:PATH`` (given, else the shipped checkpoint of ``env_id`` if any)."""
+    specs = list(REFERENCE_SPECS)
+    ckpt = po4ncpa if po4ncpa else shipped_checkpoint(env_id)
+    if ckpt:
+        specs.append(f"po4ncpa:{_display_path(ckpt)}")
+    return specs
+
+def parse_agent_specs(text: str | Sequence[str]) -> list[str]:
+    """Split and check ``open-loop,fitting,po4ncpa:PATH,...`` without loading anything.
+
+    Raises :class:`CLIError` for an empty list, an unknown agent name, a reference given a path,
+    a learned agent given no path, or a checkpoint file that does not exist.
+    """
+    from baselines.references import AGENT_LOADERS, REFERENCES, agent_names
+
+    items = text.split(",") if isinstance(text, str) else list(text)
+    specs = [s.strip() for s in items if s.strip()]
+    if not specs:
+        raise CLIError("--agents is empty; give a comma-separated list such as open-loop,fitting")
+    out = []
+    for spec in specs:
+        name, sep, path = spec.partition(":")
+        key = name.strip().lower().replace("_", "-")
+        if key in REFERENCES:
+            if sep:
+                raise CLIError(f"reference agent {key!r} takes no checkpoint (got {spec!r})")
+            out.append(key)
+            continue
+        algo = key.replace("-", "")
+        if algo not in AGENT_LOADERS:
+            raise CLIError(f"unknown agent {name!r} (in {spec!r}); known agents: {', '.join(agent_names())}")
+        path = path.strip()
+        if not sep or not path:
+            raise CLIError(f"agent {algo!r} needs a checkpoint: {algo}:PATH (got {spec!r})")
+        if not (os.path.isfile(path) or os.path.isfile(path + ".zip")):
+            raise CLIError(f"checkpoint file not found: {path!r} (agent {spec!r})")
+        out.append(f"{algo}:{path}")
+    return out
+
+
+def agent_labels(specs: Sequence[str]) -> list[str]:
+    """Short unique labels for tables and legends: references by name, learned agents as
+    ``algo:file-stem`` (``po4ncpa:po4ncpa_static_si``)."""
+    labels, seen = [], {}
+    for spec in specs:
+        name, sep, path = spec.partition(":")
+        lab = name if not sep else f"{name}:{Path(path).stem}"
+        seen[lab] = seen.get(lab, 0) + 1
+        labels.append(lab if seen[lab] == 1 else f"{lab}#{seen[lab]}")
+    return labels
+
+
+def build_agent(spec: str, env: Any, env_id: str) -> Any:
+    from baselines.references import make_agent
+
+    try:
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore", FutureWarning)
+            agent = make_agent(spec, env)
+    except FileNotFoundError as exc:
+        raise CLIError(f"checkpoint file not found for agent {spec!r}: {_first_line(exc)}") from None
+    except (ValueError, ImportError, RuntimeError, KeyError, OSError) as exc:
+        raise CLIError(f"cannot load agent {spec!r}: {_first_line(exc)}") from None
+    except Exception as exc:  # e.g. a corrupt file (pickle / zip errors)
+        raise CLIError(f"cannot load agent {spec!r} (not a valid checkpoint?): "
+                       f"{type(exc).__name__}: {_first_line(exc)}") from None
+    _check_agent_fits(agent, spec, env, env_id)
+    return agent
+
+
+def _check_agent_fits(agent: Any, spec: str, env: Any, env_id: str) -> None:
+    """Refuse a learned agent whose spaces do not match the env; warn when it was trained elsewhere."""
+    n_act = int(env.action_space.shape[0])
+    dim = getattr(agent, "action_dim", None)
+    space = getattr(agent, "action_space", None)
+    if dim is None and space is not None and getattr(space, "shape", None):
+        dim = int(space.shape[0])
+    if dim is not None and int(dim) != n_act:
+        raise CLIError(f"agent {spec!r} acts on {dim} modes but {env_id} has {n_act}")
+    img = getattr(agent, "image_shape", None)
+    env_img = tuple(env.observation_space["images"].shape[1:])
+    if img is not None and tuple(img) != env_img:
+        raise CLIError(f"agent {spec!r} expects {tuple(img)} images but {env_id} gives {env_img}")
+    trained_on = getattr(agent, "env_id", None)
+    if trained_on and trained_on != env_id:
+        _log(f"ncpa-bench: warning: {spec} was trained on {trained_on}, evaluated here on {env_id}")
