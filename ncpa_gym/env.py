@@ -17,11 +17,11 @@ from .reward import reward_fn as _reward_fn
 OBSERVATION_BOUND = 2.0  # |o| <= cbrt(max normalised intensity) ~ 1; the bound leaves room for noise
 
 
-def make_config(preset: str, overrides: dict[str, Any]) -> NCPAConfig:
+def make_config(preset: str, overrides: dict[str, Any], caller: str = "NCPAEnv.__init__") -> NCPAConfig:
     """The preset's config with user keywords applied (unknown keywords raise a TypeError)."""
     if preset not in PRESETS:
         raise ValueError(f"unknown NCPA preset {preset!r}; expected one of {sorted(PRESETS)}")
-    return PRESETS[preset].replace(**overrides)
+    return PRESETS[preset].replace(caller, **overrides)
 
 
 def make_spaces(config: NCPAConfig, focal_shape) -> tuple[spaces.Dict, spaces.Box]:
@@ -34,16 +34,32 @@ def make_spaces(config: NCPAConfig, focal_shape) -> tuple[spaces.Dict, spaces.Bo
 
 
 def validate_actions(actions, shape: tuple[int, ...]) -> np.ndarray:
-    """Checked float32 copy of ``actions`` clipped to [-1, 1]; raises ValueError, changing nothing."""
+    """Checked float32 copy of ``actions`` clipped to [-1, 1]; raises ValueError, changing nothing.
+
+    Accepts real numeric arrays (any integer or float dtype, lists of numbers, CPU tensors). Rejects
+    ``None``, bool, complex, strings and objects instead of casting them, and NaN or inf. Finite
+    values beyond float32's range are clipped like any other out-of-range action (the clip is done
+    in the input's precision, before the cast).
+    """
+    if actions is None:
+        raise ValueError(f"action is None; expected a real numeric array of shape {shape}")
     try:
-        array = np.asarray(actions, dtype=np.float32)
+        array = np.asarray(actions)
     except (TypeError, ValueError) as error:
-        raise ValueError(f"action must be a numeric array of shape {shape}: {error}") from None
+        raise ValueError(f"action must be a real numeric array of shape {shape}: {error}") from None
+    if array.dtype.kind not in "iuf":
+        kind = {"b": "bool", "c": "complex", "O": "object (None or non-numbers)", "U": "string",
+                "S": "bytes"}.get(array.dtype.kind, str(array.dtype))
+        raise ValueError(f"action must be a real numeric array of shape {shape}, got dtype {array.dtype} "
+                         f"({kind}); it is not cast")
     if array.shape != shape:
         raise ValueError(f"action must have shape {shape}, got {array.shape}")
-    if not np.all(np.isfinite(array)):
-        raise ValueError("action contains NaN or inf")
-    return np.clip(array, -1.0, 1.0)
+    if array.dtype.kind == "f":
+        if not np.isfinite(array).all():
+            raise ValueError("action contains NaN or inf")
+        if array.dtype == np.float32:
+            return np.clip(array, -1.0, 1.0)
+    return np.clip(array, -1.0, 1.0).astype(np.float32)
 
 
 def parse_reset_options(options: dict | None, dynamic: bool) -> bool:
@@ -100,7 +116,8 @@ class NCPAEnv(PhysicsFacts, gym.Env):
     ``Box(-1, 1, (num_modes,), float32)``: a residual command in units of z_max, 3 standard
     deviations of each mode's NCPA coefficient. The DM command becomes
     ``c <- clip(c + a * z_max, -z_max, z_max)``. Actions outside [-1, 1] are clipped; an action of
-    the wrong shape or with NaN/inf raises ``ValueError`` and leaves the env unchanged.
+    the wrong shape, with NaN/inf, ``None``, or of a bool or complex dtype raises ``ValueError``
+    and leaves the env unchanged.
 
     ## Observation Space
     ``Dict(images=Box(-2, 2, (2, 33, 33)), prev_action=Box(-1, 1, (num_modes,)))``: the images

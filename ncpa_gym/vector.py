@@ -15,14 +15,40 @@ from .render import render_frame
 from .reward import reward_fn as _reward_fn
 
 
+def parse_autoreset_mode(mode) -> AutoresetMode:
+    """An :class:`~gymnasium.vector.AutoresetMode` from the enum, its value ("SameStep") or its
+    name in any case ("same_step")."""
+    if isinstance(mode, AutoresetMode):
+        return mode
+    if isinstance(mode, str):
+        for member in AutoresetMode:
+            if mode in (member.value, member.name) or mode.lower().replace("_", "") == member.value.lower():
+                return member
+    raise ValueError(f"autoreset_mode must be one of {[m.name for m in AutoresetMode]} "
+                     f"(an AutoresetMode or its name), got {mode!r}")
+
+
 class NCPAVectorEnv(PhysicsFacts, VectorEnv):
     """``num_envs`` independent NCPA envs in one :class:`~ncpa_gym.core.PhysicsCore` batch.
 
     Registered as the ``vector_entry_point`` of every NCPA id, so
     ``gymnasium.make_vec("NCPA-DynamicPC-v0", num_envs=64)`` returns it. Same physics, spaces and
     info keys as :class:`ncpa_gym.env.NCPAEnv`; sub-env ``i`` seeded with ``seed + i``.
-    Autoreset follows Gymnasium's default (``NEXT_STEP``): the step after an episode ends resets
-    that sub-env (its action is ignored, reward 0). Infos are dicts of arrays with ``_key`` masks.
+
+    ``autoreset_mode`` (a keyword of ``gymnasium.make_vec``; also the attribute and
+    ``metadata["autoreset_mode"]``) follows Gymnasium's :class:`~gymnasium.vector.SyncVectorEnv`
+    step for step:
+
+    - ``NEXT_STEP`` (default): the step after an episode ends resets that sub-env (its action is
+      ignored, reward 0, not truncated).
+    - ``SAME_STEP``: an ending sub-env is reset within the same step; the returned observation and
+      info are the new episode's, the last ones are in ``infos["final_obs"]`` (an object array of
+      per-env observations, None elsewhere) and ``infos["final_info"]``, with ``_final_obs`` /
+      ``_final_info`` masks. What TorchRL's ``GymWrapper`` and SB3-style loops expect.
+    - ``DISABLED``: nothing is reset by itself; reset ended sub-envs with
+      ``reset(options={"reset_mask": mask})`` before stepping them again (stepping one raises).
+
+    Infos are dicts of arrays with ``_key`` masks.
     """
 
     metadata = {"render_modes": ["rgb_array"], "autoreset_mode": AutoresetMode.NEXT_STEP}
@@ -30,18 +56,24 @@ class NCPAVectorEnv(PhysicsFacts, VectorEnv):
     reward_fn = staticmethod(_reward_fn)
 
     def __init__(self, num_envs: int = 1, preset: str = "StaticSI", max_episode_steps: int | None = 20,
-                 render_mode: str | None = None, **overrides):
+                 render_mode: str | None = None, autoreset_mode: AutoresetMode | str = AutoresetMode.NEXT_STEP,
+                 **overrides):
         if isinstance(num_envs, bool) or not isinstance(num_envs, (int, np.integer)) or num_envs < 1:
             raise ValueError(f"num_envs must be a positive integer, got {num_envs!r}")
-        if max_episode_steps is not None and (not isinstance(max_episode_steps, (int, np.integer))
+        if max_episode_steps is not None and (isinstance(max_episode_steps, bool)
+                                              or not isinstance(max_episode_steps, (int, np.integer))
                                               or max_episode_steps < 1):
             raise ValueError(f"max_episode_steps must be a positive integer or None, got {max_episode_steps!r}")
         if render_mode is not None and render_mode not in self.metadata["render_modes"]:
             raise ValueError(f"render_mode must be None or 'rgb_array', got {render_mode!r}")
-        self.config = make_config(preset, overrides)
+        self.autoreset_mode = parse_autoreset_mode(autoreset_mode)
+        self.config = make_config(preset, overrides, "NCPAVectorEnv.__init__")
+        self.preset = preset
         self.num_envs = int(num_envs)
         self.max_episode_steps = max_episode_steps
         self.render_mode = render_mode
+        self.metadata = {**self.metadata, "autoreset_mode": self.autoreset_mode,
+                         "render_fps": self.config.frame_rate}
         self.core = PhysicsCore(self.config, batch_size=self.num_envs)
         self.single_observation_space, self.single_action_space = make_spaces(self.config, self.core.focal_shape)
         self.observation_space = batch_space(self.single_observation_space, self.num_envs)
@@ -49,6 +81,7 @@ class NCPAVectorEnv(PhysicsFacts, VectorEnv):
         self._rngs = [seeding.np_random()[0] for _ in range(self.num_envs)]
         self._elapsed = np.zeros(self.num_envs, dtype=np.int64)
         self._needs_reset = np.zeros(self.num_envs, dtype=bool)
+        self._all = np.ones(self.num_envs, dtype=bool)
         self._has_reset = False
 
     def peek_next_ncpa_coeffs(self) -> np.ndarray:
@@ -58,18 +91,33 @@ class NCPAVectorEnv(PhysicsFacts, VectorEnv):
     def _observations(self) -> dict[str, np.ndarray]:
         return {"images": self.core.images.copy(), "prev_action": self.core.prev_action.copy()}
 
-    def _infos(self) -> dict[str, Any]:
+    def _infos(self, mask: np.ndarray | None = None) -> dict[str, Any]:
+        """The metrics as a Gymnasium vector info (``_key`` masks: ``mask``, all envs when None);
+        entries outside the mask are zero, as Gymnasium's vector envs leave them."""
         infos: dict[str, Any] = {}
-        mask = np.ones(self.num_envs, dtype=bool)
+        mask = self._all if mask is None else mask
+        partial = not mask.all()
         for key, value in self.core.metrics.items():
-            infos[key] = value.copy()
-            infos[f"_{key}"] = mask
+            value = value.copy()
+            if partial:
+                value[~mask] = 0
+            infos[key] = value
+            infos[f"_{key}"] = mask.copy()
         return infos
 
-    def reset(self, *, seed: int | list[int] | None = None, options: dict | None = None):
+    def _reset_envs(self, index: np.ndarray, flatten_dm: bool = True) -> None:
+        self.core.reset(index, self._rngs, flatten_dm=flatten_dm)
+        self._elapsed[index] = 0
+        self._needs_reset[index] = False
+
+    def reset(self, *, seed: int | list[int | None] | None = None, options: dict | None = None):
         flatten = parse_reset_options(options, self.config.dynamic)
-        mask = np.ones(self.num_envs, dtype=bool) if options is None or "reset_mask" not in options \
-            else np.asarray(options["reset_mask"], dtype=bool)
+        if options is None or options.get("reset_mask") is None:
+            mask = self._all
+        else:
+            mask = np.asarray(options["reset_mask"])
+            if mask.dtype != np.bool_:
+                raise ValueError(f"reset_mask must be a bool array, got dtype {mask.dtype}")
         if mask.shape != (self.num_envs,):
             raise ValueError(f"reset_mask must have shape ({self.num_envs},), got {mask.shape}")
         if not flatten and not self._has_reset:
@@ -79,25 +127,27 @@ class NCPAVectorEnv(PhysicsFacts, VectorEnv):
             if len(seeds) != self.num_envs:
                 raise ValueError(f"expected {self.num_envs} seeds, got {len(seeds)}")
             for i in np.flatnonzero(mask):
-                self._rngs[i] = seeding.np_random(seeds[i])[0]
-        index = np.flatnonzero(mask)
-        self.core.reset(index, self._rngs, flatten_dm=flatten)
-        self._elapsed[index] = 0
-        self._needs_reset[index] = False
+                if seeds[i] is not None:
+                    self._rngs[i] = seeding.np_random(int(seeds[i]))[0]
+        self._reset_envs(np.flatnonzero(mask), flatten)
         self._has_reset = True
-        return self._observations(), self._infos()
+        return self._observations(), self._infos(mask.copy())
 
     def step(self, actions):
         if not self._has_reset:
             raise RuntimeError("call reset() before step()")
         actions = validate_actions(actions, self.action_space.shape)
+        mode = self.autoreset_mode
         rewards = np.zeros(self.num_envs)
-        done = self._needs_reset
-        if done.any():
-            index = np.flatnonzero(done)
-            self.core.reset(index, self._rngs)
-            self._elapsed[index] = 0
-        stepping = np.flatnonzero(~done)
+        done = self._needs_reset.copy()
+        if mode == AutoresetMode.NEXT_STEP and done.any():
+            self._reset_envs(np.flatnonzero(done))
+            stepping = np.flatnonzero(~done)
+        else:
+            if mode == AutoresetMode.DISABLED and done.any():
+                raise RuntimeError(f"sub-envs {np.flatnonzero(done).tolist()} ended and autoreset_mode is DISABLED: "
+                                   "reset them with reset(options={'reset_mask': mask}) before stepping")
+            stepping = np.arange(self.num_envs)
         if stepping.size:
             index = None if stepping.size == self.num_envs else stepping
             rewards[stepping] = self.core.step(actions[stepping], self._rngs, index)
@@ -106,8 +156,21 @@ class NCPAVectorEnv(PhysicsFacts, VectorEnv):
         truncated = np.zeros(self.num_envs, dtype=bool)
         if self.max_episode_steps is not None:
             truncated[stepping] = self._elapsed[stepping] >= self.max_episode_steps
-        self._needs_reset = terminated | truncated
-        return self._observations(), rewards, terminated, truncated, self._infos()
+        ended = terminated | truncated
+        if mode == AutoresetMode.SAME_STEP and ended.any():
+            final_obs = self._observations()
+            final_info = self._infos(ended)
+            self._reset_envs(np.flatnonzero(ended))
+            infos = self._infos()
+            per_env = np.full(self.num_envs, None, dtype=object)
+            for i in np.flatnonzero(ended):
+                per_env[i] = {key: value[i] for key, value in final_obs.items()}
+            infos["final_obs"], infos["_final_obs"] = per_env, ended.copy()
+            infos["final_info"], infos["_final_info"] = final_info, ended.copy()
+        else:
+            self._needs_reset = ended
+            infos = self._infos()
+        return self._observations(), rewards, terminated, truncated, infos
 
     def render(self):
         if self.render_mode != "rgb_array":
