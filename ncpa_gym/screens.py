@@ -8,12 +8,15 @@ conditional Gaussian of the new column given a stencil of existing columns, buil
 pixel covariance of the static generator (so no HCIPy layer has to be built). Sub-pixel positions
 use the Keys cubic kernel along x. All screens are phase in radians at the science wavelength.
 
-Known limitation: once the initial screen has blown past (about 50 frames at 10 m/s), moving
-screens carry more aberration beyond the DM's 55 modes than static ones (median fitting error
-about 155 nm instead of 100 nm at 48 pixels), concentrated at the lowest spatial frequencies of the
-residual, near the pupil edge. Their pixel-scale structure functions match the static screens to
-10 %; a stencil of 12 full columns instead of HCIPy's two did not change it. (HCIPy's own
-``InfiniteAtmosphericLayer`` on the same grid starts at 260 nm and reaches 285 nm in 150 frames.)
+Piston convention: a static draw has zero mean over its whole window (N rows x N + 3 columns), and
+a moving screen is seen with the mean of its current buffer (the same window) removed, so both
+carry the same piston. The piston matters although every screen has it removed: the env removes
+piston, tip and tilt with Zernike modes, which vanish on the grey edge pixels of the aperture (80
+of the 1884 lit pixels at 48 px, 1.1 % of its weight), so a screen's absolute piston stays there
+as a step at the pupil edge (183 nm of residual RMS per radian of piston). The buffer itself keeps
+the extruded process exact; seen without this convention, its piston (about 1 rad RMS at L0 = 500
+m, wandering over hundreds of frames) raised the moving screens' median fitting error beyond the
+DM modes from 100 nm to 136-156 nm; ``benchmarks/screen_statistics.py`` measures both kinds.
 """
 
 from __future__ import annotations
@@ -167,7 +170,7 @@ class FrozenFlowBatch:
             if due.size == 0:
                 break
             # The stencil lies in the N leftmost (upwind) columns of the buffer.
-            stencil_values = self.buffer.reshape(len(self.shift), -1)[due][:, self._stencil_flat].astype(np.float64)
+            stencil_values = self.buffer.reshape(len(self.shift), -1)[due[:, None], self._stencil_flat].astype(np.float64)
             noise = np.array([rngs[i].standard_normal(self.b.shape[1]) for i in due])
             new_cols = stencil_values @ self.a.T + noise @ self.b.T
             self.buffer[due, :, 1:] = self.buffer[due, :, :-1]
@@ -180,9 +183,14 @@ class FrozenFlowBatch:
         buffer = self.buffer[index]
         shift = self.shift[index]
         if not shift.any():
-            return buffer[:, :, 2 : n + 2].copy()
-        w = keys_weights(1.0 - shift).astype(np.float32)
-        out = w[:, 0, None, None] * buffer[:, :, 0:n]
-        for k in range(1, 4):
-            out += w[:, k, None, None] * buffer[:, :, k : k + n]
+            out = buffer[:, :, 2 : n + 2].copy()
+        else:
+            w = keys_weights(1.0 - shift).astype(np.float32)
+            out = w[:, 0, None, None] * buffer[:, :, 0:n]
+            for k in range(1, 4):
+                out += w[:, k, None, None] * buffer[:, :, k : k + n]
+        if self.pixels_per_step > 0:
+            # The piston of a static draw: the mean of the whole buffer window removed (see the
+            # module docstring); the buffer keeps the exact process.
+            out -= (buffer.reshape(len(buffer), -1).sum(axis=1) / buffer[0].size)[:, None, None]
         return out
