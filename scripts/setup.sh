@@ -1,7 +1,7 @@
 #!/usr/bin/env bash
 # Set up the project in the virtual environment ./.venv (created if missing).
 # Installs PyTorch's CPU build only when no torch is importable there, so a CUDA torch you put in
-# .venv yourself is kept; then the project itself (editable) with its test extras. Idempotent.
+# .venv yourself is kept; then the project itself (editable) with its test extras and Ray Tune. Idempotent.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 VENV=.venv
@@ -11,5 +11,6 @@ if ! "$PY" -c "import torch" 2>/dev/null; then
     echo "setup: installing the CPU build of PyTorch into $VENV"
     "$PY" -m pip install -q "torch==2.13.0" --extra-index-url https://download.pytorch.org/whl/cpu
 fi
-"$PY" -m pip install -q -e ".[test]"
+# the project with its test extras and the optional Ray Tune of `ncpa-bench sweep` (its tests use it)
+"$PY" -m pip install -q -e ".[test,sweep]"
 echo "setup: ready ($("$PY" -c 'import torch, ncpa_gym; print("torch", torch.__version__, "| ncpa_gym", ncpa_gym.__version__)'))"
