@@ -12,8 +12,9 @@
 - :class:`TrainConfig` + :func:`train`: build the (vector) env, the model, TensorBoard logs,
   checkpoints, a tqdm progress bar, and save ``final_model.zip``. CLI: ``ncpa-sb3 train``.
 
-On-policy algorithms (PPO, A2C) collect from several envs at once (``n_envs``, default 4);
-off-policy ones (SAC, TD3, DDPG) use one env and a replay buffer.
+On-policy algorithms (PPO, A2C) collect from several envs at once (``n_envs``, default 4), all in
+one batch of the physics core (:class:`ncpa_gym.integrations.sb3.NCPASB3VecEnv`); off-policy ones
+(SAC, TD3, DDPG) use one env and a replay buffer.
 """
 
 from __future__ import annotations
@@ -209,18 +210,23 @@ class TrainConfig:
 
 def make_vec_env(env_id: str, n_envs: int = 1, seed: Optional[int] = 0, env_kwargs: Optional[dict] = None,
                  subproc: bool = False):
-    """SB3 ``VecEnv`` of ``n_envs`` copies of ``env_id`` (with episode statistics)."""
-    import ncpa_gym  # noqa: F401  (registers the ids)
-    from stable_baselines3.common.env_util import make_vec_env as _sb3_make_vec_env
-    from stable_baselines3.common.vec_env import DummyVecEnv, SubprocVecEnv
+    """SB3 ``VecEnv`` of ``n_envs`` sub-envs of ``env_id`` (with episode statistics).
 
-    return _sb3_make_vec_env(
-        env_id,
-        n_envs=n_envs,
-        seed=seed,
-        env_kwargs=dict(env_kwargs or {}),
-        vec_env_cls=SubprocVecEnv if (subproc and n_envs > 1) else DummyVecEnv,
-    )
+    By default the batched adapter :class:`ncpa_gym.integrations.sb3.NCPASB3VecEnv`: every
+    sub-env in one physics batch, in ``VecMonitor``. ``subproc=True`` (and ``n_envs > 1``) runs one
+    single env per ``SubprocVecEnv`` worker instead (SB3's ``make_vec_env``, ``Monitor`` per env).
+    """
+    import ncpa_gym  # noqa: F401  (registers the ids)
+
+    if not subproc or n_envs == 1:
+        from ncpa_gym.integrations.sb3 import make_sb3_vec_env
+
+        return make_sb3_vec_env(env_id, n_envs=n_envs, seed=seed, **dict(env_kwargs or {}))
+    from stable_baselines3.common.env_util import make_vec_env as _sb3_make_vec_env
+    from stable_baselines3.common.vec_env import SubprocVecEnv
+
+    return _sb3_make_vec_env(env_id, n_envs=n_envs, seed=seed, env_kwargs=dict(env_kwargs or {}),
+                             vec_env_cls=SubprocVecEnv)
 
 
 def _algo_class(algo: str):

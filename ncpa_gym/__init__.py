@@ -4,15 +4,19 @@
 
     env = gymnasium.make("NCPA-DynamicPC-v0", r0=30.0)
     envs = gymnasium.make_vec("NCPA-StaticSI-v0", num_envs=64)
+    envs = gymnasium.make_vec("NCPA-StaticSI-v0", num_envs=64, autoreset_mode="SAME_STEP")
+
+Adapters for Stable-Baselines3, Tianshou and TorchRL on the same batched core are in
+:mod:`ncpa_gym.integrations`.
 """
 
 from .config import PRESETS, NCPAConfig
 from .env import NCPAEnv
 from .registration import ENV_IDS, register_envs
 from .reward import reward_fn
-from .vector import NCPAVectorEnv
+from .vector import NCPAVectorEnv, make_vec
 
 register_envs()
 
-__all__ = ["ENV_IDS", "PRESETS", "NCPAConfig", "NCPAEnv", "NCPAVectorEnv", "reward_fn", "register_envs"]
+__all__ = ["ENV_IDS", "PRESETS", "NCPAConfig", "NCPAEnv", "NCPAVectorEnv", "make_vec", "reward_fn", "register_envs"]
 __version__ = "0.1.0"

@@ -172,8 +172,69 @@ class NCPAVectorEnv(PhysicsFacts, VectorEnv):
             infos = self._infos()
         return self._observations(), rewards, terminated, truncated, infos
 
+    def step_envs(self, actions, env_ids) -> tuple[dict[str, np.ndarray], np.ndarray, np.ndarray, np.ndarray,
+                                                   dict[str, np.ndarray]]:
+        """Step only the sub-envs ``env_ids`` (the others do not move), never resetting any.
+
+        For libraries that step a subset of a vector env and reset ended sub-envs themselves
+        (Tianshou's collectors). ``actions`` has shape ``(len(env_ids), N)``; returns the
+        observations, rewards, terminations, truncations and metrics (dict of arrays) of those
+        sub-envs only, in that order. A sub-env whose episode ended must be reset
+        (``reset(options={"reset_mask": mask})``) before it is stepped again.
+        """
+        if not self._has_reset:
+            raise RuntimeError("call reset() before step_envs()")
+        env_ids = np.asarray(env_ids, dtype=np.intp).reshape(-1)
+        if env_ids.size and (env_ids.min() < 0 or env_ids.max() >= self.num_envs
+                             or np.unique(env_ids).size != env_ids.size):
+            raise ValueError(f"env_ids must be distinct indices in [0, {self.num_envs}), got {env_ids.tolist()}")
+        actions = validate_actions(actions, (env_ids.size, *self.single_action_space.shape))
+        ended = env_ids[self._needs_reset[env_ids]]
+        if ended.size:
+            raise RuntimeError(f"sub-envs {ended.tolist()} ended: reset them with "
+                               "reset(options={'reset_mask': mask}) before stepping them")
+        rewards = self.core.step(actions, self._rngs, env_ids) if env_ids.size else np.zeros(0)
+        self._elapsed[env_ids] += 1
+        terminated = np.zeros(env_ids.size, dtype=bool)
+        truncated = np.zeros(env_ids.size, dtype=bool)
+        if self.max_episode_steps is not None:
+            truncated[:] = self._elapsed[env_ids] >= self.max_episode_steps
+        self._needs_reset[env_ids] = terminated | truncated
+        obs = {"images": self.core.images[env_ids], "prev_action": self.core.prev_action[env_ids]}
+        metrics = {key: value[env_ids] for key, value in self.core.metrics.items()}
+        return obs, rewards, terminated, truncated, metrics
+
     def render(self):
         if self.render_mode != "rgb_array":
             return None
         return tuple(render_frame(self.core.metrics["image"][i], self.core.residual_phase_nm(i))
                      for i in range(self.num_envs))
+
+
+def make_vec(id: str, num_envs: int = 1, vectorization_mode=None, vector_kwargs: dict | None = None,
+             wrappers=None, **kwargs):
+    """``gymnasium.make_vec`` that also takes ``vector_kwargs`` for the native vector env.
+
+    Gymnasium (since 1.0) passes a ``vector_entry_point`` env its arguments through ``**kwargs``
+    only and raises on ``vector_kwargs``; code written for ``SyncVectorEnv``
+    (``vector_kwargs={"autoreset_mode": AutoresetMode.SAME_STEP}``) can call this instead: in the
+    default (native) mode ``vector_kwargs`` become keywords of :class:`NCPAVectorEnv`
+    (``autoreset_mode``; ``copy`` is accepted and ignored: observations are always fresh arrays);
+    with ``vectorization_mode="sync"`` / ``"async"`` everything goes to ``gymnasium.make_vec``.
+    """
+    import gymnasium
+
+    mode = None if vectorization_mode is None else gymnasium.VectorizeMode(vectorization_mode)
+    if mode in (None, gymnasium.VectorizeMode.VECTOR_ENTRY_POINT) and not wrappers:
+        extra = dict(vector_kwargs or {})
+        extra.pop("copy", None)
+        unknown = sorted(set(extra) - {"autoreset_mode"})
+        if unknown:
+            raise TypeError(f"NCPAVectorEnv.__init__() got an unexpected keyword argument {unknown[0]!r} "
+                            "in vector_kwargs; the native vector env takes 'autoreset_mode' (and 'copy')")
+        overlap = sorted(set(extra) & set(kwargs))
+        if overlap:
+            raise TypeError(f"{overlap[0]!r} given both in vector_kwargs and as a keyword")
+        return gymnasium.make_vec(id, num_envs=num_envs, vectorization_mode=vectorization_mode, **extra, **kwargs)
+    return gymnasium.make_vec(id, num_envs=num_envs, vectorization_mode=vectorization_mode,
+                              vector_kwargs=vector_kwargs, wrappers=wrappers, **kwargs)
