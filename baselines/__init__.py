@@ -4,6 +4,9 @@
 - :mod:`baselines.references`: ``open-loop``, ``fitting`` and ``fitting-delay`` references and
   :func:`make_agent`, the factory that turns a name such as ``"fitting"`` or ``"ppo:run/model.zip"``
   into an agent.
+- :mod:`baselines.fast_and_furious` (``fast-and-furious``, SI) and :mod:`baselines.efc` (``efc``,
+  PC and VVC): the classical focal-plane controllers, which use only what a bench has calibrated
+  (:mod:`baselines.calibration`) and their own commands.
 - :mod:`baselines.evaluation`: the paper's static and dynamic evaluation protocols and the metrics
   of SPEC section 3 (:func:`evaluate`, :class:`EvaluationResult`).
 - :mod:`baselines.sb3`: a CNN features extractor for the NCPA Dict observation, hyper-parameters
@@ -13,6 +16,7 @@
 from baselines.interface import Agent, InfoConsumer, SavableAgent
 from baselines.references import (
     AGENT_LOADERS,
+    CLASSICAL,
     REFERENCES,
     Fitting,
     FittingDelay,
@@ -29,6 +33,7 @@ __all__ = [
     "Fitting",
     "FittingDelay",
     "REFERENCES",
+    "CLASSICAL",
     "AGENT_LOADERS",
     "make_agent",
     "EvaluationResult",

@@ -31,6 +31,7 @@ __all__ = [
     "Fitting",
     "FittingDelay",
     "REFERENCES",
+    "CLASSICAL",
     "AGENT_LOADERS",
     "register_agent_loader",
     "make_agent",
@@ -153,6 +154,14 @@ REFERENCES: dict[str, Callable[[Any], Any]] = {
 }
 
 
+#: name -> "module:Class" of the classical (non-oracle) focal-plane controllers, bound to their env
+#: like the references (they read its calibration, never its ``info``); imported when asked for
+CLASSICAL: dict[str, str] = {
+    "fast-and-furious": "baselines.fast_and_furious:FastAndFurious",
+    "efc": "baselines.efc:EFC",
+}
+
+
 def _sb3_loader(algo: str) -> Callable[[str, Any], Any]:
     def load(path: str, env: Any = None) -> Any:
         import stable_baselines3 as sb3
@@ -190,21 +199,23 @@ AGENT_LOADERS: dict[str, Callable[[str, Any], Any]] = {
 def register_agent_loader(name: str, loader: Callable[[str, Any], Any], overwrite: bool = False) -> None:
     """Add a loader so that ``make_agent(f"{name}:PATH", env)`` works."""
     key = name.lower()
-    if key in REFERENCES or (key in AGENT_LOADERS and not overwrite):
+    if key in REFERENCES or key in CLASSICAL or (key in AGENT_LOADERS and not overwrite):
         raise ValueError(f"agent name {name!r} is already registered")
     AGENT_LOADERS[key] = loader
 
 
 def agent_names() -> list[str]:
     """All accepted spec forms, for help texts and error messages."""
-    return sorted(REFERENCES) + [f"{k}:PATH" for k in sorted(AGENT_LOADERS)]
+    return sorted(REFERENCES) + sorted(CLASSICAL) + [f"{k}:PATH" for k in sorted(AGENT_LOADERS)]
 
 
 def make_agent(spec: str, env: Any = None, **kwargs: Any) -> Any:
     """Build an agent from a spec string.
 
     ``"open-loop"``, ``"fitting"``, ``"fitting-delay"`` (references, bound to ``env``; extra
-    ``kwargs`` go to the constructor, e.g. ``gain=0.5``), or ``"ALGO:PATH"`` with ALGO one of
+    ``kwargs`` go to the constructor, e.g. ``gain=0.5``), ``"fast-and-furious"`` (SI envs) and
+    ``"efc"`` (PC, VVC envs) (classical controllers, bound to ``env`` the same way; they raise a
+    ``ValueError`` on an env they do not apply to), or ``"ALGO:PATH"`` with ALGO one of
     :data:`AGENT_LOADERS` (``ppo``, ``sac``, ``td3``, ``a2c``, ``ddpg``, ``po4ncpa``) to load saved
     parameters.
 
@@ -222,6 +233,13 @@ def make_agent(spec: str, env: Any = None, **kwargs: Any) -> Any:
         if key == "open-loop":
             return OpenLoop(env, **kwargs)
         return REFERENCES[key](env, **kwargs)
+    if key in CLASSICAL:
+        if sep:
+            raise ValueError(f"classical controller {key!r} takes no path (got {spec!r})")
+        if env is None:
+            raise ValueError(f"{key!r} needs the env it controls (it reads the env's calibration)")
+        module, _, attr = CLASSICAL[key].partition(":")
+        return getattr(importlib.import_module(module), attr)(env, **kwargs)
     key = key.replace("-", "")
     if key in AGENT_LOADERS:
         if not sep or not path:

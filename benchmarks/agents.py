@@ -21,7 +21,9 @@ __all__ = ["DATA_DIR", "REFERENCE_SPECS", "AGENT_SPECS_HELP", "shipped_checkpoin
 DATA_DIR = Path(__file__).resolve().parent / "data"
 REFERENCE_SPECS = ("open-loop", "fitting", "fitting-delay")
 #: the agent specs listed in the ``--agents`` help of compare / paper
-AGENT_SPECS_HELP = ", ".join(REFERENCE_SPECS) + ", po4ncpa:PATH, ppo:PATH, sac:PATH, td3:PATH, a2c:PATH, ddpg:PATH"
+#: the classical (non-oracle) controller of each focal-plane type, in the default agent lists
+CLASSICAL_BY_FOCAL = {"SI": "fast-and-furious", "PC": "efc", "VVC": "efc"}
+AGENT_SPECS_HELP = ", ".join(REFERENCE_SPECS) + ", fast-and-furious, efc, po4ncpa:PATH, ppo:PATH, sac:PATH, td3:PATH, a2c:PATH, ddpg:PATH"
 
 
 def shipped_checkpoint(env_id: str) -> Optional[Path]:
@@ -35,8 +37,13 @@ def shipped_checkpoint(env_id: str) -> Optional[Path]:
 
 
 def default_agents(env_id: str, po4ncpa: Optional[str] = None) -> list[str]:
-    """The references, plus ``po4ncpa:PATH`` (given, else the shipped checkpoint of ``env_id`` if any)."""
+    """The references, the classical controller of the env's focal plane (``fast-and-furious`` on
+    SI, ``efc`` on PC and VVC), plus ``po4ncpa:PATH`` (given, else the shipped checkpoint of
+    ``env_id`` if any)."""
     specs = list(REFERENCE_SPECS)
+    m = re.fullmatch(r"NCPA-(?:Static|Dynamic)(SI|PC|VVC)-v\d+", env_id)
+    if m:
+        specs.append(CLASSICAL_BY_FOCAL[m.group(1)])
     ckpt = po4ncpa if po4ncpa else shipped_checkpoint(env_id)
     if ckpt:
         specs.append(f"po4ncpa:{_display_path(ckpt)}")
@@ -48,7 +55,7 @@ def parse_agent_specs(text: str | Sequence[str]) -> list[str]:
     Raises :class:`CLIError` for an empty list, an unknown agent name, a reference given a path,
     a learned agent given no path, or a checkpoint file that does not exist.
     """
-    from baselines.references import AGENT_LOADERS, REFERENCES, agent_names
+    from baselines.references import AGENT_LOADERS, CLASSICAL, REFERENCES, agent_names
 
     items = text.split(",") if isinstance(text, str) else list(text)
     specs = [s.strip() for s in items if s.strip()]
@@ -58,9 +65,10 @@ def parse_agent_specs(text: str | Sequence[str]) -> list[str]:
     for spec in specs:
         name, sep, path = spec.partition(":")
         key = name.strip().lower().replace("_", "-")
-        if key in REFERENCES:
+        if key in REFERENCES or key in CLASSICAL:
             if sep:
-                raise CLIError(f"reference agent {key!r} takes no checkpoint (got {spec!r})")
+                kind = "reference" if key in REFERENCES else "classical"
+                raise CLIError(f"{kind} agent {key!r} takes no checkpoint (got {spec!r})")
             out.append(key)
             continue
         algo = key.replace("-", "")

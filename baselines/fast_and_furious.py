@@ -1,0 +1,199 @@
+"""Fast & Furious: sequential phase diversity for standard imaging (Keller et al. 2012;
+Korkiakoski et al. 2014), written here from the papers' equations.
+
+Small-phase model of the image, with ``a`` the (real) ideal field, ``G_m = F(A Z_m)`` the focal
+field of DM mode ``m`` and ``r`` the residual's modal coefficients (``phase = sum r_m Z_m``):
+
+    E ~ sqrt(S) a + i G r = (sqrt(S) a - y) + i v,   y = Im(G) r (odd modes), v = Re(G) r (even)
+    p ~ S a^2 - 2 sqrt(S) a y + y^2 + v^2
+
+so the odd part of the image ``p_o = (p - p(-u)) / 2 = -2 sqrt(S) a y`` is linear in the odd modes
+(one frame suffices), and its even part gives only ``v^2 = p_e - S a^2 - y^2``. ``S`` is the
+Strehl (the second-order term ``F(A phi^2)`` lowers the core), read off the image centre where
+neither ``y`` nor ``v`` reaches (the modes have no piston). The sign of ``v`` comes from the
+previous frame: the DM change between the two frames is known (the controller's own commands), so
+``v_t = v_{t-1} + v_d`` with ``v_d = -Re(G) dc`` and
+
+    v_t^2 - v_{t-1}^2 = 2 v_t v_d - v_d^2   =>   sign(v_t) = sign(v_d (v_t^2 - v_{t-1}^2 + v_d^2)).
+
+The magnitude is taken from ``v_t^2`` and the sign from the difference, per pixel; pixels where
+``|v_d|`` is small (the sign is unreliable there) are down-weighted by ``v_d^2 / (v_d^2 + eps)``.
+Both parts are projected on the DM modes by regularised least squares and a leaky integrator
+closes the loop, ``c_{t+1} = leak c_t + gain r_hat``.
+
+An episode starts with no diversity (``o_{t-1} = o_t``, flat DM): the first command corrects the
+odd modes and adds a known even diversity (a focus of ``diversity_nm``); the loop's own even
+corrections are the diversity after that, and the focus is applied again whenever the last DM
+change had (almost) no even part (with alternating sign, so that repeated probes do not add up).
+
+Inputs, as on a bench: the two frames rebuilt from the observation (``o^3 + ideal image``, noise
+included), the pupil amplitude, the DM mode maps and stroke (:class:`BenchCalibration`) and the
+controller's own command history. It never reads ``info`` or the true aberration.
+"""
+
+from __future__ import annotations
+
+from typing import Any, Mapping
+
+import numpy as np
+
+from baselines.calibration import BenchCalibration, frames_from_observation
+
+__all__ = ["FastAndFurious"]
+
+#: a mode is odd/even when its focal field's real/imaginary part carries less than this share
+PARITY_TOLERANCE = 1e-4
+
+
+class FastAndFurious:
+    """Fast & Furious focal-plane wavefront sensing + leaky integrator (SB3 ``predict`` protocol).
+
+    Args:
+        env: the (single) standard-imaging ``ncpa_gym`` env it controls; only its calibration is
+            read (:meth:`BenchCalibration.from_env`).
+        gain: integrator gain on the estimated residual.
+        leak: integrator leak (1 = none).
+        regularization: Tikhonov weight of the modal least squares, relative to the mean diagonal
+            of the normal matrix.
+        field_epsilon: ``eps`` of the odd part's division by the ideal field, relative to the
+            peak of ``a^2`` (pixels darker than that carry little weight).
+        sign_epsilon: ``eps`` of the sign weights, relative to the mean ``v_d^2``.
+        diversity_nm: amplitude of the focus diversity applied when the last command had no even
+            part (first step of an episode).
+        min_diversity: re-apply the focus when the even field change ``|v_d|^2`` of the last command
+            is below this fraction of the even field power ``|v|^2``.
+    """
+
+    name = "fast-and-furious"
+
+    def __init__(self, env: Any, gain: float = 0.6, leak: float = 1.0, regularization: float = 1e-3,
+                 sign_epsilon: float = 0.05, diversity_nm: float = 40.0, min_diversity: float = 1e-4,
+                 field_epsilon: float = 1e-4):
+        cal = BenchCalibration.from_env(env)
+        if cal.focal_type != "SI":
+            raise ValueError(f"fast-and-furious works on standard imaging (SI envs), not {cal.focal_type}: "
+                             "use efc behind a coronagraph")
+        for name, value, low, high in (("gain", gain, 0.0, 2.0), ("leak", leak, 0.0, 1.0)):
+            if not (low < value <= high):
+                raise ValueError(f"{name} must be in ({low}, {high}], got {value}")
+        if regularization < 0 or sign_epsilon < 0 or min_diversity < 0 or not field_epsilon > 0:
+            raise ValueError("regularization, sign_epsilon and min_diversity must be >= 0 and "
+                             "field_epsilon > 0")
+        if not diversity_nm > 0:
+            raise ValueError(f"diversity_nm must be > 0 (F&F needs a known even phase change to find the "
+                             f"sign of the even modes), got {diversity_nm}")
+        self.calibration = cal
+        self.gain, self.leak = float(gain), float(leak)
+        self.regularization, self.sign_epsilon = float(regularization), float(sign_epsilon)
+        self.diversity_nm, self.min_diversity = float(diversity_nm), float(min_diversity)
+        self.field_epsilon = float(field_epsilon)
+        self.action_space = env.action_space
+
+        a = cal.ideal_field
+        if np.abs(a.imag).max() > 1e-3 * np.abs(a.real).max():
+            raise ValueError("fast-and-furious needs a point-symmetric pupil on centred grids "
+                             "(the ideal focal field must be real)")
+        self._a = a.real.ravel()
+        n = cal.ideal_image.shape[0]
+        self._centre = (n // 2) * n + n // 2 if n % 2 else int(np.argmax(self._a))
+        self._a2_centre = self._a[self._centre] ** 2
+        k = cal.num_modes
+        g = cal.jacobian()[0].reshape(n * n, -1) * 1j  # F(A Z_m): the jacobian is -i F(A Z_m)
+        even_share = (g.real ** 2).sum(0) / (np.abs(g) ** 2).sum(0)
+        self._odd = np.flatnonzero(even_share < PARITY_TOLERANCE)
+        self._even = np.flatnonzero(even_share > 1 - PARITY_TOLERANCE)
+        if self._odd.size + self._even.size != k or not self._even.size:
+            raise ValueError("fast-and-furious needs DM modes of pure parity (even or odd in the pupil), "
+                             "such as Zernike modes on a centred grid, and at least one even mode")
+        self._g_odd = g.imag[:, self._odd]  # y = g_odd @ r_odd
+        self._g_even = g.real[:, self._even]  # v = g_even @ r_even
+        # Odd modes: y = -p_o / (2 sqrt(S) a), weighted by a^2 / (a^2 + eps) (Keller et al.'s
+        # regularised division): least squares in the field, not in the intensity, whose a^2
+        # weighting would alias the phase beyond the basis into the modes through the core.
+        a2 = self._a ** 2
+        w = a2 / (a2 + self.field_epsilon * a2.max())
+        normal = (self._g_odd * w[:, None]).T @ self._g_odd
+        with np.errstate(divide="ignore", invalid="ignore"):
+            to_y = np.where(a2 > 0, -0.5 * w / self._a, 0.0)  # w * (-1 / (2 a)), finite at a = 0
+        self._odd_solver = np.linalg.solve(normal + self._ridge(normal), self._g_odd.T * to_y[None, :])
+        self._focus = np.zeros(cal.num_modes)
+        self._focus[self._even[0]] = self.diversity_nm  # the lowest even mode: focus for Zernikes
+        self._flip = np.arange(n * n)[::-1]  # point reflection u -> -u of a flattened centred image
+        self._dm = np.zeros(cal.num_modes)
+        self._last_change = np.zeros(cal.num_modes)
+        self._probe_sign = -1.0
+        self._started = False
+
+    # ------------------------------------------------------------------------------ helpers
+    def _ridge(self, normal: np.ndarray) -> np.ndarray:
+        return self.regularization * max(np.trace(normal) / len(normal), 1e-30) * np.eye(len(normal))
+
+    def _odd_part(self, p: np.ndarray, strehl: float) -> tuple[np.ndarray, np.ndarray]:
+        """Odd-mode coefficients (nm) of one frame and their field ``y`` on the pixels."""
+        p_odd = 0.5 * (p - p[self._flip])
+        r_odd = (self._odd_solver @ p_odd) / np.sqrt(max(strehl, 1e-3))
+        return r_odd, self._g_odd @ r_odd
+
+    def estimate(self, frames: np.ndarray, dm_change: np.ndarray | None) -> tuple[np.ndarray, bool]:
+        """The residual's modal coefficients (nm) in the newest frame, and whether its even part
+        was estimated (it needs a known even diversity between the two frames).
+
+        Args:
+            frames: (2, n, n) images (p_t, p_{t-1}) normalised by the ideal peak.
+            dm_change: ``c_t - c_{t-1}`` in nm, the command change between the two frames, or
+                ``None`` when there was none (then only the odd modes are estimated).
+        """
+        p2, p1 = (np.asarray(f, dtype=np.float64).ravel() for f in frames)
+        s2 = p2[self._centre] / self._a2_centre
+        k = self.calibration.num_modes
+        r = np.zeros(k)
+        r_odd, y2 = self._odd_part(p2, s2)
+        r[self._odd] = r_odd
+        if dm_change is None or not np.any(dm_change[self._even]):
+            return r, False
+        v_d = -self._g_even @ dm_change[self._even]
+        s1 = p1[self._centre] / self._a2_centre
+        _, y1 = self._odd_part(p1, s1)
+        sym2 = 0.5 * (p2 + p2[self._flip])
+        sym1 = 0.5 * (p1 + p1[self._flip])
+        v2_sq = sym2 - s2 * self._a ** 2 - y2 ** 2
+        v1_sq = sym1 - s1 * self._a ** 2 - y1 ** 2
+        change = float(v_d @ v_d)
+        if change < self.min_diversity * max(float(np.abs(v2_sq).sum()), 1e-30):
+            return r, False  # no usable even diversity: odd part only
+        sign = np.sign(v_d * (v2_sq - v1_sq + v_d ** 2))  # v_t^2 - v_{t-1}^2 + v_d^2 = 2 v_t v_d
+        v2 = sign * np.sqrt(np.maximum(v2_sq, 0.0))
+        w = v_d ** 2 / (v_d ** 2 + self.sign_epsilon * change / v_d.size)
+        gw = self._g_even * w[:, None]
+        normal = gw.T @ self._g_even
+        r[self._even] = np.linalg.solve(normal + self._ridge(normal), gw.T @ v2)
+        return r, True
+
+    # ----------------------------------------------------------------------------- protocol
+    def reset(self) -> None:
+        """Forget the command history (a new episode starts from a flat DM)."""
+        self._dm[:] = 0.0
+        self._last_change[:] = 0.0
+        self._probe_sign = -1.0
+        self._started = True
+
+    def predict(self, observation: Mapping[str, Any], state=None, episode_start=None, deterministic=True):
+        if np.ndim(observation["prev_action"]) != 1:
+            raise ValueError("fast-and-furious is bound to one env; got a batched observation")
+        images = np.asarray(observation["images"])
+        fresh = (not np.any(observation["prev_action"])) and np.array_equal(images[0], images[1])
+        if not self._started or fresh or (episode_start is not None and np.any(episode_start)):
+            self.reset()
+        frames = frames_from_observation(self.calibration, observation)
+        r, even_estimated = self.estimate(frames, self._last_change)
+        z_max = self.calibration.z_max
+        target = self.leak * self._dm + self.gain * r
+        if not even_estimated:  # alternate the focus's sign so that repeated probes do not add up
+            self._probe_sign = -self._probe_sign
+            target = target + self._probe_sign * self._focus
+        target = np.clip(target, -z_max, z_max)
+        action = np.clip((target - self._dm) / z_max, -1.0, 1.0).astype(np.float32)
+        new_dm = np.clip(self._dm + action.astype(np.float64) * z_max, -z_max, z_max)
+        self._last_change = new_dm - self._dm
+        self._dm = new_dm
+        return action, state
