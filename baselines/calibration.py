@@ -118,7 +118,7 @@ def frames_from_observation(calibration: BenchCalibration, observation: Mapping[
     if images.ndim != 3 or images.shape[0] != 2 or images.shape[1:] != calibration.ideal_image.shape:
         raise ValueError(f"expected observation['images'] of shape (2, {calibration.ideal_image.shape[0]}, "
                          f"{calibration.ideal_image.shape[1]}) from one env, got {images.shape}")
-    return images**3 + calibration.ideal_image
+    return images * images * images + calibration.ideal_image  # ``**3`` calls pow: 300x slower here
 
 
 def _read_only(a: np.ndarray) -> np.ndarray:
