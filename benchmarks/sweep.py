@@ -103,13 +103,14 @@ class _Progress:
         self.done, self.failed, self.running = skipped, set(), set()
         self.best: Optional[tuple[float, str]] = None
         self.last_print = time.monotonic()
+        self.learned = any(t.kind != "reference" for t in sweep.trials)
         for t in sweep.trials:  # the best of the trials finished earlier
             self._consider(t.name)
 
     def _consider(self, name: str) -> None:
         path = trial_dir(self.out, name) / RESULTS
-        if not path.is_file():
-            return
+        if not path.is_file() or (self.learned and self.sweep.trial(name).kind == "reference"):
+            return  # "best so far" is the best trained agent (fitting, an oracle, would always win)
         try:
             value = json.loads(path.read_text(encoding="utf-8"))["summary"].get(self.sweep.metric)
         except (OSError, ValueError, KeyError):
@@ -230,7 +231,7 @@ def _fit(ray, sweep: Sweep, trials: list[Trial], out: Path, label: str, progress
         tune.with_resources(_tune_trial, _resources),
         param_space=param_space,
         tune_config=tune.TuneConfig(
-            max_concurrent_trials=max_concurrent,
+            max_concurrent_trials=max_concurrent, reuse_actors=True,  # no new worker process per trial
             trial_name_creator=lambda tr: tr.config["trial"]["name"],
             trial_dirname_creator=lambda tr: tr.config["trial"]["name"][:120]),
         run_config=tune.RunConfig(

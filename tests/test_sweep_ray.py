@@ -128,11 +128,11 @@ def _episodes(ckpt: Path) -> int:
 
 
 def test_killed_sweep_resumes_where_it_stopped(local_ray, tmp_path):
-    episodes = 150
+    episodes = 100
     path = _sweep_file(tmp_path, f"""
 [train]
 episodes = {episodes}
-checkpoint_every = 5
+checkpoint_every = 4
 [evaluate]
 episodes = 2
 [[envs]]
