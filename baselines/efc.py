@@ -36,12 +36,18 @@ __all__ = ["EFC"]
 #: Tikhonov weight of the per-pixel field estimate, relative to the median probe power
 ESTIMATE_RIDGE = 0.05
 
-#: defaults per coronagraph, tuned with ``python -m benchmarks.tune_classical efc`` on seeds from
-#: 1_000_000 (never the evaluation seeds); the VVC's photon noise needs larger probes and a
-#: stronger regularisation
+#: defaults per (coronagraph, dynamic), tuned with ``python -m benchmarks.tune_classical efc`` on
+#: seeds from 1_000_000 (never the evaluation seeds). The VVC's photon noise needs larger probes
+#: and a stronger regularisation. A moving screen changes the field between the probe frames by
+#: more than a small probe does, and the correction lands 2 K frames late: on NCPA-DynamicPC-v0
+#: (10 m/s, 10 Hz) a perfect correction 4 frames old leaves 190 nm of the screen's 289 nm in
+#: control space, 8 frames old (the VVC's 4 pairs) 315 nm, more than none. So the dynamic defaults
+#: are large probes and a low, leaky gain.
 DEFAULTS = {
-    "PC": {"gain": 1.0, "regularization": 0.01, "probe_nm": 10.0},
-    "VVC": {"gain": 0.8, "regularization": 0.3, "probe_nm": 30.0},
+    ("PC", False): {"gain": 1.0, "regularization": 0.01, "probe_nm": 10.0, "leak": 1.0},
+    ("VVC", False): {"gain": 0.8, "regularization": 0.3, "probe_nm": 30.0, "leak": 1.0},
+    ("PC", True): {"gain": 0.3, "regularization": 0.01, "probe_nm": 100.0, "leak": 0.8},
+    ("VVC", True): {"gain": 0.1, "regularization": 0.3, "probe_nm": 100.0, "leak": 0.8},
 }
 
 
@@ -53,25 +59,31 @@ class EFC:
         gain: fraction of the EFC command applied per iteration.
         regularization: Tikhonov ``alpha`` relative to the largest eigenvalue of ``Re(J^H J)``.
         probe_nm: RMS phase of each probe in nm.
-        (``None``: the tuned value of :data:`DEFAULTS` for the env's coronagraph.)
+        (``None`` here and for ``leak``: the tuned value of :data:`DEFAULTS` for the env.)
         probes: number of probe pairs per iteration (default: 2 per field channel, the least
             that determines the field).
+        leak: the command kept from one iteration to the next (1 = none); below 1 it bounds the
+            drift of the errors a moving aberration puts into the estimate.
     """
 
     name = "efc"
 
     def __init__(self, env: Any, gain: float | None = None, regularization: float | None = None,
-                 probe_nm: float | None = None, probes: int | None = None):
+                 probe_nm: float | None = None, probes: int | None = None, leak: float | None = None):
         cal = BenchCalibration.from_env(env)
         if cal.focal_type not in ("PC", "VVC"):
             raise ValueError(f"efc works behind a coronagraph (PC, VVC envs), not {cal.focal_type}: "
                              "use fast-and-furious on standard imaging")
-        defaults = DEFAULTS[cal.focal_type]
+        defaults = DEFAULTS[cal.focal_type, cal.dynamic]
         gain = defaults["gain"] if gain is None else gain
         regularization = defaults["regularization"] if regularization is None else regularization
         probe_nm = defaults["probe_nm"] if probe_nm is None else probe_nm
+        leak = defaults["leak"] if leak is None else leak
         if not 0.0 < gain <= 2.0:
             raise ValueError(f"gain must be in (0, 2], got {gain}")
+        if not 0.0 < leak <= 1.0:
+            raise ValueError(f"leak must be in (0, 1], got {leak}")
+        self.leak = float(leak)
         if not regularization >= 0:
             raise ValueError(f"regularization must be >= 0, got {regularization}")
         if not probe_nm > 0:
@@ -163,7 +175,7 @@ class EFC:
         if len(self._frames) == len(self._sequence):
             frames = np.array(self._frames)
             field = self.estimate_field(frames[0::2] - frames[1::2])
-            self._base = np.clip(self._base + self.correction(field), -z_max, z_max)
+            self._base = np.clip(self.leak * self._base + self.correction(field), -z_max, z_max)
             self._frames, self._next = [], 0
         k, sign = self._sequence[self._next]
         self._next += 1

@@ -41,6 +41,10 @@ from baselines.calibration import BenchCalibration, frames_from_observation
 
 __all__ = ["FastAndFurious"]
 
+#: default gains, tuned with ``python -m benchmarks.tune_classical fast-and-furious`` on seeds from
+#: 1_000_000 (never the evaluation seeds): a moving aberration wants the faster loop
+STATIC_GAIN, DYNAMIC_GAIN = 0.6, 1.0
+
 #: a mode is odd/even when its focal field's real/imaginary part carries less than this share
 PARITY_TOLERANCE = 1e-4
 
@@ -51,7 +55,8 @@ class FastAndFurious:
     Args:
         env: the (single) standard-imaging ``ncpa_gym`` env it controls; only its calibration is
             read (:meth:`BenchCalibration.from_env`).
-        gain: integrator gain on the estimated residual.
+        gain: integrator gain on the estimated residual (default: :data:`STATIC_GAIN` or
+            :data:`DYNAMIC_GAIN` by the env).
         leak: integrator leak (1 = none).
         regularization: Tikhonov weight of the modal least squares, relative to the mean diagonal
             of the normal matrix.
@@ -66,13 +71,15 @@ class FastAndFurious:
 
     name = "fast-and-furious"
 
-    def __init__(self, env: Any, gain: float = 0.6, leak: float = 1.0, regularization: float = 1e-3,
+    def __init__(self, env: Any, gain: float | None = None, leak: float = 1.0, regularization: float = 1e-3,
                  sign_epsilon: float = 0.05, diversity_nm: float = 40.0, min_diversity: float = 1e-4,
                  field_epsilon: float = 1e-4):
         cal = BenchCalibration.from_env(env)
         if cal.focal_type != "SI":
             raise ValueError(f"fast-and-furious works on standard imaging (SI envs), not {cal.focal_type}: "
                              "use efc behind a coronagraph")
+        if gain is None:
+            gain = DYNAMIC_GAIN if cal.dynamic else STATIC_GAIN
         for name, value, low, high in (("gain", gain, 0.0, 2.0), ("leak", leak, 0.0, 1.0)):
             if not (low < value <= high):
                 raise ValueError(f"{name} must be in ({low}, {high}], got {value}")

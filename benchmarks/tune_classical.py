@@ -3,9 +3,11 @@
     python -m benchmarks.tune_classical fast-and-furious --env NCPA-StaticSI-v0 \
         --grid gain=0.4,0.6,0.8 --grid sign_epsilon=0.01,0.05,0.2 --episodes 30
 
-Prints one markdown row per parameter set: the mean last-step metric (Strehl for SI, coronagraphic
-light for PC/VVC) and the mean over the first ``--early`` steps, best first. The seeds start at
-``--seed`` (default 1_000_000, far from the evaluation seeds 0..499 of ``ncpa-bench``).
+Prints one markdown row per parameter set, best first: static envs, the mean last-step metric
+(Strehl for SI, coronagraphic light for PC/VVC) and its mean at step ``--early``; dynamic envs,
+the metric of one long episode (``--steps``, default 1000) over frames 20.. and at frame
+``--early``. The seeds start at ``--seed`` (default 1_000_000, far from the evaluation seeds
+0..499 of ``ncpa-bench``).
 """
 
 from __future__ import annotations
@@ -44,18 +46,24 @@ def main(argv: Sequence[str] | None = None) -> int:
     p.add_argument("--seed", type=int, default=TUNING_SEED)
     p.add_argument("--env-kwargs", default="{}", help="JSON keywords of the env, e.g. '{\"noise\": true}'")
     args = p.parse_args(argv)
-    env = make_eval_env(args.env, n_steps=args.steps, **json.loads(args.env_kwargs))
+    dynamic = "Dynamic" in args.env
+    steps = args.steps if args.steps or not dynamic else 1000
+    env = make_eval_env(args.env, n_steps=steps, **json.loads(args.env_kwargs))
     rows = []
     for params in _grid(args.grid):
-        res = evaluate(make_agent(args.agent, env, **params), env, protocol="static",
-                       n_episodes=args.episodes, n_steps=args.steps, seed=args.seed, progress=False)
+        episodes = 1 if dynamic else args.episodes
+        res = evaluate(make_agent(args.agent, env, **params), env, n_episodes=episodes, n_steps=steps,
+                       seed=args.seed, progress=False)
         coro = res.coronagraphic_light_mean is not None
         trace = res.trace("coronagraphic_light" if coro else "strehl").mean(axis=0)
         last = res.coronagraphic_light_mean if coro else res.strehl_mean
         rows.append((last if coro else -last, params, last, trace[min(args.early, trace.size - 1)]))
     name = "coronagraphic light (%)" if rows and rows[0][0] >= 0 else "Strehl (%)"
-    print(f"{args.agent} on {args.env} {args.env_kwargs}, {args.episodes} episodes from seed {args.seed}\n")
-    print(f"| parameters | {name}, last step | at step {args.early} |\n|---|---|---|")
+    run = f"one {steps}-step episode, seed {args.seed}" if dynamic else \
+        f"{args.episodes} episodes from seed {args.seed}"
+    print(f"{args.agent} on {args.env} {args.env_kwargs}, {run}\n")
+    what = "mean over frames 20.." if dynamic else "last step"
+    print(f"| parameters | {name}, {what} | at step {args.early} |\n|---|---|---|")
     for _, params, last, early in sorted(rows, key=lambda r: r[0]):
         print(f"| {json.dumps(params)} | {100 * last:.3f} | {100 * early:.3f} |")
     return 0

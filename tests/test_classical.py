@@ -206,6 +206,8 @@ def test_efc_refuses_bad_configurations():
         EFC(env, probe_nm=0.0)
     with pytest.raises(ValueError, match="probes"):
         EFC(env, probes=1)  # one pair cannot determine a complex field
+    with pytest.raises(ValueError, match="leak"):
+        EFC(env, leak=0.0)
     with pytest.raises(ValueError, match="coronagraph"):
         EFC(gym.make("NCPA-StaticSI-v0"))
 
