@@ -1,7 +1,8 @@
 """Env throughput: steps/s of each NCPA env, single and vectorised, and reset time, next to the
-same loop written the straightforward way with HCIPy objects, all in one run.
+same loop written the straightforward way with HCIPy objects, all in one run; then the single env
+against that HCIPy loop at larger pupil samplings (``--ratio-pixels``, 128 by default).
 
-    python -m benchmarks.env_speed [--quick]
+    python -m benchmarks.env_speed [--quick] [--ratio-pixels 128]
 
 Figures are medians over repeated blocks, on one BLAS thread, as rates per CPU second of this
 process (robust when the machine is shared) and per wall-clock second (what a user sees on an
@@ -36,8 +37,8 @@ def median_rate(run_block, items_per_block: int, blocks: int) -> tuple[float, fl
     return float(np.median(cpu)), float(np.median(wall))
 
 
-def single_env_rate(env_id: str, steps: int, blocks: int) -> float:
-    env = gym.make(env_id, max_episode_steps=10**9)
+def single_env_rate(env_id: str, steps: int, blocks: int, **env_kwargs) -> float:
+    env = gym.make(env_id, max_episode_steps=10**9, **env_kwargs)
     env.reset(seed=0)
     action = np.zeros(env.action_space.shape, np.float32)
 
@@ -75,12 +76,12 @@ def reset_ms(env_id: str, resets: int) -> tuple[float, float]:
     return 1e3 * float(np.median(cpu)), 1e3 * float(np.median(wall))
 
 
-def hcipy_loop_rate(env_id: str, steps: int, blocks: int) -> float:
+def hcipy_loop_rate(env_id: str, steps: int, blocks: int, **env_kwargs) -> float:
     """The same simulation written directly with HCIPy objects."""
-    cfg = gym.make(env_id).unwrapped.config
+    cfg = gym.make(env_id, **env_kwargs).unwrapped.config
     grid = hcipy.make_pupil_grid(cfg.pupil_pixels, TELESCOPE_DIAMETER)
     if cfg.focal_plane == "VVC":
-        aperture = hcipy.Field(gym.make(env_id).unwrapped.core.optics.aperture, grid)
+        aperture = hcipy.Field(gym.make(env_id, **env_kwargs).unwrapped.core.optics.aperture, grid)
     else:
         aperture = hcipy.evaluate_supersampled(hcipy.make_circular_aperture(TELESCOPE_DIAMETER), grid, 8)
     focal = hcipy.make_focal_grid(3, 5.5, spatial_resolution=cfg.wavelength / TELESCOPE_DIAMETER)
@@ -119,11 +120,39 @@ def main(argv=None) -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--quick", action="store_true", help="fewer steps per block (a smoke run)")
     parser.add_argument("--num-envs", type=int, default=64)
+    parser.add_argument("--ratio-pixels", type=int, nargs="*", default=[128],
+                        help="pupil samplings of the second table (single env vs HCIPy loop); none: skip it")
     args = parser.parse_args(argv)
     scale = 0.1 if args.quick else 1.0
     blocks = 3 if args.quick else 5
     for row in speed_table(args.num_envs, scale, blocks):
         print(row, flush=True)
+    if args.ratio_pixels:
+        print(flush=True)
+        for row in ratio_table(args.ratio_pixels, scale, blocks):
+            print(row, flush=True)
+
+
+RATIO_IDS = ("NCPA-StaticSI-v0", "NCPA-DynamicSI-v0", "NCPA-StaticPC-v0", "NCPA-DynamicPC-v0")
+"""Ids of the sampling table: the VVC's dense operator at 128 pixels (12,000 pupil pixels x 2 x 1089,
+200 MB, an hour of HCIPy to build) is out of this benchmark's scope."""
+
+
+def ratio_table(pupil_pixels=(128,), scale: float = 1.0, blocks: int = 5):
+    """Yields the markdown rows of single env vs HCIPy loop at other pupil samplings (header first)."""
+    yield (f"Single env vs the HCIPy loop at other pupil samplings: one BLAS thread, medians of {blocks} "
+           "blocks; per CPU second / per wall second")
+    yield ""
+    yield "| env | pupil pixels | single env (steps/s) | HCIPy loop (steps/s) | single vs HCIPy (CPU) |"
+    yield "|---|---:|---:|---:|---:|"
+    with threadpool_limits(1):
+        for n in pupil_pixels:
+            for env_id in RATIO_IDS:
+                grow = (48 / n) ** 2
+                single = single_env_rate(env_id, int(2000 * grow * scale) + 10, blocks, pupil_pixels=n)
+                reference = hcipy_loop_rate(env_id, int(100 * grow * scale) + 3, blocks, pupil_pixels=n)
+                yield (f"| {env_id} | {n} | {single[0]:,.0f} / {single[1]:,.0f} | "
+                       f"{reference[0]:,.1f} / {reference[1]:,.1f} | x{single[0] / reference[0]:,.0f} |")
 
 
 def speed_table(num_envs: int = 64, scale: float = 1.0, blocks: int = 5):

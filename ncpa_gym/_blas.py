@@ -22,6 +22,9 @@ def _blas_controllers():
 def single_blas_thread():
     libs = _blas_controllers()
     previous = [lib.get_num_threads() for lib in libs]
+    if all(n == 1 for n in previous):  # already one thread (threadpool_limits(1), OMP_NUM_THREADS=1)
+        yield
+        return
     for lib in libs:
         lib.set_num_threads(1)
     try:

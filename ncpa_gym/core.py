@@ -57,6 +57,12 @@ def _mode_std_nm(pupil_pixels: int, focal_type: str, first_noll: int, num_modes:
     return coeffs.std(axis=0) * wavelength / (2 * np.pi) * 1e9
 
 
+def _power(field: np.ndarray) -> np.ndarray:
+    """|field|^2 of a C-contiguous complex64 array, as float32 of the same shape."""
+    parts = np.square(field.view(np.float32))
+    return np.add(parts[..., 0::2], parts[..., 1::2])
+
+
 class PhysicsCore:
     """B NCPA envs sharing one configuration; all state arrays have a leading batch axis."""
 
@@ -92,6 +98,7 @@ class PhysicsCore:
         std = _mode_std_nm(n, cfg.focal_plane, cfg.first_noll, cfg.num_modes, cfg.outer_scale, cfg.wavelength)
         self.z_max = 3.0 * std * cfg.r0 ** (-5.0 / 6.0)
         self.z_max.flags.writeable = False
+        self._minus_z_max = -self.z_max
 
         self.flow = FrozenFlowBatch(n, TELESCOPE_DIAMETER / n, cfg.r0, cfg.outer_scale,
                                     cfg.wind_speed * cfg.dt / (TELESCOPE_DIAMETER / n) if cfg.dynamic else 0.0)
@@ -100,8 +107,19 @@ class PhysicsCore:
         self._aperture_norm = float((weights**2).sum())
         self._aperture_flat = self._aperture32.ravel()
         self._ideal_psf_sum = float((np.abs(optics.ideal_field) ** 2).sum() / optics.ideal_peak)
+        # The Fourier matrices carry the normalisation: |M1s E M2|^2 is the PSF in units of the ideal
+        # peak, with no division per step. M1s^T for the batched product.
+        root_peak = np.float32(np.sqrt(optics.ideal_peak))
+        self._m1s = (optics.m1 / root_peak).astype(np.complex64)
+        self._m1s_t = np.ascontiguousarray(self._m1s.T)
+        self._m2 = optics.m2
+        self._ideal_field_s = (optics.ideal_field / root_peak).astype(np.complex64)
+        self._ideal_field_s_t = np.ascontiguousarray(self._ideal_field_s.T)
         if cfg.focal_plane == "VVC":
-            self._vortex_cols = optics.vortex_operator.transpose(0, 2, 1).copy()  # (2, P, n*n)
+            # (2, P, n*n), scaled so that |plus|^2 + |minus|^2 is the unpolarised image in ideal-peak units
+            scale = np.float32(np.sqrt(0.5 / optics.ideal_peak))
+            self._vortex_cols = np.empty(optics.vortex_operator.transpose(0, 2, 1).shape, np.complex64)
+            np.multiply(optics.vortex_operator.transpose(0, 2, 1), scale, out=self._vortex_cols)
         self.ideal_image = self._ideal_image()
         # Photon counts: photons per pixel = image (normalised by the ideal peak) * peak_photons.
         q = cfg.pixels_per_lambda_d
@@ -154,26 +172,35 @@ class PhysicsCore:
         self._next_fitting_var[sel] = var - ((coeffs @ self._control_gram) * coeffs).sum(axis=1)
 
     def _images_from_field(self, field: np.ndarray):
-        """(PSF, post-coronagraph image) of pupil fields (B, N, N), normalised by the ideal peak."""
-        optics = self.optics
+        """(PSF, post-coronagraph image) of pupil fields (B, N, N), normalised by the ideal peak.
+
+        Both come back as (B, m, m) arrays, possibly transposed views (the batched product
+        computes the transposed focal planes contiguously).
+        """
         b, n, _ = field.shape
-        m = optics.m1.shape[0]
-        # F = M1 @ E @ M2 as two single large GEMMs over the batch.
-        half = (field.reshape(b * n, n) @ optics.m2).reshape(b, n, m)
-        focal = (half.transpose(0, 2, 1).reshape(b * m, n) @ optics.m1.T).reshape(b, m, m).transpose(0, 2, 1)
-        psf = (focal.real**2 + focal.imag**2) / optics.ideal_peak
-        kind = optics.focal_type
+        m = self._m1s.shape[0]
+        kind = self.optics.focal_type
+        if b == 1:  # F = M1s @ E @ M2, two small products, contiguous result
+            focal = (self._m1s @ (field[0] @ self._m2))[None]
+            ideal = self._ideal_field_s
+        else:  # F^T for the whole batch as two single large GEMMs
+            half = (field.reshape(b * n, n) @ self._m2).reshape(b, n, m)
+            focal = (half.transpose(0, 2, 1).reshape(b * m, n) @ self._m1s_t).reshape(b, m, m)
+            ideal = self._ideal_field_s_t
+        psf = _power(focal)
+        if b > 1:
+            psf = psf.transpose(0, 2, 1)
         if kind == "SI":
             return psf, psf
         if kind == "PC":
-            alpha = (field.reshape(b, -1) @ self._aperture32.ravel()) / self._aperture_norm
-            coro = focal - alpha[:, None, None] * optics.ideal_field
-            return psf, (coro.real**2 + coro.imag**2) / optics.ideal_peak
-        pupil = field.reshape(b, -1)[:, optics.vortex_pixels]
-        plus = pupil @ self._vortex_cols[0]
-        minus = pupil @ self._vortex_cols[1]
-        coro = 0.5 * (plus.real**2 + plus.imag**2 + minus.real**2 + minus.imag**2) / optics.ideal_peak
-        return psf, coro.reshape(b, m, m)
+            alpha = (field.reshape(b, -1) @ self._aperture_flat) * np.float32(1.0 / self._aperture_norm)
+            coro = focal - alpha[:, None, None] * ideal
+            image = _power(coro)
+            return psf, image if b == 1 else image.transpose(0, 2, 1)
+        pupil = field.reshape(b, -1)[:, self.optics.vortex_pixels]
+        image = _power(pupil @ self._vortex_cols[0])
+        image += _power(pupil @ self._vortex_cols[1])
+        return psf, image.reshape(b, m, m)
 
     def _observe(self, sel, rngs) -> np.ndarray:
         """Image the frames prepared for ``sel`` (slice or indices): returns o and fills ``metrics``."""
@@ -183,8 +210,9 @@ class PhysicsCore:
         phase = dm.astype(np.float32) @ self._dm_modes
         np.subtract(self._next_phase[sel], phase, out=phase)
         field = np.empty(phase.shape, dtype=np.complex64)
-        field.real = self._aperture_flat * np.cos(phase)
-        field.imag = self._aperture_flat * np.sin(phase)
+        trig = np.cos(phase)
+        np.multiply(trig, self._aperture_flat, out=field.real)
+        np.multiply(np.sin(phase, out=trig), self._aperture_flat, out=field.imag)
         psf, image = self._images_from_field(field.reshape(-1, n, n))
         measured = image
         if cfg.noise:
@@ -205,7 +233,7 @@ class PhysicsCore:
         gram = self._control_gram
         control2 = ((residual @ gram) * residual).sum(axis=1)
         total2 = self._next_fitting_var[sel] + control2
-        m["strehl"][sel] = psf.reshape(psf.shape[0], -1).max(axis=1)
+        m["strehl"][sel] = psf.max(axis=(1, 2))
         m["residual_rms_nm"][sel] = np.sqrt(np.maximum(total2, 0.0))
         m["residual_rms_control_nm"][sel] = np.sqrt(np.maximum(control2, 0.0))
         m["ncpa_coeffs"][sel] = ncpa
@@ -254,7 +282,10 @@ class PhysicsCore:
         """Apply validated ``actions`` (len(index), K) in [-1, 1] to the envs in ``index`` (all when
         None); returns their rewards ``-sum(o_{t+1}^2)``."""
         sel = self._selection(index)
-        self.dm[sel] = np.clip(self.dm[sel] + actions * self.z_max, -self.z_max, self.z_max)
+        command = actions * self.z_max
+        command += self.dm[sel]
+        np.minimum(command, self.z_max, out=command)
+        self.dm[sel] = np.maximum(command, self._minus_z_max, out=command)
         obs = self._observe(sel, rngs)
         self.images[sel, 1] = self.images[sel, 0]
         self.images[sel, 0] = obs

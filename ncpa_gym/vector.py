@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import contextlib
 from typing import Any
 
 import numpy as np
@@ -9,6 +10,7 @@ from gymnasium.utils import seeding
 from gymnasium.vector import AutoresetMode, VectorEnv
 from gymnasium.vector.utils import batch_space
 
+from ._blas import single_blas_thread
 from .core import PhysicsCore
 from .env import PhysicsFacts, make_config, make_spaces, parse_reset_options, validate_actions
 from .render import render_frame
@@ -54,6 +56,9 @@ class NCPAVectorEnv(PhysicsFacts, VectorEnv):
     metadata = {"render_modes": ["rgb_array"], "autoreset_mode": AutoresetMode.NEXT_STEP}
 
     reward_fn = staticmethod(_reward_fn)
+
+    SMALL_BATCH = 16
+    """Below this many sub-envs the products are small: one BLAS thread, as the single env uses."""
 
     def __init__(self, num_envs: int = 1, preset: str = "StaticSI", max_episode_steps: int | None = 20,
                  render_mode: str | None = None, autoreset_mode: AutoresetMode | str = AutoresetMode.NEXT_STEP,
@@ -105,8 +110,12 @@ class NCPAVectorEnv(PhysicsFacts, VectorEnv):
             infos[f"_{key}"] = mask.copy()
         return infos
 
+    def _blas(self):
+        return single_blas_thread() if self.num_envs < self.SMALL_BATCH else contextlib.nullcontext()
+
     def _reset_envs(self, index: np.ndarray, flatten_dm: bool = True) -> None:
-        self.core.reset(index, self._rngs, flatten_dm=flatten_dm)
+        with self._blas():
+            self.core.reset(index, self._rngs, flatten_dm=flatten_dm)
         self._elapsed[index] = 0
         self._needs_reset[index] = False
 
@@ -150,7 +159,8 @@ class NCPAVectorEnv(PhysicsFacts, VectorEnv):
             stepping = np.arange(self.num_envs)
         if stepping.size:
             index = None if stepping.size == self.num_envs else stepping
-            rewards[stepping] = self.core.step(actions[stepping], self._rngs, index)
+            with self._blas():
+                rewards[stepping] = self.core.step(actions[stepping], self._rngs, index)
             self._elapsed[stepping] += 1
         terminated = np.zeros(self.num_envs, dtype=bool)
         truncated = np.zeros(self.num_envs, dtype=bool)
@@ -193,7 +203,8 @@ class NCPAVectorEnv(PhysicsFacts, VectorEnv):
         if ended.size:
             raise RuntimeError(f"sub-envs {ended.tolist()} ended: reset them with "
                                "reset(options={'reset_mask': mask}) before stepping them")
-        rewards = self.core.step(actions, self._rngs, env_ids) if env_ids.size else np.zeros(0)
+        with self._blas():
+            rewards = self.core.step(actions, self._rngs, env_ids) if env_ids.size else np.zeros(0)
         self._elapsed[env_ids] += 1
         terminated = np.zeros(env_ids.size, dtype=bool)
         truncated = np.zeros(env_ids.size, dtype=bool)
