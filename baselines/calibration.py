@@ -14,6 +14,7 @@ times the ideal field; the VVC is two incoherent channels ``V_+-(A exp(i phi)) /
 
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import dataclass
 from typing import Any, Mapping
 
@@ -57,13 +58,30 @@ class BenchCalibration:
 
     @classmethod
     def from_env(cls, env: Any) -> "BenchCalibration":
-        """Read the calibration of an ``ncpa_gym`` env (single env, any wrapper)."""
+        """Read the calibration of an ``ncpa_gym`` env (single env, any wrapper); a
+        :class:`BenchCalibration` is returned as it is."""
+        if isinstance(env, BenchCalibration):
+            return env
         if hasattr(env, "num_envs"):
             raise TypeError("a classical controller drives one env; got a vector env")
         core = getattr(getattr(env, "unwrapped", None), "core", None)
         if core is None:
             raise TypeError(f"{env!r} is not an ncpa_gym env (it has no unwrapped.core)")
         return _calibration(core)
+
+    def with_aperture(self, aperture: np.ndarray) -> "BenchCalibration":
+        """The same bench behind another pupil mask (SI and PC only): the ideal field, peak and
+        image follow the new aperture; the DM maps, stroke and sampling stay."""
+        if self.focal_type == "VVC":
+            raise ValueError("with_aperture: the VVC's operators are built for its own pupil")
+        n = self.aperture.shape[0]
+        aperture = np.asarray(aperture, dtype=np.float64).reshape(n, n)
+        ideal = self.m1 @ aperture @ self.m2
+        peak = float(np.max(np.abs(ideal) ** 2))
+        field = ideal / np.sqrt(peak)
+        image = np.abs(field) ** 2 if self.focal_type == "SI" else np.zeros(field.shape)
+        return dataclasses.replace(self, aperture=_read_only(aperture), ideal_field=_read_only(field),
+                                   ideal_peak=peak, ideal_image=_read_only(image))
 
     # --------------------------------------------------------------------------------- model
     @property
@@ -110,6 +128,15 @@ class BenchCalibration:
         if not self.noise:
             return np.zeros_like(image)
         return (np.maximum(image, 0.0) * self.peak_photons + self.background) / self.peak_photons**2
+
+
+def _action_space(env: Any, cal: BenchCalibration):
+    """The env's action space, or Box(-1, 1, (K,)) for a controller built from a calibration."""
+    if isinstance(env, BenchCalibration):
+        from gymnasium import spaces
+
+        return spaces.Box(-1.0, 1.0, (cal.num_modes,), np.float32)
+    return env.action_space
 
 
 def frames_from_observation(calibration: BenchCalibration, observation: Mapping[str, Any]) -> np.ndarray:

@@ -29,7 +29,7 @@ from typing import Any, Mapping
 
 import numpy as np
 
-from baselines.calibration import BenchCalibration, frames_from_observation
+from baselines.calibration import BenchCalibration, _action_space, frames_from_observation
 
 __all__ = ["EFC"]
 
@@ -55,7 +55,8 @@ class EFC:
     """Pair-wise probing + electric field conjugation (SB3 ``predict`` protocol).
 
     Args:
-        env: the (single) PC or VVC ``ncpa_gym`` env it controls; only its calibration is read.
+        env: the (single) PC or VVC ``ncpa_gym`` env it controls, of which only the calibration is
+            read, or a ``BenchCalibration``.
         gain: fraction of the EFC command applied per iteration.
         regularization: Tikhonov ``alpha`` relative to the largest eigenvalue of ``Re(J^H J)``.
         probe_nm: RMS phase of each probe in nm.
@@ -96,7 +97,7 @@ class EFC:
         self.calibration = cal
         self.gain, self.regularization, self.probe_nm = float(gain), float(regularization), float(probe_nm)
         self.n_probes = int(probes)
-        self.action_space = env.action_space
+        self.action_space = _action_space(env, cal)
 
         jac = cal.jacobian()  # (C, n, n, K)
         self._jac = jac.reshape(-1, cal.num_modes)  # rows: channel-major pixels

@@ -37,13 +37,16 @@ from typing import Any, Mapping
 
 import numpy as np
 
-from baselines.calibration import BenchCalibration, frames_from_observation
+from baselines.calibration import BenchCalibration, _action_space, frames_from_observation
 
 __all__ = ["FastAndFurious"]
 
 #: default gains, tuned with ``python -m benchmarks.tune_classical fast-and-furious`` on seeds from
 #: 1_000_000 (never the evaluation seeds): a moving aberration wants the faster loop
 STATIC_GAIN, DYNAMIC_GAIN = 0.6, 1.0
+
+#: largest imaginary part of the ideal field, relative to its real part, that F&F accepts
+ASYMMETRY_TOLERANCE = 1e-2
 
 #: a mode is odd/even when its focal field's real/imaginary part carries less than this share
 PARITY_TOLERANCE = 1e-4
@@ -53,8 +56,8 @@ class FastAndFurious:
     """Fast & Furious focal-plane wavefront sensing + leaky integrator (SB3 ``predict`` protocol).
 
     Args:
-        env: the (single) standard-imaging ``ncpa_gym`` env it controls; only its calibration is
-            read (:meth:`BenchCalibration.from_env`).
+        env: the (single) standard-imaging ``ncpa_gym`` env it controls, of which only the
+            calibration is read (:meth:`BenchCalibration.from_env`), or a ``BenchCalibration``.
         gain: integrator gain on the estimated residual (default: :data:`STATIC_GAIN` or
             :data:`DYNAMIC_GAIN` by the env).
         leak: integrator leak (1 = none).
@@ -94,24 +97,32 @@ class FastAndFurious:
         self.regularization, self.sign_epsilon = float(regularization), float(sign_epsilon)
         self.diversity_nm, self.min_diversity = float(diversity_nm), float(min_diversity)
         self.field_epsilon = float(field_epsilon)
-        self.action_space = env.action_space
+        self.action_space = _action_space(env, cal)
 
         a = cal.ideal_field
-        if np.abs(a.imag).max() > 1e-3 * np.abs(a.real).max():
-            raise ValueError("fast-and-furious needs a point-symmetric pupil on centred grids "
+        # The ELT pupil's one thicker spider breaks the point symmetry a little (imaginary part
+        # 0.24 % of the real one): F&F then works with the pupil's symmetric part.
+        if np.abs(a.imag).max() > ASYMMETRY_TOLERANCE * np.abs(a.real).max():
+            raise ValueError("fast-and-furious needs a (nearly) point-symmetric pupil on centred grids "
                              "(the ideal focal field must be real)")
         self._a = a.real.ravel()
         n = cal.ideal_image.shape[0]
         self._centre = (n // 2) * n + n // 2 if n % 2 else int(np.argmax(self._a))
         self._a2_centre = self._a[self._centre] ** 2
         k = cal.num_modes
-        g = cal.jacobian()[0].reshape(n * n, -1) * 1j  # F(A Z_m): the jacobian is -i F(A Z_m)
-        even_share = (g.real ** 2).sum(0) / (np.abs(g) ** 2).sum(0)
-        self._odd = np.flatnonzero(even_share < PARITY_TOLERANCE)
-        self._even = np.flatnonzero(even_share > 1 - PARITY_TOLERANCE)
+        # Mode parity from the maps themselves; their fields through the pupil's symmetric part.
+        n_pupil = cal.aperture.shape[0]
+        maps = cal.mode_maps.reshape(k, n_pupil, n_pupil)
+        flipped = maps[:, ::-1, ::-1]
+        odd_share = ((maps - flipped) ** 2).sum((1, 2)) / (4 * (maps ** 2).sum((1, 2)))
+        self._odd = np.flatnonzero(odd_share > 1 - PARITY_TOLERANCE)
+        self._even = np.flatnonzero(odd_share < PARITY_TOLERANCE)
         if self._odd.size + self._even.size != k or not self._even.size:
             raise ValueError("fast-and-furious needs DM modes of pure parity (even or odd in the pupil), "
                              "such as Zernike modes on a centred grid, and at least one even mode")
+        symmetric = 0.5 * (cal.aperture + cal.aperture[::-1, ::-1])
+        g = np.einsum("ij,kjl,lm->kim", cal.m1, symmetric * maps, cal.m2).reshape(k, n * n).T
+        g /= np.sqrt(cal.ideal_peak)  # g[:, m] = F(A_s Z_m), the field of 1 nm of mode m
         self._g_odd = g.imag[:, self._odd]  # y = g_odd @ r_odd
         self._g_even = g.real[:, self._even]  # v = g_even @ r_even
         # Odd modes: y = -p_o / (2 sqrt(S) a), weighted by a^2 / (a^2 + eps) (Keller et al.'s

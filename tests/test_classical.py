@@ -82,6 +82,34 @@ def test_ff_odd_modes_from_one_frame(si_env, hcipy_imager):
     assert np.abs(np.delete(r, [NOLL[n] for n in aberration])).max() < 2.0
 
 
+def test_ff_on_the_elt_pupil(si_env):
+    """The ELT pupil (segments, spiders, one thicker; HCIPy images through that pupil): odd modes
+    from one frame, an even mode's sign and size after one focus step."""
+    from ncpa_gym.optics import make_aperture
+
+    cfg = si_env.unwrapped.core.config
+    grid = hcipy.make_pupil_grid(cfg.pupil_pixels, D)
+    elt = np.asarray(make_aperture("elt", grid))
+    ff = FastAndFurious(BenchCalibration.from_env(si_env).with_aperture(elt))
+    zernike = np.asarray(hcipy.make_zernike_basis(55, D, grid, starting_mode=4).transformation_matrix)
+    focal = hcipy.make_focal_grid(3, 5.5, spatial_resolution=WAVELENGTH / D)
+    prop = hcipy.FraunhoferPropagator(grid, focal)
+    peak = prop(hcipy.Wavefront(hcipy.Field(elt, grid), WAVELENGTH)).power.max()
+
+    def image(coeffs_nm):
+        phase = sum(c * zernike[:, NOLL[n]] for n, c in coeffs_nm.items()) * 2 * np.pi * 1e-9 / WAVELENGTH
+        wf = hcipy.Wavefront(hcipy.Field(elt * np.exp(1j * phase), grid), WAVELENGTH)
+        return np.asarray(prop(wf).power).reshape(33, 33) / peak
+
+    odd = image({7: 25.0, 10: -15.0})
+    r, _ = ff.estimate(np.stack([odd, odd]), None)
+    assert abs(r[NOLL[7]] - 25.0) < 3.5 and abs(r[NOLL[10]] + 15.0) < 2.5, (r[NOLL[7]], r[NOLL[10]])
+    step = np.zeros(55)
+    step[NOLL[4]] = 40.0
+    r, even = ff.estimate(np.stack([image({6: -30.0, 4: -40.0}), image({6: -30.0})]), step)
+    assert even and abs(r[NOLL[6]] + 30.0) < 6.0, r[NOLL[6]]
+
+
 @pytest.mark.parametrize("noise", [False, True])
 def test_ff_closes_the_loop_on_static_si(noise):
     """Mean last-step Strehl above 99.4 % (99.6 % measured on 30 episodes) and above 99 % within
