@@ -122,9 +122,12 @@ _KEYS = np.array([[-0.5, 1.5, -1.5, 0.5],
                   [0.0, 1.0, 0.0, 0.0]])
 
 
+_POWERS = np.arange(3, -1, -1)
+
+
 def keys_weights(t: np.ndarray) -> np.ndarray:
     """Keys cubic weights (..., 4) of the taps at offsets (-1, 0, 1, 2) for fractions t in [0, 1]."""
-    return (np.asarray(t)[..., None] ** np.arange(3, -1, -1)) @ _KEYS
+    return (np.asarray(t)[..., None] ** _POWERS) @ _KEYS
 
 
 class FrozenFlowBatch:
@@ -141,7 +144,9 @@ class FrozenFlowBatch:
         if pixels_per_step > 0:
             rows, cols, self.a, self.b = extrusion_matrices(self.generator, n)
             self._stencil_flat = rows * (n + BUFFER_MARGIN) + cols
+            self._ab_t = np.vstack([self.a.T, self.b.T])  # [stencil, noise] @ _ab_t: one product
         self.buffer = np.zeros((0, n, n + BUFFER_MARGIN), dtype=np.float32)
+        self._inv_size = np.float32(1.0 / (n * (n + BUFFER_MARGIN)))
         self.shift = np.zeros(0)
         self._spares: list = []  # per layer: (rng, screen), the second screen of the last pair
 
@@ -165,17 +170,23 @@ class FrozenFlowBatch:
     def advance(self, index: np.ndarray, rngs) -> None:
         """Move the layers in ``index`` by one frame, extruding new upwind columns where needed."""
         self.shift[index] += self.pixels_per_step
-        while True:
-            due = index[self.shift[index] >= 1.0]
-            if due.size == 0:
-                break
+        due = index[self.shift[index] >= 1.0]
+        while due.size:
+            # All layers at once (the usual case, batches move in step): slices instead of indices.
+            rows = slice(None) if due.size == len(self.shift) else due
+            if isinstance(rows, slice):
+                due = np.arange(due.size)
             # The stencil lies in the N leftmost (upwind) columns of the buffer.
-            stencil_values = self.buffer.reshape(len(self.shift), -1)[due[:, None], self._stencil_flat].astype(np.float64)
-            noise = np.array([rngs[i].standard_normal(self.b.shape[1]) for i in due])
-            new_cols = stencil_values @ self.a.T + noise @ self.b.T
-            self.buffer[due, :, 1:] = self.buffer[due, :, :-1]
-            self.buffer[due, :, 0] = new_cols
-            self.shift[due] -= 1.0
+            k = self._stencil_flat.size
+            z = np.empty((due.size, self._ab_t.shape[0]))
+            z[:, :k] = self.buffer.reshape(len(self.shift), -1)[due[:, None], self._stencil_flat]
+            for j, i in enumerate(due):
+                rngs[i].standard_normal(out=z[j, k:])
+            new_cols = z @ self._ab_t
+            self.buffer[rows, :, 1:] = self.buffer[rows, :, :-1]
+            self.buffer[rows, :, 0] = new_cols
+            self.shift[rows] -= 1.0
+            due = due[self.shift[due] >= 1.0]
 
     def pupil_view(self, index: np.ndarray) -> np.ndarray:
         """Screens seen by the pupil now for the layers in ``index``, (len(index), N, N) float32."""
@@ -192,5 +203,6 @@ class FrozenFlowBatch:
         if self.pixels_per_step > 0:
             # The piston of a static draw: the mean of the whole buffer window removed (see the
             # module docstring); the buffer keeps the exact process.
-            out -= (buffer.reshape(len(buffer), -1).sum(axis=1) / buffer[0].size)[:, None, None]
+            total = np.add.reduce(buffer.reshape(len(buffer), -1), axis=1, keepdims=True)
+            np.subtract(out, total[:, :, None] * self._inv_size, out=out)
         return out

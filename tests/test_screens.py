@@ -102,3 +102,8 @@ def test_frozen_flow_at_a_fractional_speed():
     moved = ndimage.shift(views[t], (0, 0, expected), order=3, mode="nearest")
     lo, hi = int(np.ceil(expected)) + 2, N - 2
     assert correlation(small_scales(views[t + lag][:, :, lo:hi]), small_scales(moved[:, :, lo:hi])) > 0.97
+
+
+def test_no_wind_keeps_the_screen():
+    views = flow_views(0.0, 5)
+    assert np.array_equal(views[0], views[-1])
