@@ -57,10 +57,12 @@ def _mode_std_nm(pupil_pixels: int, focal_type: str, first_noll: int, num_modes:
     return coeffs.std(axis=0) * wavelength / (2 * np.pi) * 1e9
 
 
-def _power(field: np.ndarray) -> np.ndarray:
-    """|field|^2 of a C-contiguous complex64 array, as float32 of the same shape."""
+def _power(field: np.ndarray, norm: float) -> np.ndarray:
+    """(re^2 + im^2) / norm of a C-contiguous complex64 array, as float32 of the same shape."""
     parts = np.square(field.view(np.float32))
-    return np.add(parts[..., 0::2], parts[..., 1::2])
+    power = np.add(parts[..., 0::2], parts[..., 1::2])
+    power /= np.float32(norm)
+    return power
 
 
 class PhysicsCore:
@@ -107,19 +109,10 @@ class PhysicsCore:
         self._aperture_norm = float((weights**2).sum())
         self._aperture_flat = self._aperture32.ravel()
         self._ideal_psf_sum = float((np.abs(optics.ideal_field) ** 2).sum() / optics.ideal_peak)
-        # The Fourier matrices carry the normalisation: |M1s E M2|^2 is the PSF in units of the ideal
-        # peak, with no division per step. M1s^T for the batched product.
-        root_peak = np.float32(np.sqrt(optics.ideal_peak))
-        self._m1s = (optics.m1 / root_peak).astype(np.complex64)
-        self._m1s_t = np.ascontiguousarray(self._m1s.T)
-        self._m2 = optics.m2
-        self._ideal_field_s = (optics.ideal_field / root_peak).astype(np.complex64)
-        self._ideal_field_s_t = np.ascontiguousarray(self._ideal_field_s.T)
+        self._m1_t = np.ascontiguousarray(optics.m1.T)
+        self._ideal_field_t = np.ascontiguousarray(optics.ideal_field.T)
         if cfg.focal_plane == "VVC":
-            # (2, P, n*n), scaled so that |plus|^2 + |minus|^2 is the unpolarised image in ideal-peak units
-            scale = np.float32(np.sqrt(0.5 / optics.ideal_peak))
-            self._vortex_cols = np.empty(optics.vortex_operator.transpose(0, 2, 1).shape, np.complex64)
-            np.multiply(optics.vortex_operator.transpose(0, 2, 1), scale, out=self._vortex_cols)
+            self._vortex_cols = optics.vortex_operator.transpose(0, 2, 1).copy()  # (2, P, n*n)
         self.ideal_image = self._ideal_image()
         # Photon counts: photons per pixel = image (normalised by the ideal peak) * peak_photons.
         q = cfg.pixels_per_lambda_d
@@ -174,33 +167,27 @@ class PhysicsCore:
     def _images_from_field(self, field: np.ndarray):
         """(PSF, post-coronagraph image) of pupil fields (B, N, N), normalised by the ideal peak.
 
-        Both come back as (B, m, m) arrays, possibly transposed views (the batched product
-        computes the transposed focal planes contiguously).
+        The focal planes are computed transposed, F^T = (E M2)^T M1^T, as two single large GEMMs
+        over the batch; the images come back as (B, m, m) views of those contiguous arrays.
         """
+        optics = self.optics
         b, n, _ = field.shape
-        m = self._m1s.shape[0]
-        kind = self.optics.focal_type
-        if b == 1:  # F = M1s @ E @ M2, two small products, contiguous result
-            focal = (self._m1s @ (field[0] @ self._m2))[None]
-            ideal = self._ideal_field_s
-        else:  # F^T for the whole batch as two single large GEMMs
-            half = (field.reshape(b * n, n) @ self._m2).reshape(b, n, m)
-            focal = (half.transpose(0, 2, 1).reshape(b * m, n) @ self._m1s_t).reshape(b, m, m)
-            ideal = self._ideal_field_s_t
-        psf = _power(focal)
-        if b > 1:
-            psf = psf.transpose(0, 2, 1)
+        m = self._m1_t.shape[1]
+        half = (field.reshape(b * n, n) @ optics.m2).reshape(b, n, m)
+        focal_t = (half.transpose(0, 2, 1).reshape(b * m, n) @ self._m1_t).reshape(b, m, m)
+        psf = _power(focal_t, optics.ideal_peak).transpose(0, 2, 1)
+        kind = optics.focal_type
         if kind == "SI":
             return psf, psf
         if kind == "PC":
-            alpha = (field.reshape(b, -1) @ self._aperture_flat) * np.float32(1.0 / self._aperture_norm)
-            coro = focal - alpha[:, None, None] * ideal
-            image = _power(coro)
-            return psf, image if b == 1 else image.transpose(0, 2, 1)
-        pupil = field.reshape(b, -1)[:, self.optics.vortex_pixels]
-        image = _power(pupil @ self._vortex_cols[0])
-        image += _power(pupil @ self._vortex_cols[1])
-        return psf, image.reshape(b, m, m)
+            alpha = (field.reshape(b, -1) @ self._aperture_flat) / self._aperture_norm
+            coro_t = focal_t - alpha[:, None, None] * self._ideal_field_t
+            return psf, _power(coro_t, optics.ideal_peak).transpose(0, 2, 1)
+        pupil = field.reshape(b, -1)[:, optics.vortex_pixels]
+        plus = pupil @ self._vortex_cols[0]
+        minus = pupil @ self._vortex_cols[1]
+        coro = 0.5 * (plus.real**2 + plus.imag**2 + minus.real**2 + minus.imag**2) / optics.ideal_peak
+        return psf, coro.reshape(b, m, m)
 
     def _observe(self, sel, rngs) -> np.ndarray:
         """Image the frames prepared for ``sel`` (slice or indices): returns o and fills ``metrics``."""
