@@ -29,7 +29,7 @@ from typing import Any, Mapping
 
 import numpy as np
 
-from baselines.calibration import BenchCalibration, _action_space, frames_from_observation
+from baselines.calibration import BenchCalibration, BenchController, _action_space, frames_from_observation
 
 __all__ = ["EFC"]
 
@@ -51,7 +51,7 @@ DEFAULTS = {
 }
 
 
-class EFC:
+class EFC(BenchController):
     """Pair-wise probing + electric field conjugation (SB3 ``predict`` protocol).
 
     Args:
@@ -118,7 +118,6 @@ class EFC:
         self._estimator = np.linalg.solve(hth + ridge * np.eye(hth.shape[1]), np.transpose(self._h, (0, 2, 1)))
         self._sequence = [(k, s) for k in range(self.n_probes) for s in (1.0, -1.0)]
         self._dm = np.zeros(cal.num_modes)
-        self._started = False
 
     def _design_probes(self, jac: np.ndarray) -> np.ndarray:
         """(probes, K) commands in nm whose first-channel fields approximate uniform-amplitude
@@ -161,16 +160,10 @@ class EFC:
         self._base = np.zeros(self.calibration.num_modes)
         self._frames: list[np.ndarray] = []
         self._next = 0
-        self._started = True
 
     def predict(self, observation: Mapping[str, Any], state=None, episode_start=None, deterministic=True):
-        if np.ndim(observation["prev_action"]) != 1:
-            raise ValueError("efc is bound to one env; got a batched observation")
-        images = np.asarray(observation["images"])
-        fresh = (not np.any(observation["prev_action"])) and np.array_equal(images[0], images[1])
-        if not self._started or fresh or (episode_start is not None and np.any(episode_start)):
-            self.reset()
-        elif self._next > 0:  # the newest frame is the one of the probe sent last
+        if not self._begin(observation, episode_start) and self._next > 0:
+            # the newest frame is the one of the probe sent last
             self._frames.append(frames_from_observation(self.calibration, observation)[0])
         z_max = self.calibration.z_max
         if len(self._frames) == len(self._sequence):
@@ -180,7 +173,4 @@ class EFC:
             self._frames, self._next = [], 0
         k, sign = self._sequence[self._next]
         self._next += 1
-        target = np.clip(self._base + sign * self.probe_commands[k], -z_max, z_max)
-        action = np.clip((target - self._dm) / z_max, -1.0, 1.0).astype(np.float32)
-        self._dm = np.clip(self._dm + action.astype(np.float64) * z_max, -z_max, z_max)
-        return action, state
+        return self._send(self._base + sign * self.probe_commands[k]), state

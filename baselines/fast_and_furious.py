@@ -37,7 +37,7 @@ from typing import Any, Mapping
 
 import numpy as np
 
-from baselines.calibration import BenchCalibration, _action_space, frames_from_observation
+from baselines.calibration import BenchCalibration, BenchController, _action_space, frames_from_observation
 
 __all__ = ["FastAndFurious"]
 
@@ -52,7 +52,7 @@ ASYMMETRY_TOLERANCE = 1e-2
 PARITY_TOLERANCE = 1e-4
 
 
-class FastAndFurious:
+class FastAndFurious(BenchController):
     """Fast & Furious focal-plane wavefront sensing + leaky integrator (SB3 ``predict`` protocol).
 
     Args:
@@ -140,7 +140,6 @@ class FastAndFurious:
         self._dm = np.zeros(cal.num_modes)
         self._last_change = np.zeros(cal.num_modes)
         self._probe_sign = -1.0
-        self._started = False
 
     # ------------------------------------------------------------------------------ helpers
     def _ridge(self, normal: np.ndarray) -> np.ndarray:
@@ -193,25 +192,16 @@ class FastAndFurious:
         self._dm[:] = 0.0
         self._last_change[:] = 0.0
         self._probe_sign = -1.0
-        self._started = True
 
     def predict(self, observation: Mapping[str, Any], state=None, episode_start=None, deterministic=True):
-        if np.ndim(observation["prev_action"]) != 1:
-            raise ValueError("fast-and-furious is bound to one env; got a batched observation")
-        images = np.asarray(observation["images"])
-        fresh = (not np.any(observation["prev_action"])) and np.array_equal(images[0], images[1])
-        if not self._started or fresh or (episode_start is not None and np.any(episode_start)):
-            self.reset()
+        self._begin(observation, episode_start)
         frames = frames_from_observation(self.calibration, observation)
         r, even_estimated = self.estimate(frames, self._last_change)
-        z_max = self.calibration.z_max
         target = self.leak * self._dm + self.gain * r
         if not even_estimated:  # alternate the focus's sign so that repeated probes do not add up
             self._probe_sign = -self._probe_sign
             target = target + self._probe_sign * self._focus
-        target = np.clip(target, -z_max, z_max)
-        action = np.clip((target - self._dm) / z_max, -1.0, 1.0).astype(np.float32)
-        new_dm = np.clip(self._dm + action.astype(np.float64) * z_max, -z_max, z_max)
-        self._last_change = new_dm - self._dm
-        self._dm = new_dm
+        before = self._dm
+        action = self._send(target)
+        self._last_change = self._dm - before
         return action, state
