@@ -76,6 +76,7 @@ class PO4NCPA:
         self.tensorboard_log = None if tensorboard_log is None else str(tensorboard_log)
         self.verbose = int(verbose)
         self.env: gym.Env | None = None
+        self.env_started = False
         self.env_id: str | None = None
         self.env_kwargs: dict[str, Any] = {}
         self.reward_fn: Callable[[torch.Tensor], torch.Tensor] | None = None
@@ -120,6 +121,9 @@ class PO4NCPA:
         self.num_episodes = 0  # training episodes played (warm-up included)
         self.num_timesteps = 0
         self.schedule_total = 0  # episode count the flatten-DM schedule refers to
+        self.schedule_seconds: float | None = None  # training wall time it refers to (time limit)
+        self.train_seconds = 0.0  # training wall time so far, over all learn calls (resumes too)
+        self._last_flatten = True  # whether the latest training episode started with a flat DM
         self.timings = {"env": 0.0, "dynamics": 0.0, "policy": 0.0, "pretrain": 0.0}
         self.history: list[dict[str, float]] = []  # one row per training episode
         self._writer = None
@@ -157,6 +161,7 @@ class PO4NCPA:
         if reward_fn is None or not callable(reward_fn):
             raise ValueError("the env must expose a differentiable `env.unwrapped.reward_fn(images)`")
         self.env = env
+        self.env_started = False  # a fresh env has no episode to continue: its first reset is flat
         self.reward_fn = reward_fn
         self.image_shape = (int(img[1]), int(img[2]))
         self.action_dim = n
@@ -167,17 +172,30 @@ class PO4NCPA:
         return int(np.random.SeedSequence([self.config.seed, 7919, episode]).generate_state(1)[0])
 
     def _flatten_dm_now(self) -> bool:
-        """The paper's schedule: flatten at reset for the first part of training, then continue."""
-        return self.num_episodes < self.config.flatten_dm_fraction * max(self.schedule_total, 1)
+        """The paper's schedule: flatten at reset for the first part of training, then continue.
+
+        The part is ``flatten_dm_fraction`` of the episodes (``schedule_total``) and, when
+        training runs under a time limit, also of the training wall time (``schedule_seconds``):
+        the switch comes at whichever is reached first.
+        """
+        frac = self.config.flatten_dm_fraction
+        if self.num_episodes >= frac * max(self.schedule_total, 1):
+            return False
+        return self.schedule_seconds is None or self.train_seconds < frac * self.schedule_seconds
 
     def _reset_env(self) -> tuple[dict[str, np.ndarray], dict[str, Any]]:
         assert self.env is not None
         seed = self._episode_seed(self.num_episodes)
-        if self._flatten_dm_now() or self._flatten_option_ok is False:
+        self._last_flatten = True
+        if self._flatten_dm_now() or self._flatten_option_ok is False or not self.env_started:
+            # (a resumed run in the continuing phase: the env's screen and DM are not in the
+            # checkpoint, so its first episode starts flat)
+            self.env_started = True
             return self.env.reset(seed=seed)
         try:
             out = self.env.reset(seed=seed, options={"flatten_dm": False})
             self._flatten_option_ok = True
+            self._last_flatten = False
             return out
         except (TypeError, ValueError, KeyError) as exc:
             # A static env always starts flat; the default schedule is then moot, so only a
@@ -225,7 +243,8 @@ class PO4NCPA:
               progress_bar: bool | None = None, eval_env: gym.Env | None = None,
               checkpoint_path: str | Path | None = None,
               reset_num_episodes: bool = False,
-              schedule_episodes: int | None = None) -> "PO4NCPA":
+              schedule_episodes: int | None = None,
+              time_limit: float | None = None) -> "PO4NCPA":
         """Run ``total_episodes`` more training episodes of Algorithm 1.
 
         Per episode: (1) play one episode in the env (random Gaussian commands during the warm-up,
@@ -235,12 +254,18 @@ class PO4NCPA:
         every episode; returning False stops training. ``checkpoint_path`` is written every
         ``config.checkpoint_every`` episodes and at the end. ``schedule_episodes`` is the total
         episode count that ``config.flatten_dm_fraction`` refers to (default: the largest target
-        of any learn call so far; pass it when training in several chunks).
+        of any learn call so far; pass it when training in several chunks). ``time_limit``
+        (seconds) stops this call after that much training wall time; the flatten-DM schedule
+        then also switches at ``flatten_dm_fraction`` of the total training time (the time
+        already trained, kept in checkpoints, plus this limit), if that comes before the episode
+        fraction.
         """
         if self.env is None or self.reward_fn is None:
             raise RuntimeError("learn() needs an env: pass one to PO4NCPA(...) or call set_env()")
         if total_episodes < 0:
             raise ValueError("total_episodes must be >= 0")
+        if time_limit is not None and not time_limit > 0:
+            raise ValueError("time_limit must be > 0 seconds")
         cfg = self.config
         if cfg.num_threads is not None:  # applied when training, not when loading for inference
             torch.set_num_threads(cfg.num_threads)
@@ -249,6 +274,9 @@ class PO4NCPA:
         target = self.num_episodes + int(total_episodes)
         self.schedule_total = (int(schedule_episodes) if schedule_episodes is not None
                                else max(self.schedule_total, target))
+        if time_limit is not None:
+            self.schedule_seconds = self.train_seconds + float(time_limit)
+        call_start = self.train_seconds
         writer = self._get_writer()
         show_bar = self.verbose > 0 if progress_bar is None else progress_bar
         bar = None
@@ -262,6 +290,9 @@ class PO4NCPA:
             self.timings["pretrain"] = self.timings.get("pretrain", 0.0) + time.perf_counter() - t0
         try:
             while self.num_episodes < target:
+                if time_limit is not None and self.train_seconds - call_start >= time_limit:
+                    break
+                t_episode = time.perf_counter()
                 warmup = self.num_episodes < cfg.warmup_episodes
 
                 # ---- 1. run the policy (or random commands) for one episode, append to D
@@ -294,7 +325,9 @@ class PO4NCPA:
                 self.timings["policy"] += t_pol
                 self.num_episodes += 1
                 self.num_timesteps += ep["steps"]
-                stats = {"episode": self.num_episodes, "warmup": float(warmup), **ep,
+                stats = {"episode": self.num_episodes, "warmup": float(warmup),
+                         "flatten_dm": float(self._last_flatten),
+                         "train_seconds": self.train_seconds + time.perf_counter() - t_episode, **ep,
                          "dynamics_loss": dyn_loss, "policy_loss": pol_loss, "horizon": horizon,
                          "time_env": t_env, "time_dynamics": t_dyn, "time_policy": t_pol}
 
@@ -310,6 +343,8 @@ class PO4NCPA:
                     bar.update(1)
                     bar.set_postfix(R=f"{ep['episode_reward']:.3f}",
                                     SR=f"{ep['strehl_last']:.4f}", refresh=False)
+                # the training wall time counts evaluation and checkpoints too (the time limit's)
+                self.train_seconds += time.perf_counter() - t_episode
                 if (checkpoint_path is not None and cfg.checkpoint_every
                         and self.num_episodes % cfg.checkpoint_every == 0):
                     self.save(checkpoint_path)
@@ -673,6 +708,8 @@ class PO4NCPA:
                               if isinstance(self.dynamics, OpticsDynamics) else None),
             "counters": {"num_episodes": self.num_episodes, "num_timesteps": self.num_timesteps,
                          "schedule_total": self.schedule_total,
+                         "schedule_seconds": self.schedule_seconds,
+                         "train_seconds": self.train_seconds,
                          "flatten_option_ok": self._flatten_option_ok},
             "timings": dict(self.timings),
             "history": {k: [row.get(k, float("nan")) for row in self.history]
@@ -744,6 +781,9 @@ class PO4NCPA:
         c = data["counters"]
         agent.num_episodes, agent.num_timesteps = int(c["num_episodes"]), int(c["num_timesteps"])
         agent.schedule_total = int(c["schedule_total"])
+        agent.schedule_seconds = (None if c.get("schedule_seconds") is None
+                                  else float(c["schedule_seconds"]))
+        agent.train_seconds = float(c.get("train_seconds", 0.0))
         agent._flatten_option_ok = c.get("flatten_option_ok")
         agent.timings = {k: float(v) for k, v in data.get("timings", {}).items()} or agent.timings
         hist = data.get("history") or {}

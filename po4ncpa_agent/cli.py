@@ -118,7 +118,9 @@ def build_parser() -> argparse.ArgumentParser:
                          "default, Table 1), 'cpu-30min' (measured for a 30-minute CPU budget) "
                          "or 'optics' (the optics-structured model, beyond the paper)")
     tr.add_argument("--time-limit", type=float, default=None, metavar="MINUTES",
-                    help="stop after this much training wall time (the checkpoint is written)")
+                    help="stop after this much training wall time (the checkpoint is written); on "
+                         "dynamic envs the flat-DM resets also end at --flatten-dm-fraction "
+                         "(0.8) of it, if before that fraction of --episodes")
     tr.add_argument("--no-progress", action="store_true", help="no progress bar")
     tr.add_argument("--dyn-channels", type=_int_tuple, default=None, help=docs.get("dyn_channels"))
     tr.add_argument("--policy-hidden", type=_int_tuple, default=None, help=docs.get("policy_hidden"))
@@ -149,6 +151,9 @@ def build_parser() -> argparse.ArgumentParser:
     pl.add_argument("--smooth", type=int, default=50, help="moving-average width (episodes)")
     pl.add_argument("--reference", action="append", default=[], metavar="NAME=STREHL",
                     help="horizontal reference line, e.g. 'open loop=0.9677' (repeatable)")
+    pl.add_argument("--light-reference", action="append", default=[], metavar="NAME=LIGHT",
+                    help="reference line on the coronagraphic-light panel (coronagraphic envs), "
+                         "e.g. 'fitting-delay=0.00217' (repeatable)")
     pl.add_argument("--title", default="")
     return parser
 
@@ -214,20 +219,18 @@ def cmd_train(args: argparse.Namespace) -> int:
     if remaining <= 0:
         print(f"checkpoint already at {agent.num_episodes} >= --episodes {args.episodes}; nothing to do")
         return 0
+    if args.time_limit is not None and not args.time_limit > 0:
+        raise SystemExit("po4ncpa train: --time-limit must be > 0 minutes")
     t0 = time.perf_counter()
-    callback = None
-    if args.time_limit is not None:
-        deadline = t0 + 60.0 * args.time_limit
-
-        def callback(agent_: Any, stats: dict[str, Any]) -> bool:
-            return time.perf_counter() < deadline
-
     eval_env = None
     if agent.config.eval_every:
         eval_env = gym.make(agent.env_id, **agent.env_kwargs) if agent.env_id else None
-    agent.learn(remaining, callback=callback, checkpoint_path=args.checkpoint,
+    # with --time-limit the flatten-DM schedule of the dynamic envs also switches at
+    # flatten_dm_fraction of the time budget (the time already trained plus this limit)
+    agent.learn(remaining, checkpoint_path=args.checkpoint,
                 progress_bar=not args.no_progress, schedule_episodes=args.episodes,
-                eval_env=eval_env)
+                eval_env=eval_env,
+                time_limit=None if args.time_limit is None else 60.0 * args.time_limit)
     dt = time.perf_counter() - t0
     remaining = agent.num_episodes - (args.episodes - remaining)
     last = agent.history[-min(len(agent.history), 50):]
@@ -303,18 +306,21 @@ def cmd_plot(args: argparse.Namespace) -> int:
 
     if not Path(args.checkpoint).is_file():
         raise SystemExit(f"po4ncpa plot: --checkpoint {args.checkpoint}: no such file")
-    refs = {}
-    for item in args.reference:
-        name, sep, value = item.rpartition("=")
-        try:
-            refs[name] = float(value)
-        except ValueError:
-            raise SystemExit(f"po4ncpa plot: --reference must be NAME=STREHL, got {item!r}")
+    refs: dict[str, float] = {}
+    light_refs: dict[str, float] = {}
+    for items, out, flag in ((args.reference, refs, "--reference NAME=STREHL"),
+                             (args.light_reference, light_refs, "--light-reference NAME=LIGHT")):
+        for item in items:
+            name, sep, value = item.rpartition("=")
+            try:
+                out[name] = float(value)
+            except ValueError:
+                raise SystemExit(f"po4ncpa plot: expected {flag}, got {item!r}")
     agent = PO4NCPA.load(args.checkpoint, verbose=0)
     if not agent.history:
         raise SystemExit(f"po4ncpa plot: {args.checkpoint} holds no training history")
     out = plot_learning_curve(agent.history, args.out, references=refs, title=args.title,
-                              smooth=args.smooth)
+                              smooth=args.smooth, light_references=light_refs)
     print(f"wrote {out}")
     return 0
 
