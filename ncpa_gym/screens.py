@@ -146,7 +146,15 @@ class FrozenFlowBatch:
             self._stencil_flat = rows * (n + BUFFER_MARGIN) + cols
             self._ab_t = np.vstack([self.a.T, self.b.T])  # [stencil, noise] @ _ab_t: one product
         self.buffer = np.zeros((0, n, n + BUFFER_MARGIN), dtype=np.float32)
+        self._back = self.buffer  # the buffer a whole-batch extrusion writes into (then swapped)
         self._inv_size = np.float32(1.0 / (n * (n + BUFFER_MARGIN)))
+        # Keys interpolation along x as one product, screen rows @ kernel, kernel = w @ basis:
+        # basis[k, i + k, i] = 1 for the taps k = 0..3 at offsets -1..2 of pupil column i.
+        taps = np.arange(n)
+        basis = np.zeros((4, n + BUFFER_MARGIN, n), dtype=np.float32)
+        for k in range(4):
+            basis[k, taps + k, taps] = 1.0
+        self._kernel_basis = basis.reshape(4, -1)
         self.shift = np.zeros(0)
         self._spares: list = []  # per layer: (rng, screen), the second screen of the last pair
 
@@ -154,6 +162,7 @@ class FrozenFlowBatch:
         """Fresh, independent screens for the envs in ``index`` (drawn from their own rngs)."""
         if self.buffer.shape[0] != len(rngs):
             self.buffer = np.zeros((len(rngs), self.n, self.n + BUFFER_MARGIN), dtype=np.float32)
+            self._back = np.zeros_like(self.buffer)
             self.shift = np.zeros(len(rngs))
             self._spares = [None] * len(rngs)
         for i in index:
@@ -179,12 +188,18 @@ class FrozenFlowBatch:
             # The stencil lies in the N leftmost (upwind) columns of the buffer.
             k = self._stencil_flat.size
             z = np.empty((due.size, self._ab_t.shape[0]))
-            z[:, :k] = self.buffer.reshape(len(self.shift), -1)[due[:, None], self._stencil_flat]
+            flat = self.buffer.reshape(len(self.shift), -1)
+            z[:, :k] = np.take(flat if isinstance(rows, slice) else flat[due], self._stencil_flat, axis=1)
             for j, i in enumerate(due):
                 rngs[i].standard_normal(out=z[j, k:])
             new_cols = z @ self._ab_t
-            self.buffer[rows, :, 1:] = self.buffer[rows, :, :-1]
-            self.buffer[rows, :, 0] = new_cols
+            if isinstance(rows, slice):  # one pass into the back buffer instead of an overlapping move
+                self._back[:, :, 1:] = self.buffer[:, :, :-1]
+                self._back[:, :, 0] = new_cols
+                self.buffer, self._back = self._back, self.buffer
+            else:
+                self.buffer[rows, :, 1:] = self.buffer[rows, :, :-1]
+                self.buffer[rows, :, 0] = new_cols
             self.shift[rows] -= 1.0
             due = due[self.shift[due] >= 1.0]
 
@@ -196,10 +211,19 @@ class FrozenFlowBatch:
         if not shift.any():
             out = buffer[:, :, 2 : n + 2].copy()
         else:
-            w = keys_weights(1.0 - shift).astype(np.float32)
-            out = w[:, 0, None, None] * buffer[:, :, 0:n]
-            for k in range(1, 4):
-                out += w[:, k, None, None] * buffer[:, :, k : k + n]
+            # Keys cubic taps along x as a product with a banded kernel, one per distinct shift
+            # (usually one: a batch moves in step).
+            same = shift.size == 1 or shift.min() == shift.max()
+            values, group = (shift[:1], None) if same else np.unique(shift, return_inverse=True)
+            kernels = (keys_weights(1.0 - values).astype(np.float32) @ self._kernel_basis).reshape(
+                values.size, n + BUFFER_MARGIN, n)
+            out = np.empty((len(buffer), n, n), dtype=np.float32)
+            if same:
+                np.matmul(buffer.reshape(-1, n + BUFFER_MARGIN), kernels[0], out=out.reshape(-1, n))
+            else:
+                for j, kernel in enumerate(kernels):
+                    members = np.flatnonzero(group == j)
+                    out[members] = buffer[members] @ kernel
         if self.pixels_per_step > 0:
             # The piston of a static draw: the mean of the whole buffer window removed (see the
             # module docstring); the buffer keeps the exact process.
