@@ -50,7 +50,13 @@ def single_env_rate(env_id: str, steps: int, blocks: int, **env_kwargs) -> float
     return median_rate(block, steps, blocks)
 
 
-def vector_env_rate(env_id: str, num_envs: int, steps: int, blocks: int) -> float:
+def vector_env_rate(env_id: str, num_envs: int, steps: int, blocks: int, threads: int = 1) -> float:
+    """(env-steps per CPU second, per wall second) of the native vector env on ``threads`` BLAS threads."""
+    with threadpool_limits(threads):
+        return _vector_env_rate(env_id, num_envs, steps, blocks)
+
+
+def _vector_env_rate(env_id: str, num_envs: int, steps: int, blocks: int) -> float:
     envs = gym.make_vec(env_id, num_envs=num_envs)
     envs.reset(seed=0)
     actions = np.zeros(envs.action_space.shape, np.float32)
@@ -122,6 +128,8 @@ def main(argv=None) -> None:
     parser.add_argument("--num-envs", type=int, default=64)
     parser.add_argument("--ratio-pixels", type=int, nargs="*", default=[128],
                         help="pupil samplings of the second table (single env vs HCIPy loop); none: skip it")
+    parser.add_argument("--adapters", action="store_true",
+                        help="also time the vector envs of SB3 / Tianshou / Gymnasium (batched adapters vs fallbacks)")
     args = parser.parse_args(argv)
     scale = 0.1 if args.quick else 1.0
     blocks = 3 if args.quick else 5
@@ -131,6 +139,77 @@ def main(argv=None) -> None:
         print(flush=True)
         for row in ratio_table(args.ratio_pixels, scale, blocks):
             print(row, flush=True)
+    if args.adapters:
+        print(flush=True)
+        for row in adapter_table(scale=scale, blocks=blocks):
+            print(row, flush=True)
+
+
+def adapter_table(env_id: str = "NCPA-DynamicSI-v0", num_envs: int = 16, scale: float = 1.0, blocks: int = 5):
+    """Yields markdown rows: env-steps/s of the vector envs other libraries step, the batched adapters
+    of :mod:`ncpa_gym.integrations` against each library's one-Python-env-per-worker fallback."""
+    import importlib.util
+
+    from stable_baselines3.common.env_util import make_vec_env as sb3_make_vec_env
+
+    from ncpa_gym.integrations.sb3 import make_sb3_vec_env
+
+    steps = int(60 * scale) + 5
+    actions = np.zeros((num_envs, 55), np.float32)
+    candidates = {
+        "Gymnasium: native NCPAVectorEnv (SAME_STEP)":
+            lambda: _stepper(gym.make_vec(env_id, num_envs=num_envs, autoreset_mode="SAME_STEP"), "gym"),
+        "Gymnasium: SyncVectorEnv of single envs":
+            lambda: _stepper(gym.make_vec(env_id, num_envs=num_envs, vectorization_mode="sync",
+                                          vector_kwargs={"autoreset_mode": gym.vector.AutoresetMode.SAME_STEP}), "gym"),
+        "SB3: NCPASB3VecEnv (make_sb3_vec_env)": lambda: _stepper(make_sb3_vec_env(env_id, num_envs, seed=0), "sb3"),
+        "SB3: DummyVecEnv of single envs (make_vec_env)": lambda: _stepper(sb3_make_vec_env(env_id, num_envs, seed=0), "sb3"),
+    }
+    if importlib.util.find_spec("tianshou") is not None:
+        from tianshou.env import DummyVectorEnv
+
+        from ncpa_gym.integrations.tianshou import NCPATianshouVectorEnv
+
+        candidates["Tianshou: NCPATianshouVectorEnv"] = lambda: _stepper(NCPATianshouVectorEnv(env_id, num_envs), "ts")
+        candidates["Tianshou: DummyVectorEnv of single envs"] = lambda: _stepper(
+            DummyVectorEnv([lambda: gym.make(env_id) for _ in range(num_envs)]), "ts")
+    yield (f"Vector envs of other libraries on {env_id}, {num_envs} sub-envs, one BLAS thread, zero actions, "
+           f"medians of {blocks} blocks of {steps} steps (autoresets included); env-steps per CPU second / per wall second")
+    yield ""
+    yield "| vector env | env-steps/s |"
+    yield "|---|---:|"
+    with threadpool_limits(1):
+        for label, build in candidates.items():
+            step = build()
+
+            def block():
+                for _ in range(steps):
+                    step(actions)
+
+            block()
+            rate = median_rate(block, steps * num_envs, blocks)
+            yield f"| {label} | {rate[0]:,.0f} / {rate[1]:,.0f} |"
+
+
+def _stepper(envs, kind: str):
+    """A function stepping ``envs`` (reset once) with a batch of actions, whatever the API."""
+    if kind == "sb3":
+        envs.reset()
+        return envs.step
+    if kind == "ts":
+        envs.reset(seed=0)
+        ended = np.zeros(len(envs), dtype=bool)
+
+        def step(actions):
+            nonlocal ended
+            if ended.any():  # Tianshou's collectors reset ended sub-envs themselves
+                envs.reset(env_id=np.flatnonzero(ended))
+            _, _, terminated, truncated, _ = envs.step(actions)
+            ended = terminated | truncated
+
+        return step
+    envs.reset(seed=0)
+    return envs.step
 
 
 RATIO_IDS = ("NCPA-StaticSI-v0", "NCPA-DynamicSI-v0", "NCPA-StaticPC-v0", "NCPA-DynamicPC-v0")
@@ -160,21 +239,23 @@ def speed_table(num_envs: int = 64, scale: float = 1.0, blocks: int = 5):
     yield (f"NCPA env speed: {os.cpu_count()} CPUs, load average {os.getloadavg()[0]:.1f}, one BLAS thread, "
            f"medians of {blocks} blocks; each cell is per CPU second / per wall second")
     yield ""
-    yield (f"| env | single env (steps/s) | vector x{num_envs} (env-steps/s) | reset (ms) | "
-           "HCIPy loop (steps/s) | single vs HCIPy (CPU) |")
-    yield "|---|---:|---:|---:|---:|---:|"
+    threads = os.cpu_count() or 1
+    yield (f"| env | single env (steps/s) | vector x{num_envs} (env-steps/s) | vector x{num_envs}, {threads} BLAS "
+           "threads (wall) | reset (ms) | HCIPy loop (steps/s) | single vs HCIPy (CPU) |")
+    yield "|---|---:|---:|---:|---:|---:|---:|"
     with threadpool_limits(1):
         for env_id in ncpa_gym.ENV_IDS:
             vvc = "VVC" in env_id
             single = single_env_rate(env_id, int((500 if vvc else 2000) * scale) + 10, blocks)
             vector = vector_env_rate(env_id, num_envs, int((20 if vvc else 100) * scale) + 5, blocks)
+            threaded = vector_env_rate(env_id, num_envs, int((20 if vvc else 100) * scale) + 5, blocks, threads)
             reset = reset_ms(env_id, int(100 * scale) + 10)
             reference = hcipy_loop_rate(env_id, int((10 if vvc else 100) * scale) + 3, blocks)
 
             def cell(pair, fmt="{:,.0f}"):
                 return f"{fmt.format(pair[0])} / {fmt.format(pair[1])}"
 
-            yield (f"| {env_id} | {cell(single)} | {cell(vector)} | {cell(reset, '{:.2f}')} | "
+            yield (f"| {env_id} | {cell(single)} | {cell(vector)} | {threaded[1]:,.0f} | {cell(reset, '{:.2f}')} | "
                    f"{cell(reference, '{:,.1f}')} | x{single[0] / reference[0]:,.0f} |")
 
 

@@ -102,11 +102,13 @@ class NCPAVectorEnv(PhysicsFacts, VectorEnv):
         infos: dict[str, Any] = {}
         mask = self._all if mask is None else mask
         partial = not mask.all()
+        copies: dict[int, np.ndarray] = {}  # SI: "image" and "psf" are one array, copied once
         for key, value in self.core.metrics.items():
-            value = value.copy()
-            if partial:
-                value[~mask] = 0
-            infos[key] = value
+            if id(value) not in copies:
+                copies[id(value)] = value.copy()
+                if partial:
+                    copies[id(value)][~mask] = 0
+            infos[key] = copies[id(value)]
             infos[f"_{key}"] = mask.copy()
         return infos
 
