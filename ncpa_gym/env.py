@@ -55,10 +55,10 @@ def validate_actions(actions, shape: tuple[int, ...]) -> np.ndarray:
     if array.shape != shape:
         raise ValueError(f"action must have shape {shape}, got {array.shape}")
     if array.dtype.kind == "f":
+        if array.size and array.min() >= -1.0 and array.max() <= 1.0:  # in range (NaN fails both)
+            return array.astype(np.float32, copy=True)
         if not np.isfinite(array).all():
             raise ValueError("action contains NaN or inf")
-        if array.dtype == np.float32:
-            return np.clip(array, -1.0, 1.0)
     return np.clip(array, -1.0, 1.0).astype(np.float32)
 
 
