@@ -174,8 +174,11 @@ def _train_po4ncpa(trial: Trial, d: Path, report: Reporter, status: dict):
         return time.perf_counter() < deadline
 
     if agent.num_episodes < target and time.perf_counter() < deadline:
+        # A minutes budget is the agent's time limit too, so that its flatten-DM schedule (dynamic
+        # envs) switches at the configured fraction of the budget.
         agent.learn(target - agent.num_episodes, callback=callback, checkpoint_path=ckpt, progress_bar=False,
-                    schedule_episodes=target if episodes else None)
+                    schedule_episodes=target if episodes else None,
+                    time_limit=max(60.0 * minutes - agent.train_seconds, 1e-3) if minutes else None)
     elif not ckpt.is_file():
         agent.save(ckpt)
     training = {"episodes": agent.num_episodes, "timesteps": agent.num_timesteps,
