@@ -61,8 +61,11 @@ class EFC(BenchController):
         regularization: Tikhonov ``alpha`` relative to the largest eigenvalue of ``Re(J^H J)``.
         probe_nm: RMS phase of each probe in nm.
         (``None`` here and for ``leak``: the tuned value of :data:`DEFAULTS` for the env.)
-        probes: number of probe pairs per iteration (default: 2 per field channel, the least
+        probes: number of probes (pairs) per iteration (default: 2 per field channel, the least
             that determines the field).
+        probing: ``"pairs"`` (the papers' pair-wise probing, ``2 K`` frames per iteration) or
+            ``"single"`` (beyond the papers: one unprobed frame and one frame per probe, ``K + 1``
+            frames, the probe's own intensity ``|J p|^2`` taken from the model).
         leak: the command kept from one iteration to the next (1 = none); below 1 it bounds the
             drift of the errors a moving aberration puts into the estimate.
     """
@@ -70,7 +73,8 @@ class EFC(BenchController):
     name = "efc"
 
     def __init__(self, env: Any, gain: float | None = None, regularization: float | None = None,
-                 probe_nm: float | None = None, probes: int | None = None, leak: float | None = None):
+                 probe_nm: float | None = None, probes: int | None = None, leak: float | None = None,
+                 probing: str = "pairs"):
         cal = BenchCalibration.from_env(env)
         if cal.focal_type not in ("PC", "VVC"):
             raise ValueError(f"efc works behind a coronagraph (PC, VVC envs), not {cal.focal_type}: "
@@ -85,6 +89,9 @@ class EFC(BenchController):
         if not 0.0 < leak <= 1.0:
             raise ValueError(f"leak must be in (0, 1], got {leak}")
         self.leak = float(leak)
+        if probing not in ("pairs", "single"):
+            raise ValueError(f"probing must be 'pairs' or 'single', got {probing!r}")
+        self.probing = probing
         if not regularization >= 0:
             raise ValueError(f"regularization must be >= 0, got {regularization}")
         if not probe_nm > 0:
@@ -111,12 +118,15 @@ class EFC(BenchController):
         fields = (self._jac @ self.probe_commands.T).reshape(n_ch, n * n, self.n_probes)
         self._probe_fields = np.transpose(fields, (1, 2, 0))
         h = np.concatenate([self._probe_fields.real, self._probe_fields.imag], axis=2)  # (P, K, 2C)
-        self._h = 4.0 * h
+        # pairs: I(+p) - I(-p) = 4 Re(conj(E) dE); single: I(+p) - I(0) - |dE|^2 = 2 Re(conj(E) dE)
+        self._h = (4.0 if probing == "pairs" else 2.0) * h
+        self._probe_power = (np.abs(self._probe_fields) ** 2).sum(axis=2).T.reshape(self.n_probes, n, n)
         hth = np.einsum("pki,pkj->pij", self._h, self._h)
         # Pixels the probes barely reach are shrunk to zero rather than amplified.
         ridge = ESTIMATE_RIDGE * np.median(np.trace(hth, axis1=1, axis2=2)) / hth.shape[1]
         self._estimator = np.linalg.solve(hth + ridge * np.eye(hth.shape[1]), np.transpose(self._h, (0, 2, 1)))
-        self._sequence = [(k, s) for k in range(self.n_probes) for s in (1.0, -1.0)]
+        self._sequence = ([(k, s) for k in range(self.n_probes) for s in (1.0, -1.0)] if probing == "pairs"
+                          else [(k, 1.0) for k in range(self.n_probes)] + [(0, 0.0)])  # unprobed last
         self._dm = np.zeros(cal.num_modes)
 
     def _design_probes(self, jac: np.ndarray) -> np.ndarray:
@@ -140,7 +150,8 @@ class EFC(BenchController):
 
     # ----------------------------------------------------------------------------- sensing
     def estimate_field(self, differences: np.ndarray) -> np.ndarray:
-        """The focal fields (channels, n, n) from the probe-pair differences (probes, n, n)."""
+        """The focal fields (channels, n, n) from the probe differences (probes, n, n): pairs,
+        ``I(+p) - I(-p)``; single, ``I(+p) - I(0) - |J p|^2``."""
         cal = self.calibration
         n_ch, n = cal.channels, cal.ideal_image.shape[0]
         d = np.asarray(differences, dtype=np.float64).reshape(self.n_probes, -1).T  # (P, K)
@@ -168,7 +179,11 @@ class EFC(BenchController):
         z_max = self.calibration.z_max
         if len(self._frames) == len(self._sequence):
             frames = np.array(self._frames)
-            field = self.estimate_field(frames[0::2] - frames[1::2])
+            if self.probing == "pairs":
+                differences = frames[0::2] - frames[1::2]
+            else:
+                differences = frames[:-1] - frames[-1] - self._probe_power
+            field = self.estimate_field(differences)
             self._base = np.clip(self.leak * self._base + self.correction(field), -z_max, z_max)
             self._frames, self._next = [], 0
         k, sign = self._sequence[self._next]

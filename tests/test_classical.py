@@ -212,10 +212,11 @@ def test_efc_field_estimate_matches_true_field(env_id, tolerance):
     assert error < tolerance, error
 
 
-def test_efc_closes_the_loop_on_static_pc():
-    """Within 2x the fitting-error light (0.10 %) by step 20 (measured 0.09 %)."""
+@pytest.mark.parametrize("probing", ["pairs", "single"])
+def test_efc_closes_the_loop_on_static_pc(probing):
+    """Within 2x the fitting-error light (0.10 %) by step 20 (measured 0.09 % either way)."""
     env = make_eval_env("NCPA-StaticPC-v0")
-    res = evaluate(EFC(env), env, n_episodes=4, seed=0, progress=False)
+    res = evaluate(EFC(env, probing=probing), env, n_episodes=4, seed=0, progress=False)
     assert res.coronagraphic_light_mean < 0.002, res.coronagraphic_light_mean
 
 
@@ -236,6 +237,8 @@ def test_efc_refuses_bad_configurations():
         EFC(env, probes=1)  # one pair cannot determine a complex field
     with pytest.raises(ValueError, match="leak"):
         EFC(env, leak=0.0)
+    with pytest.raises(ValueError, match="probing"):
+        EFC(env, probing="triple")
     with pytest.raises(ValueError, match="coronagraph"):
         EFC(gym.make("NCPA-StaticSI-v0"))
 
