@@ -1,0 +1,46 @@
+"""The shipped dynamic-env PO4NCPA checkpoints (docs/reproduction.md): small, predict-only,
+picked by ``ncpa-bench`` by default, trained with the paper's continuing schedule."""
+
+from __future__ import annotations
+
+import gymnasium as gym
+import numpy as np
+import pytest
+import torch
+
+import ncpa_gym  # noqa: F401  (registers the envs)
+from benchmarks.agents import DATA_DIR, default_agents, shipped_checkpoint
+from po4ncpa_agent import PO4NCPA
+
+torch.set_num_threads(1)
+SHIPPED = {"NCPA-DynamicSI-v0": "po4ncpa_dynamic_si.pt", "NCPA-DynamicPC-v0": "po4ncpa_dynamic_pc.pt"}
+
+
+@pytest.mark.parametrize("env_id", sorted(SHIPPED))
+def test_shipped_dynamic_checkpoint(env_id):
+    path = DATA_DIR / SHIPPED[env_id]
+    assert shipped_checkpoint(env_id) == path
+    assert any(spec.startswith("po4ncpa:") and spec.endswith(SHIPPED[env_id])
+               for spec in default_agents(env_id))
+    assert path.stat().st_size < 5e6  # inference only: no replay data, no optimiser state
+    data = torch.load(path, map_location="cpu", weights_only=True)
+    assert data["buffer"] is None and data["optimizers"] is None
+
+    agent = PO4NCPA.load(path, verbose=0)
+    assert agent.env_id == env_id and agent.buffer.num_episodes == 0
+    # trained with the continuing schedule under a time limit: flat resets for the first 80 % of
+    # the training time, then every episode continued the last one
+    flat = np.array([h["flatten_dm"] for h in agent.history])
+    seconds = np.array([h["train_seconds"] for h in agent.history])
+    switch = int(np.argmax(flat == 0))
+    assert flat[0] == 1 and switch > 0 and not flat[switch:].any()
+    assert agent.schedule_seconds is not None
+    assert abs(seconds[switch - 1] - 0.8 * agent.schedule_seconds) < 60.0
+    assert agent.train_seconds <= agent.schedule_seconds + 120.0
+
+    env = gym.make(env_id)
+    obs, _ = env.reset(seed=0)
+    for _ in range(5):
+        action, _ = agent.predict(obs)
+        assert env.action_space.contains(action)
+        obs, *_ = env.step(action)
