@@ -36,15 +36,16 @@ def shipped_checkpoint(env_id: str) -> Optional[Path]:
     return path if path.is_file() else None
 
 
-def default_agents(env_id: str, po4ncpa: Optional[str] = None) -> list[str]:
+def default_agents(env_id: str, po4ncpa: Optional[str] = None, shipped: bool = True) -> list[str]:
     """The references, the classical controller of the env's focal plane (``fast-and-furious`` on
     SI, ``efc`` on PC and VVC), plus ``po4ncpa:PATH`` (given, else the shipped checkpoint of
-    ``env_id`` if any)."""
+    ``env_id`` if any and ``shipped``: an experiment that changes the env's physics, such as the
+    r0 sweep's kept tip/tilt, passes False, as the shipped policies were trained on the defaults)."""
     specs = list(REFERENCE_SPECS)
     m = re.fullmatch(r"NCPA-(?:Static|Dynamic)(SI|PC|VVC)-v\d+", env_id)
     if m:
         specs.append(CLASSICAL_BY_FOCAL[m.group(1)])
-    ckpt = po4ncpa if po4ncpa else shipped_checkpoint(env_id)
+    ckpt = po4ncpa if po4ncpa else (shipped_checkpoint(env_id) if shipped else None)
     if ckpt:
         specs.append(f"po4ncpa:{_display_path(ckpt)}")
     return specs

@@ -150,7 +150,8 @@ def cmd_paper(args) -> int:
     exp = EXPERIMENTS[args.experiment]
     if args.po4ncpa and not os.path.isfile(args.po4ncpa):
         raise CLIError(f"checkpoint file not found: {args.po4ncpa!r} (--po4ncpa)")
-    specs = parse_agent_specs(args.agents) if args.agents else default_agents(exp.env_id, args.po4ncpa)
+    specs = (parse_agent_specs(args.agents) if args.agents
+             else default_agents(exp.env_id, args.po4ncpa, shipped=not exp.env_kwargs))
     if args.agents and args.po4ncpa:
         specs.append(f"po4ncpa:{args.po4ncpa}")
     if args.episodes is not None and args.episodes < 1 or args.steps is not None and args.steps < 1:

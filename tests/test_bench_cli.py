@@ -270,3 +270,12 @@ def test_sign_ambiguity_tables(tmp_path, capsys):
     for cells in sign_rows:
         plus, minus, zero = (float(v) for v in cells[3].split("/"))
         assert plus > zero > minus  # correcting the even modes helps, doubling them hurts
+
+
+def test_r0_sweep_loads_no_shipped_policy():
+    """The shipped PO4NCPA policies were trained on the registered physics: the r0 sweep (tip/tilt
+    kept) runs the references and the classical controller only, unless --po4ncpa names one."""
+    from benchmarks.agents import default_agents
+
+    assert not any(s.startswith("po4ncpa") for s in default_agents("NCPA-DynamicSI-v0", shipped=False))
+    assert default_agents("NCPA-DynamicSI-v0", "x.pt", shipped=False)[-1] == "po4ncpa:x.pt"

@@ -266,3 +266,4 @@ def test_bench_defaults_and_one_line_error(capsys, tmp_path):
     assert stop.value.code == 2
     err = capsys.readouterr().err.strip().splitlines()
     assert "efc works behind a coronagraph" in err[-1], err
+
