@@ -208,8 +208,8 @@ def test_short_training_beats_the_untrained_policy(seed):
     with a higher episode reward than the untrained (near open-loop) policy. With the paper's
     model reward it ends lower (the young model is exploited); the disagreement and effort
     penalties make it learn. Of seeds 1-3, seed 2 stays at the untrained level (no command
-    leaves the effort dead band); seeds 1 and 3 gain 15 % and 8 % reward. One torch thread: with
-    the default two, the reductions' order varied between runs and seed 3 failed now and then."""
+    leaves the effort dead band); seeds 1 and 3 gain 15 % and 8 % reward. One torch thread, so
+    that the run is deterministic: with the default threads seed 3 failed now and then."""
     kw = dict(num_modes=9, max_episode_steps=10)
     cfg = TINY.replace(warmup_episodes=20, dynamics_pretrain_iterations=150, dynamics_iterations=8,
                        policy_iterations=5, batch_size=32, lr_policy=2e-3, dyn_hidden=64,
