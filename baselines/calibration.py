@@ -2,8 +2,8 @@
 
 The classical controllers (:mod:`baselines.fast_and_furious`, :mod:`baselines.efc`) use only this
 and their own command history: the pupil amplitude, the phase maps of the DM modes and their
-stroke, the focal-plane sampling (the Fourier matrices), the coronagraph's model, the ideal image
-that the observation has subtracted, and the detector's photometry. Never the aberration, never
+stroke, the focal-plane sampling (the Fourier matrices), the coronagraph's model and the ideal image
+that the observation has subtracted. Never the aberration, never
 ``info``.
 
 Field convention (shared with the env): with ``phi`` the pupil phase in radians and ``A`` the pupil
@@ -37,7 +37,6 @@ class BenchCalibration:
             pupil on centred grids).
         ideal_image: (n, n) the unaberrated image of this path (what the observation subtracts).
         vortex_operator, vortex_pixels: VVC only, the pupil -> focal operators of the two channels.
-        noise: whether the frames carry photon noise; ``pixel_variance(image)`` gives its variance.
     """
 
     focal_type: str
@@ -51,9 +50,6 @@ class BenchCalibration:
     ideal_image: np.ndarray
     vortex_operator: np.ndarray | None
     vortex_pixels: np.ndarray | None
-    noise: bool
-    peak_photons: float
-    background: float
     dynamic: bool
 
     @classmethod
@@ -122,12 +118,6 @@ class BenchCalibration:
         so a command's first-order field is ``-i`` times the field of its phase map).
         """
         return _jacobian(self)
-
-    def pixel_variance(self, image: np.ndarray) -> np.ndarray:
-        """Photon-noise variance of a frame's pixels (normalised units; 0 when noiseless)."""
-        if not self.noise:
-            return np.zeros_like(image)
-        return (np.maximum(image, 0.0) * self.peak_photons + self.background) / self.peak_photons**2
 
 
 class BenchController:
@@ -203,9 +193,6 @@ def _calibration(core: Any) -> BenchCalibration:
         ideal_image=_read_only(np.asarray(core.ideal_image, dtype=np.float64)),
         vortex_operator=None if optics.vortex_operator is None else optics.vortex_operator,
         vortex_pixels=None if optics.vortex_pixels is None else optics.vortex_pixels,
-        noise=bool(cfg.noise),
-        peak_photons=float(core.peak_photons),
-        background=float(cfg.background),
         dynamic=bool(cfg.dynamic),
     )
 
