@@ -99,6 +99,11 @@ class PO4NCPA:
         size = self.image_shape[0]
         self.optics = cfg.dynamics_model == "optics"
         if self.optics:
+            if (self.env is not None and cfg.optics_fit_window == 0
+                    and getattr(self.env.unwrapped, "dynamic", False)):
+                raise ValueError("the optics model fits one state per episode unless "
+                                 "optics_fit_window >= 2; a dynamic env's screen moves within an "
+                                 "episode: set optics_fit_window (e.g. --preset optics-dynamic)")
             # Built from the env's calibration; a predict-only load builds it from the checkpoint.
             self.dynamics = (None if self.env is None else OpticsDynamics.from_env(
                 self.env, cfg.optics_extra_modes, iterations=cfg.optics_fit_iterations,
@@ -124,6 +129,9 @@ class PO4NCPA:
         self.schedule_seconds: float | None = None  # training wall time it refers to (time limit)
         self.train_seconds = 0.0  # training wall time so far, over all learn calls (resumes too)
         self._last_flatten = True  # whether the latest training episode started with a flat DM
+        # the DM position (action units) at the start of the latest episode and now: what the
+        # controller commanded, carried over when an episode continues the previous one
+        self._dm_start = self._dm_now = np.zeros(self.action_dim, np.float32)
         self.timings = {"env": 0.0, "dynamics": 0.0, "policy": 0.0, "pretrain": 0.0}
         self.history: list[dict[str, float]] = []  # one row per training episode
         self._writer = None
@@ -304,7 +312,7 @@ class PO4NCPA:
                 t_dyn = t_pol = 0.0
                 if self.optics:  # the optics model's state of the new episode (phase diversity)
                     t0 = time.perf_counter()
-                    self.fit_episode_states(ep["steps"])
+                    self.fit_episode_states(ep["steps"], self._dm_start)
                     t_dyn += time.perf_counter() - t0
                 if not warmup or cfg.train_during_warmup:
                     if self.num_episodes == cfg.warmup_episodes and cfg.dynamics_pretrain_iterations:
@@ -364,6 +372,9 @@ class PO4NCPA:
         assert self.env is not None
         cfg = self.config
         obs, info = self._reset_env()
+        if self._last_flatten:
+            self._dm_now = np.zeros(self.action_dim, np.float32)
+        self._dm_start = self._dm_now.copy()
         first_images = np.asarray(obs["images"], np.float32).copy()
         frames, prevs, acts = [], [], []
         total, steps, strehls = 0.0, 0, []
@@ -379,6 +390,7 @@ class PO4NCPA:
             action = np.clip(action, self.action_low, self.action_high).astype(np.float32)
             prevs.append(np.asarray(obs["prev_action"], np.float32))
             acts.append(action)
+            self._dm_now = np.clip(self._dm_now + action, -1.0, 1.0)
             obs, reward, terminated, truncated, info = self.env.step(action)
             frames.append(np.asarray(obs["images"][0], np.float32))
             total += float(reward)
@@ -435,18 +447,21 @@ class PO4NCPA:
         envs.close()
         return self.train_dynamics(cfg.dynamics_pretrain_iterations)
 
-    def fit_episode_states(self, steps: int) -> None:
-        """Fit the optics model's state to the newest episode's frames o_0..o_J (J + 1 =
-        ``optics_fit_frames``), each at its known DM position, and store every transition's
-        latent z_t and DM position d_t (action units, clipped as the env clips its DM)."""
+    def fit_episode_states(self, steps: int, start: np.ndarray | None = None) -> None:
+        """Fit the optics model's state to the newest episode's frames (o_0..o_J, J + 1 =
+        ``optics_fit_frames``, or windows of ``optics_fit_window`` frames), each at its known DM
+        position from ``start`` (default flat), and store every transition's latent z_t and DM
+        position d_t (action units, clipped as the env clips its DM)."""
         assert isinstance(self.dynamics, OpticsDynamics)
         buf = self.buffer
         idx = np.arange(len(buf) - steps, len(buf))
         frame_ids = buf.index.data[idx]
         frames = np.concatenate([buf.frames.data[frame_ids[:1, 1]], buf.frames.data[frame_ids[:, 2]]])
         actions = torch.from_numpy(buf.action.data[idx]).to(self.device)
+        start_t = None if start is None else torch.from_numpy(start).to(self.device)
         latent, position = fit_episode(self.dynamics, torch.from_numpy(frames).to(self.device),
-                                       actions, self.config.optics_fit_frames)
+                                       actions, self.config.optics_fit_frames, start_t,
+                                       self.config.optics_fit_window)
         buf.set_latent(idx, latent.cpu().numpy(), position.cpu().numpy())
 
     def train_dynamics(self, iterations: int) -> float:

@@ -120,10 +120,11 @@ class PO4NCPAConfig:
     # ------------------------------------------------------------------ networks
     dynamics_model: str = "ensemble"
     """"ensemble": the paper's CNN ensemble (the fields ``dyn_*``, ``ensemble_size``).
-    "optics" (beyond the paper; SI and PC static envs): ``optics_model.OpticsDynamics``, images
-    from a latent modal phase through Fourier optics started at the bench calibration, the state
-    of every stored episode fitted to its frames (sequential phase diversity), the calibration
-    refined by ``dynamics_iterations`` Adam steps per episode at ``lr_dynamics``."""
+    "optics" (beyond the paper; SI and PC envs, dynamic ones with ``optics_fit_window``):
+    ``optics_model.OpticsDynamics``, images from a latent modal phase through Fourier optics
+    started at the bench calibration, the state of every stored episode fitted to its frames
+    (sequential phase diversity), the calibration refined by ``dynamics_iterations`` Adam steps
+    per episode at ``lr_dynamics``."""
 
     optics_extra_modes: int = 50
     """``dynamics_model="optics"``: latent Zernike modes beyond the DM's (the uncorrectable
@@ -145,7 +146,14 @@ class PO4NCPAConfig:
     episodes drift into saturation."""
 
     optics_fit_frames: int = 12
-    """``dynamics_model="optics"``: frames o_0.. of an episode its state is fitted to."""
+    """``dynamics_model="optics"``, ``optics_fit_window=0``: frames o_0.. of an episode its
+    state is fitted to."""
+
+    optics_fit_window: int = 0
+    """``dynamics_model="optics"``: 0 fits one state per episode (static envs: the aberration
+    does not move); W >= 2 fits every W consecutive frames of an episode on their own, each step
+    taking the state of its window (dynamic envs, where the screen moves between frames; beyond
+    the paper, as the optics model is). Dynamic envs need W >= 2."""
 
     dyn_channels: tuple[int, ...] = (8, 16)
     """Channels of the dynamics encoder convolutions (a ``patch`` x ``patch`` stride-``patch``
@@ -249,6 +257,8 @@ class PO4NCPAConfig:
         need(self.optics_extra_modes >= 0, "optics_extra_modes must be >= 0")
         need(self.optics_fit_iterations >= 1, "optics_fit_iterations must be >= 1")
         need(self.optics_fit_frames >= 2, "optics_fit_frames must be >= 2")
+        need(self.optics_fit_window == 0 or self.optics_fit_window >= 2,
+             "optics_fit_window must be 0 (one fit per episode) or >= 2 frames")
         need(self.optics_zonal_iterations >= 0, "optics_zonal_iterations must be >= 0")
         need(0.0 <= self.optics_clip_leak <= 1.0, "optics_clip_leak must be in [0, 1]")
         need(self.dyn_joint_layers in (1, 2), "dyn_joint_layers must be 1 or 2")
@@ -330,6 +340,9 @@ budget), ``"optics-si-2h"`` and ``"optics"`` (the optics-structured model, beyon
 ``PRESETS[name].replace(...)`` changes single values."""
 PRESETS["optics"] = PRESETS["optics-si-2h"].replace(optics_zonal_iterations=100,
                                                     optics_clip_leak=1.0)
+# beyond the paper: the optics model on the dynamic envs, its state fitted per 7-frame window
+# (at 10 m/s and 10 frames/s the screen moves 1 m, 2.5 % of the pupil, between frames)
+PRESETS["optics-dynamic"] = PRESETS["optics-si-2h"].replace(optics_fit_window=7)
 
 
 def resolve_device(device: str) -> str:

@@ -112,8 +112,6 @@ class OpticsDynamics(nn.Module):
         if kind not in ("SI", "PC"):
             raise ValueError(f"the optics model supports standard imaging and the perfect "
                              f"coronagraph (SI, PC envs), not {kind}")
-        if core.config.dynamic:
-            raise ValueError("the optics model's state is static within an episode: use a static env")
         if extra_modes < 0:
             raise ValueError("extra_modes must be >= 0")
         from ncpa_gym.optics import make_pupil_grid, zernike_modes
@@ -322,24 +320,47 @@ class OpticsDynamics(nn.Module):
 
 
 def fit_episode(model: OpticsDynamics, frames: torch.Tensor, actions: torch.Tensor,
-                max_frames: int) -> tuple[torch.Tensor, torch.Tensor]:
-    """The states of a static episode from a flat DM: one fit of its first ``max_frames`` frames
-    o_0.. (``frames`` (T + 1, m, m)), each at its known DM position (``actions`` (T, K) as
-    applied). Returns the latent z_t (T, P) and the DM position d_t (T, K) of every step."""
-    position = episode_offsets(actions)
-    j = min(max_frames, len(frames))
-    z0 = model.infer(frames[None, :j], position[None, :j])[0]
-    return z0[None] + model.pad(position[:-1]), position[:-1]
+                max_frames: int, start: torch.Tensor | None = None, window: int = 0
+                ) -> tuple[torch.Tensor, torch.Tensor]:
+    """The states of an episode from its frames o_0..o_T (``frames`` (T + 1, m, m)), each at its
+    known DM position (``actions`` (T, K) as applied, from the DM position ``start`` (K,) at o_0;
+    default flat). Returns the latent z_t (T, P) and the DM position d_t (T, K) of every step.
+
+    ``window=0`` (static envs): one fit of the first ``max_frames`` frames, the aberration being
+    the same in every frame. ``window=W`` (dynamic envs, where the aberration moves during the
+    episode): every W consecutive frames are fitted on their own, in one batch, and a step takes
+    its state from the newest window that starts at or before it (the last window ends at o_T)."""
+    position = episode_offsets(actions, start=start)
+    relative = position - position[0]
+    if not window:
+        j = min(max_frames, len(frames))
+        z0 = model.infer(frames[None, :j], relative[None, :j])[0]
+        return z0[None] + model.pad(relative[:-1]), position[:-1]
+    if window < 2:
+        raise ValueError("window must be 0 (one fit per episode) or >= 2 frames")
+    n_frames = len(frames)
+    w = min(window, n_frames)
+    starts = list(range(0, n_frames - w + 1, w))
+    if starts[-1] != n_frames - w:
+        starts.append(n_frames - w)
+    offsets = torch.stack([relative[s: s + w] - relative[s] for s in starts])
+    z = model.infer(torch.stack([frames[s: s + w] for s in starts]), offsets)
+    steps = torch.arange(n_frames - 1, device=frames.device)
+    first = torch.as_tensor(starts, device=frames.device)
+    owner = torch.searchsorted(first, steps, right=True) - 1
+    latent = z[owner] + model.pad(relative[:-1] - relative[first[owner]])
+    return latent, position[:-1]
 
 
-def episode_offsets(actions: torch.Tensor, limit: float = 1.0) -> torch.Tensor:
-    """Latent offsets (T + 1, K) of the frames o_0..o_T of an episode started on a flat DM,
-    relative to the state of o_0: the cumulative DM position in action units, clipped at
-    ``+-limit`` per step as the env clips its DM (``actions`` (T, K) as applied)."""
-    position = torch.zeros(actions.shape[-1], dtype=actions.dtype, device=actions.device)
+def episode_offsets(actions: torch.Tensor, limit: float = 1.0,
+                    start: torch.Tensor | None = None) -> torch.Tensor:
+    """DM positions (T + 1, K) of the frames o_0..o_T of an episode, in action units: from
+    ``start`` (default a flat DM) by the commands ``actions`` (T, K) as applied, clipped at
+    ``+-limit`` per step as the env clips its DM."""
+    position = (torch.zeros(actions.shape[-1], dtype=actions.dtype, device=actions.device)
+                if start is None else start.to(actions.dtype))
     out = [position]
     for a in actions:
         position = torch.clamp(position + a, -limit, limit)
         out.append(position)
     return torch.stack(out)
-

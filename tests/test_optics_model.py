@@ -10,7 +10,7 @@ import torch
 
 import ncpa_gym  # noqa: F401  (registers the envs)
 from po4ncpa_agent import PO4NCPA, PRESETS
-from po4ncpa_agent.optics_model import OpticsDynamics, episode_offsets
+from po4ncpa_agent.optics_model import OpticsDynamics, episode_offsets, fit_episode
 
 torch.set_num_threads(1)
 
@@ -93,8 +93,8 @@ def test_odd_modes_come_from_a_single_frame():
 def test_bad_envs_and_inputs_are_refused():
     with pytest.raises(ValueError, match="SI, PC"):
         OpticsDynamics.from_env(gym.make("NCPA-StaticVVC-v0", noise=False))
-    with pytest.raises(ValueError, match="static"):
-        OpticsDynamics.from_env(gym.make("NCPA-DynamicSI-v0"))
+    with pytest.raises(ValueError, match="optics_fit_window"):  # one state per episode
+        PO4NCPA("NCPA-DynamicSI-v0", PRESETS["optics-si-2h"], verbose=0)
     model = OpticsDynamics.from_env(gym.make("NCPA-StaticSI-v0"), extra_modes=0)
     with pytest.raises(ValueError, match="offsets"):
         model.infer(torch.zeros(1, 2, 33, 33), torch.zeros(1, 3, 55))
@@ -104,6 +104,56 @@ def test_episode_offsets_clip_like_the_dm():
     actions = torch.tensor([[0.7], [0.7], [-0.2]])
     np.testing.assert_allclose(episode_offsets(actions)[:, 0].numpy(), [0.0, 0.7, 1.0, 0.8],
                                atol=1e-6)
+
+
+def test_episode_offsets_start_where_the_dm_is():
+    actions = torch.tensor([[0.3], [-0.5]])
+    np.testing.assert_allclose(episode_offsets(actions, start=torch.tensor([0.9]))[:, 0].numpy(),
+                               [0.9, 1.0, 0.5], atol=1e-6)
+
+
+def test_windowed_fit_gives_each_window_its_own_state():
+    """Frames of two different aberrations, one after the other: one fit per episode must
+    compromise, a fit per window recovers each (the moving screen of a dynamic env)."""
+    model = OpticsDynamics.from_env(gym.make("NCPA-StaticSI-v0"), extra_modes=0, iterations=10)
+    gen = torch.Generator().manual_seed(0)
+    truth = 0.15 * torch.randn(2, model.n_latent, generator=gen)
+    actions = 0.2 * torch.randn(7, model.n_commands, generator=gen)
+    start = torch.full((model.n_commands,), 0.1)
+    position = episode_offsets(actions, start=start)
+    owner = torch.tensor([0] * 4 + [1] * 4)  # frames o_0..o_3 of one screen, o_4..o_7 of another
+    states = truth[owner] + model.pad(position - position[0])
+    with torch.no_grad():
+        frames = model.render(states)
+    latent, d = fit_episode(model, frames, actions, max_frames=8, start=start, window=4)
+    np.testing.assert_allclose(d.numpy(), position[:-1].numpy(), atol=1e-6)
+    err = (latent - states[:-1]).norm(dim=1) / states[:-1].norm(dim=1)
+    assert err.max() < 0.05, err  # the ridge and 10 iterations
+    single, _ = fit_episode(model, frames, actions, max_frames=8, start=start)
+    assert ((single - states[:-1]).norm(dim=1) / states[:-1].norm(dim=1)).min() > 0.2
+    with pytest.raises(ValueError, match="window"):
+        fit_episode(model, frames, actions, max_frames=8, window=1)
+
+
+def test_dynamic_env_states_follow_the_dm_across_continuing_episodes():
+    """On a dynamic env, a continuing episode starts where the DM was: its stored positions go
+    on from the previous episode's last one, and the windowed states explain the env's frames."""
+    cfg = PRESETS["optics-dynamic"].replace(warmup_episodes=3, flatten_dm_fraction=0.3,
+                                            optics_extra_modes=5, optics_fit_iterations=4,
+                                            optics_fit_window=3, device="cpu", seed=2)
+    agent = PO4NCPA("NCPA-DynamicSI-v0", cfg, verbose=0, env_kwargs={"max_episode_steps": 6})
+    agent.learn(3)
+    assert [h["flatten_dm"] for h in agent.history] == [1.0, 0.0, 0.0]
+    _, position = agent.buffer.model_states(np.arange(18))
+    actions = torch.from_numpy(agent.buffer.action.data[:18])
+    np.testing.assert_allclose(position.numpy(), episode_offsets(actions)[:-1].numpy(), atol=1e-5)
+    z, d = agent.buffer.model_states(np.arange(18))
+    step = torch.clamp(d + actions, -1, 1) - d
+    with torch.no_grad():
+        pred = agent.dynamics.render(z + agent.dynamics.pad(step))
+    frames = torch.from_numpy(agent.buffer.transitions(np.arange(18))["next_image"].numpy())
+    explained = 1 - ((pred - frames) ** 2).sum() / (frames ** 2).sum()
+    assert explained > 0.5, explained
 
 
 def test_agent_trains_with_the_optics_model_and_reloads(tmp_path):
