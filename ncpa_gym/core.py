@@ -83,6 +83,7 @@ class PhysicsCore:
         # Modes removed from every screen (piston, and tip/tilt unless kept) and the DM modes.
         removed = zernike_modes(grid, 1, cfg.first_noll - 1)
         self._project_removed = _weighted_projector(removed, weights).astype(np.float32)
+        self._project_removed_t = self._project_removed.T
         self._removed_modes = removed.astype(np.float32)
         modes = zernike_modes(grid, cfg.first_noll, cfg.num_modes)
         self.mode_indices = np.arange(cfg.first_noll, cfg.first_noll + cfg.num_modes)
@@ -108,6 +109,7 @@ class PhysicsCore:
         self._aperture32 = weights.astype(np.float32).reshape(n, n)
         self._aperture_norm = float((weights**2).sum())
         self._aperture_flat = self._aperture32.ravel()
+        self._aperture_flat_c64 = self._aperture_flat.astype(np.complex64)
         self._ideal_psf_sum = float((np.abs(optics.ideal_field) ** 2).sum() / optics.ideal_peak)
         self._m1_t = np.ascontiguousarray(optics.m1.T)
         self._ideal_field_t = np.ascontiguousarray(optics.ideal_field.T)
@@ -150,10 +152,15 @@ class PhysicsCore:
 
     def _prepare_next(self, sel) -> None:
         """Screen (piston[/tip/tilt] removed) of the coming frame, and what the metrics need of it."""
-        view = self.flow.pupil_view(sel)
-        view = view.reshape(view.shape[0], -1)
-        view -= (view @ self._project_removed.T) @ self._removed_modes
-        self._next_phase[sel] = view
+        n = self.config.pupil_pixels
+        if isinstance(sel, slice):  # the whole batch: the screens are written in place
+            view = self._next_phase
+            self.flow.pupil_view(None, out=view.reshape(self.batch_size, n, n))
+        else:
+            view = self.flow.pupil_view(sel).reshape(len(sel), -1)
+        view -= (view @ self._project_removed_t) @ self._removed_modes
+        if not isinstance(sel, slice):
+            self._next_phase[sel] = view
         # One GEMV-sized product gives the DM-mode coefficients (least squares jointly with piston),
         # the mean and the second moment; the fitting error then follows without a pixel loop:
         # var(phase) = c^T G c + fitting^2, as the LS remainder is orthogonal to piston and modes.
@@ -162,7 +169,7 @@ class PhysicsCore:
         coeffs = projected[:, :k] / self.rad_per_nm
         var = ((view * view) @ self._weights32 - projected[:, k] ** 2) / self.rad_per_nm**2
         self._next_coeffs[sel] = coeffs
-        self._next_fitting_var[sel] = var - ((coeffs @ self._control_gram) * coeffs).sum(axis=1)
+        self._next_fitting_var[sel] = var - np.add.reduce((coeffs @ self._control_gram) * coeffs, axis=1)
 
     def _images_from_field(self, field: np.ndarray):
         """(PSF, post-coronagraph image) of pupil fields (B, N, N), normalised by the ideal peak.
@@ -180,7 +187,7 @@ class PhysicsCore:
         if kind == "SI":
             return psf, psf
         if kind == "PC":
-            alpha = (field.reshape(b, -1) @ self._aperture_flat) / self._aperture_norm
+            alpha = (field.reshape(b, -1) @ self._aperture_flat_c64) / self._aperture_norm
             coro_t = focal_t - alpha[:, None, None] * self._ideal_field_t
             return psf, _power(coro_t, optics.ideal_peak).transpose(0, 2, 1)
         pupil = field.reshape(b, -1)[:, optics.vortex_pixels]
@@ -218,9 +225,9 @@ class PhysicsCore:
         ncpa = self._next_coeffs[sel]
         residual = ncpa - dm
         gram = self._control_gram
-        control2 = ((residual @ gram) * residual).sum(axis=1)
+        control2 = np.add.reduce((residual @ gram) * residual, axis=1)
         total2 = self._next_fitting_var[sel] + control2
-        m["strehl"][sel] = psf.max(axis=(1, 2))
+        m["strehl"][sel] = np.maximum.reduce(psf, axis=(1, 2))
         m["residual_rms_nm"][sel] = np.sqrt(np.maximum(total2, 0.0))
         m["residual_rms_control_nm"][sel] = np.sqrt(np.maximum(control2, 0.0))
         m["ncpa_coeffs"][sel] = ncpa
@@ -229,7 +236,7 @@ class PhysicsCore:
         if m["image"] is not m["psf"]:  # SI: the image is the PSF, one array for both
             m["image"][sel] = image
         if "coronagraphic_light" in m:
-            light = (image - self.ideal_image).reshape(image.shape[0], -1).sum(axis=1)
+            light = np.add.reduce((image - self.ideal_image).reshape(image.shape[0], -1), axis=1)
             m["coronagraphic_light"][sel] = light / self._ideal_psf_sum
         return obs
 
@@ -262,7 +269,7 @@ class PhysicsCore:
 
     def _advance(self, sel, rngs) -> None:
         if self.config.dynamic:
-            self.flow.advance(np.arange(self.batch_size)[sel], rngs)
+            self.flow.advance(None if isinstance(sel, slice) else sel, rngs)
             self._prepare_next(sel)
 
     def step(self, actions: np.ndarray, rngs, index=None) -> np.ndarray:
@@ -277,8 +284,10 @@ class PhysicsCore:
         self.images[sel, 1] = self.images[sel, 0]
         self.images[sel, 0] = obs
         self.prev_action[sel] = actions
+        # -sum(o^2) over the C-ordered copy just stored (the same sum as over obs, without a copy)
+        reward = np.add.reduce(np.square(self.images[sel, 0], dtype=np.float64).reshape(obs.shape[0], -1), axis=1)
         self._advance(sel, rngs)
-        return -np.square(obs, dtype=np.float64).reshape(obs.shape[0], -1).sum(axis=1)
+        return np.negative(reward, out=reward)
 
     @property
     def dm_modes_rad(self) -> np.ndarray:

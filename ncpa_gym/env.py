@@ -55,7 +55,8 @@ def validate_actions(actions, shape: tuple[int, ...]) -> np.ndarray:
     if array.shape != shape:
         raise ValueError(f"action must have shape {shape}, got {array.shape}")
     if array.dtype.kind == "f":
-        if array.size and array.min() >= -1.0 and array.max() <= 1.0:  # in range (NaN fails both)
+        if array.size and np.minimum.reduce(array, axis=None) >= -1.0 \
+                and np.maximum.reduce(array, axis=None) <= 1.0:  # in range (NaN fails both)
             return array.astype(np.float32, copy=True)
         if not np.isfinite(array).all():
             raise ValueError("action contains NaN or inf")

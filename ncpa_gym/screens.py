@@ -79,7 +79,9 @@ class StaticScreenGenerator:
         m = self.size
         noise = rng.standard_normal((2, m, m))
         spectrum = (noise[0] + 1j * noise[1]) * self.amplitude
-        screens = np.fft.ifft2(spectrum)[: self.rows, : self.cols]
+        # ifft2 cropped to rows x cols: its row transforms (ifft2 does the last axis first), then the
+        # column transforms of the kept columns only; the same 1-D transforms, so the same values.
+        screens = np.fft.ifft(np.fft.ifft(spectrum, axis=1)[:, : self.cols], axis=0)[: self.rows]
         c = rng.standard_normal(self.sub_amp.size) + 1j * rng.standard_normal(self.sub_amp.size)
         screens = screens + (self.sub_ey.T * (c * self.sub_amp)) @ self.sub_ex
         return screens.real - screens.real.mean(), screens.imag - screens.imag.mean()
@@ -157,6 +159,7 @@ class FrozenFlowBatch:
         self._kernel_basis = basis.reshape(4, -1)
         self.shift = np.zeros(0)
         self._spares: list = []  # per layer: (rng, screen), the second screen of the last pair
+        self._z = None  # work array of whole-batch extrusions
 
     def reset(self, index: np.ndarray, rngs) -> None:
         """Fresh, independent screens for the envs in ``index`` (drawn from their own rngs)."""
@@ -176,57 +179,105 @@ class FrozenFlowBatch:
                 self._spares[i] = (rngs[i], second)
         self.shift[index] = 0.0
 
-    def advance(self, index: np.ndarray, rngs) -> None:
-        """Move the layers in ``index`` by one frame, extruding new upwind columns where needed."""
+    def advance(self, index: np.ndarray | None, rngs) -> None:
+        """Move the layers in ``index`` (all when None) by one frame, extruding new upwind columns
+        where needed."""
+        if index is None:  # the whole batch (the usual case): slices, no index arrays
+            shift = self.shift
+            shift += self.pixels_per_step
+            while True:
+                if shift.size == 1:
+                    low = high = shift[0]
+                else:
+                    low, high = np.minimum.reduce(shift), np.maximum.reduce(shift)
+                if low >= 1.0:
+                    self._extrude_all(rngs)
+                    shift -= 1.0
+                elif high < 1.0:
+                    return
+                else:
+                    self._extrude(np.flatnonzero(shift >= 1.0), rngs)
         self.shift[index] += self.pixels_per_step
         due = index[self.shift[index] >= 1.0]
         while due.size:
-            # All layers at once (the usual case, batches move in step): slices instead of indices.
-            rows = slice(None) if due.size == len(self.shift) else due
-            if isinstance(rows, slice):
+            if due.size == len(self.shift):  # every layer (due holds distinct indices)
+                self._extrude_all(rngs)
+                self.shift -= 1.0
                 due = np.arange(due.size)
-            # The stencil lies in the N leftmost (upwind) columns of the buffer.
-            k = self._stencil_flat.size
-            z = np.empty((due.size, self._ab_t.shape[0]))
-            flat = self.buffer.reshape(len(self.shift), -1)
-            z[:, :k] = np.take(flat if isinstance(rows, slice) else flat[due], self._stencil_flat, axis=1)
-            for j, i in enumerate(due):
-                rngs[i].standard_normal(out=z[j, k:])
-            new_cols = z @ self._ab_t
-            if isinstance(rows, slice):  # one pass into the back buffer instead of an overlapping move
-                self._back[:, :, 1:] = self.buffer[:, :, :-1]
-                self._back[:, :, 0] = new_cols
-                self.buffer, self._back = self._back, self.buffer
             else:
-                self.buffer[rows, :, 1:] = self.buffer[rows, :, :-1]
-                self.buffer[rows, :, 0] = new_cols
-            self.shift[rows] -= 1.0
+                self._extrude(due, rngs)
             due = due[self.shift[due] >= 1.0]
 
-    def pupil_view(self, index: np.ndarray) -> np.ndarray:
-        """Screens seen by the pupil now for the layers in ``index``, (len(index), N, N) float32."""
+    def _extrusion_inputs(self, size: int) -> np.ndarray:
+        """The (size, stencil + N) float64 work array of an extrusion (kept between calls)."""
+        z = self._z
+        if z is None or z.shape[0] != size:
+            z = self._z = np.empty((size, self._ab_t.shape[0]))
+        return z
+
+    def _extrude_all(self, rngs) -> None:
+        """One new upwind column for every layer: one product, one pass into the back buffer
+        instead of an overlapping move."""
+        size = len(self.shift)
+        k = self._stencil_flat.size
+        z = self._extrusion_inputs(size)
+        # The stencil lies in the N leftmost (upwind) columns of the buffer.
+        z[:, :k] = self.buffer.reshape(size, -1).take(self._stencil_flat, axis=1)
+        for j in range(size):
+            rngs[j].standard_normal(out=z[j, k:])
+        new_cols = z @ self._ab_t
+        back = self._back
+        back[:, :, 1:] = self.buffer[:, :, :-1]
+        back[:, :, 0] = new_cols
+        self.buffer, self._back = back, self.buffer
+
+    def _extrude(self, due: np.ndarray, rngs) -> None:
+        """One new upwind column for the layers ``due`` (indices), and their shift minus one."""
+        k = self._stencil_flat.size
+        z = np.empty((due.size, self._ab_t.shape[0]))
+        flat = self.buffer.reshape(len(self.shift), -1)
+        z[:, :k] = np.take(flat[due], self._stencil_flat, axis=1)
+        for j, i in enumerate(due):
+            rngs[i].standard_normal(out=z[j, k:])
+        new_cols = z @ self._ab_t
+        self.buffer[due, :, 1:] = self.buffer[due, :, :-1]
+        self.buffer[due, :, 0] = new_cols
+        self.shift[due] -= 1.0
+
+    def pupil_view(self, index: np.ndarray | None, out: np.ndarray | None = None) -> np.ndarray:
+        """Screens seen by the pupil now for the layers in ``index`` (all when None),
+        (len(index), N, N) float32; written into ``out`` (C-contiguous, that shape) when given."""
         n = self.n
-        buffer = self.buffer[index]
-        shift = self.shift[index]
+        buffer = self.buffer if index is None else self.buffer[index]
+        shift = self.shift if index is None else self.shift[index]
+        size = len(buffer)
+        if out is None:
+            out = np.empty((size, n, n), dtype=np.float32)
         if not shift.any():
-            out = buffer[:, :, 2 : n + 2].copy()
-        else:
-            # Keys cubic taps along x as a product with a banded kernel, one per distinct shift
-            # (usually one: a batch moves in step).
-            same = shift.size == 1 or shift.min() == shift.max()
-            values, group = (shift[:1], None) if same else np.unique(shift, return_inverse=True)
+            out[...] = buffer[:, :, 2 : n + 2]
+        elif shift.size == 1 or shift.min() == shift.max():
+            # Keys cubic taps along x as one product with a banded kernel (a batch moves in step).
+            kernel = (_keys_weights32(1.0 - float(shift[0])) @ self._kernel_basis).reshape(n + BUFFER_MARGIN, n)
+            np.matmul(buffer.reshape(-1, n + BUFFER_MARGIN), kernel, out=out.reshape(-1, n))
+        else:  # one kernel per distinct shift
+            values, group = np.unique(shift, return_inverse=True)
             kernels = (keys_weights(1.0 - values).astype(np.float32) @ self._kernel_basis).reshape(
                 values.size, n + BUFFER_MARGIN, n)
-            out = np.empty((len(buffer), n, n), dtype=np.float32)
-            if same:
-                np.matmul(buffer.reshape(-1, n + BUFFER_MARGIN), kernels[0], out=out.reshape(-1, n))
-            else:
-                for j, kernel in enumerate(kernels):
-                    members = np.flatnonzero(group == j)
-                    out[members] = buffer[members] @ kernel
+            for j, kernel in enumerate(kernels):
+                members = np.flatnonzero(group == j)
+                out[members] = buffer[members] @ kernel
         if self.pixels_per_step > 0:
             # The piston of a static draw: the mean of the whole buffer window removed (see the
             # module docstring); the buffer keeps the exact process.
-            total = np.add.reduce(buffer.reshape(len(buffer), -1), axis=1, keepdims=True)
-            np.subtract(out, total[:, :, None] * self._inv_size, out=out)
+            total = np.add.reduce(buffer.reshape(size, -1), axis=1)
+            total *= self._inv_size
+            np.subtract(out, total[:, None, None], out=out)
         return out
+
+
+def _keys_weights32(t: float) -> np.ndarray:
+    """:func:`keys_weights` of one fraction ``t`` as float32 (Horner in Python floats)."""
+    return np.array([((-0.5 * t + 1.0) * t - 0.5) * t,
+                     (1.5 * t - 2.5) * t * t + 1.0,
+                     ((-1.5 * t + 2.0) * t + 0.5) * t,
+                     (0.5 * t - 0.5) * t * t], dtype=np.float32)
