@@ -215,7 +215,8 @@ class PhysicsCore:
             for j, i in enumerate(np.arange(self.batch_size)[sel]):
                 counts = rngs[i].poisson(image[j] * scale + cfg.background)
                 measured[j] = (counts - cfg.background) / scale
-        obs = np.cbrt(measured - self.ideal_image)
+        difference = measured - self.ideal_image
+        obs = np.cbrt(difference)
 
         if isinstance(sel, slice):
             self._last_residual = phase  # a fresh array each step: keep it, no copy
@@ -236,7 +237,9 @@ class PhysicsCore:
         if m["image"] is not m["psf"]:  # SI: the image is the PSF, one array for both
             m["image"][sel] = image
         if "coronagraphic_light" in m:
-            light = np.add.reduce((image - self.ideal_image).reshape(image.shape[0], -1), axis=1)
+            if measured is not image:
+                difference = image - self.ideal_image
+            light = np.add.reduce(difference.reshape(image.shape[0], -1), axis=1)
             m["coronagraphic_light"][sel] = light / self._ideal_psf_sum
         return obs
 

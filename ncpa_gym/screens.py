@@ -208,19 +208,14 @@ class FrozenFlowBatch:
                 self._extrude(due, rngs)
             due = due[self.shift[due] >= 1.0]
 
-    def _extrusion_inputs(self, size: int) -> np.ndarray:
-        """The (size, stencil + N) float64 work array of an extrusion (kept between calls)."""
-        z = self._z
-        if z is None or z.shape[0] != size:
-            z = self._z = np.empty((size, self._ab_t.shape[0]))
-        return z
-
     def _extrude_all(self, rngs) -> None:
         """One new upwind column for every layer: one product, one pass into the back buffer
         instead of an overlapping move."""
         size = len(self.shift)
         k = self._stencil_flat.size
-        z = self._extrusion_inputs(size)
+        z = self._z  # the (size, stencil + N) float64 work array, kept between calls
+        if z is None or z.shape[0] != size:
+            z = self._z = np.empty((size, self._ab_t.shape[0]))
         # The stencil lies in the N leftmost (upwind) columns of the buffer.
         z[:, :k] = self.buffer.reshape(size, -1).take(self._stencil_flat, axis=1)
         for j in range(size):
