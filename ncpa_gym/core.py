@@ -166,9 +166,12 @@ class PhysicsCore:
         # var(phase) = c^T G c + fitting^2, as the LS remainder is orthogonal to piston and modes.
         k = self.config.num_modes
         projected = view @ self._screen_functionals
-        coeffs = projected[:, :k] / self.rad_per_nm
+        if isinstance(sel, slice):
+            coeffs = np.divide(projected[:, :k], self.rad_per_nm, out=self._next_coeffs)
+        else:
+            coeffs = projected[:, :k] / self.rad_per_nm
+            self._next_coeffs[sel] = coeffs
         var = ((view * view) @ self._weights32 - projected[:, k] ** 2) / self.rad_per_nm**2
-        self._next_coeffs[sel] = coeffs
         self._next_fitting_var[sel] = var - np.add.reduce((coeffs @ self._control_gram) * coeffs, axis=1)
 
     def _images_from_field(self, field: np.ndarray):
@@ -181,15 +184,19 @@ class PhysicsCore:
         b, n, _ = field.shape
         m = self._m1_t.shape[1]
         half = (field.reshape(b * n, n) @ optics.m2).reshape(b, n, m)
+        kind = optics.focal_type
+        if kind == "PC":  # both focal fields in one array: one power computation for the two images
+            fields_t = np.empty((2, b, m, m), dtype=np.complex64)
+            focal_t = fields_t[0]
+            np.matmul(half.transpose(0, 2, 1).reshape(b * m, n), self._m1_t, out=focal_t.reshape(b * m, m))
+            alpha = (field.reshape(b, -1) @ self._aperture_flat_c64) / self._aperture_norm
+            np.subtract(focal_t, alpha[:, None, None] * self._ideal_field_t, out=fields_t[1])
+            powers = _power(fields_t, optics.ideal_peak).transpose(0, 1, 3, 2)
+            return powers[0], powers[1]
         focal_t = (half.transpose(0, 2, 1).reshape(b * m, n) @ self._m1_t).reshape(b, m, m)
         psf = _power(focal_t, optics.ideal_peak).transpose(0, 2, 1)
-        kind = optics.focal_type
         if kind == "SI":
             return psf, psf
-        if kind == "PC":
-            alpha = (field.reshape(b, -1) @ self._aperture_flat_c64) / self._aperture_norm
-            coro_t = focal_t - alpha[:, None, None] * self._ideal_field_t
-            return psf, _power(coro_t, optics.ideal_peak).transpose(0, 2, 1)
         pupil = field.reshape(b, -1)[:, optics.vortex_pixels]
         plus = pupil @ self._vortex_cols[0]
         minus = pupil @ self._vortex_cols[1]

@@ -248,9 +248,10 @@ class FrozenFlowBatch:
         size = len(buffer)
         if out is None:
             out = np.empty((size, n, n), dtype=np.float32)
-        if not shift.any():
+        one = shift.size == 1
+        if (shift[0] == 0.0) if one else not shift.any():
             out[...] = buffer[:, :, 2 : n + 2]
-        elif shift.size == 1 or shift.min() == shift.max():
+        elif one or shift.min() == shift.max():
             # Keys cubic taps along x as one product with a banded kernel (a batch moves in step).
             kernel = (_keys_weights32(1.0 - float(shift[0])) @ self._kernel_basis).reshape(n + BUFFER_MARGIN, n)
             np.matmul(buffer.reshape(-1, n + BUFFER_MARGIN), kernel, out=out.reshape(-1, n))
