@@ -1,0 +1,55 @@
+"""The whole-batch fast paths of the moving screen and the core agree exactly with the per-index paths."""
+
+import numpy as np
+
+from ncpa_gym.config import PRESETS
+from ncpa_gym.core import PhysicsCore
+from ncpa_gym.screens import FrozenFlowBatch, _keys_weights32, keys_weights
+
+
+def test_keys_weights_of_one_fraction_match_the_array_form():
+    for t in np.linspace(0.0, 1.0, 101):
+        np.testing.assert_allclose(_keys_weights32(t), keys_weights(t).astype(np.float32), rtol=0, atol=1e-7)
+
+
+def _flows(pixels_per_step=1.7):  # one or two new columns per frame
+    return [FrozenFlowBatch(24, 39.3 / 24, 95.0, 500.0, pixels_per_step) for _ in range(2)]
+
+
+def test_whole_batch_advance_and_view_equal_the_per_index_ones():
+    fast, slow = _flows()
+    seeds = [[np.random.default_rng(s) for s in range(3)] for _ in range(2)]
+    everyone = np.arange(3)
+    for flow, rngs in zip((fast, slow), seeds):
+        flow.reset(everyone, rngs)
+    for step in range(40):
+        if step == 13:  # desynchronise one layer: its shift then differs from the others'
+            for flow, rngs in zip((fast, slow), seeds):
+                flow.reset(np.array([1]), rngs)
+        fast.advance(None, seeds[0])
+        slow.advance(everyone, seeds[1])
+        np.testing.assert_array_equal(fast.buffer, slow.buffer)
+        np.testing.assert_array_equal(fast.shift, slow.shift)
+        out = np.empty((3, 24, 24), dtype=np.float32)
+        view = fast.pupil_view(None, out=out)
+        assert view is out
+        np.testing.assert_array_equal(view, slow.pupil_view(everyone))
+        np.testing.assert_array_equal(fast.pupil_view(np.array([2, 0]))[1], view[0])
+
+
+def test_core_step_on_all_envs_equals_stepping_them_by_index():
+    """Slices (the whole batch) against index arrays (a permutation of it); equal to rounding (the
+    same products on permuted rows, bit-identical with OpenBLAS)."""
+    config = PRESETS["DynamicPC"].replace(pupil_pixels=24)
+    cores = [PhysicsCore(config, 4) for _ in range(2)]
+    seeds = [[np.random.default_rng(s) for s in range(4)] for _ in range(2)]
+    for core, rngs in zip(cores, seeds):
+        core.reset(None, rngs)
+    actions = np.random.default_rng(9).uniform(-0.5, 0.5, (25, 4, config.num_modes)).astype(np.float32)
+    for a in actions:
+        whole = cores[0].step(a, seeds[0])
+        by_index = cores[1].step(a[[3, 0, 1, 2]], seeds[1], index=[3, 0, 1, 2])[[1, 2, 3, 0]]
+        np.testing.assert_allclose(whole, by_index, rtol=1e-5)
+        np.testing.assert_allclose(cores[0].images, cores[1].images, rtol=1e-5, atol=1e-6)
+        for key, value in cores[0].metrics.items():
+            np.testing.assert_allclose(value, cores[1].metrics[key], rtol=1e-5, atol=1e-6, err_msg=key)
