@@ -3,6 +3,12 @@ same loop written the straightforward way with HCIPy objects, all in one run; th
 against that HCIPy loop at larger pupil samplings (``--ratio-pixels``, 128 by default).
 
     python -m benchmarks.env_speed [--quick] [--ratio-pixels 128]
+    python -m benchmarks.env_speed --baseline DIR [--ids NCPA-DynamicSI-v0 ...]   # before / after
+
+``--baseline DIR`` times another version of the package (``DIR/ncpa_gym``, e.g. from
+``git archive REV ncpa_gym | tar -x -C DIR``) against this one, block by block in turn in one
+process, and prints both and their ratio: on a shared machine, where the same code's figures move
+by tens of per cent between runs, those ratios are what a before/after can rely on.
 
 Figures are medians over repeated blocks, on one BLAS thread, as rates per CPU second of this
 process (robust when the machine is shared) and per wall-clock second (what a user sees on an
@@ -14,8 +20,11 @@ the screen (static), apply a Zernike ``DeformableMirror``, propagate through the
 from __future__ import annotations
 
 import argparse
+import importlib.util
 import os
+import sys
 import time
+from pathlib import Path
 
 import gymnasium as gym
 import hcipy
@@ -130,9 +139,16 @@ def main(argv=None) -> None:
                         help="pupil samplings of the second table (single env vs HCIPy loop); none: skip it")
     parser.add_argument("--adapters", action="store_true",
                         help="also time the vector envs of SB3 / Tianshou / Gymnasium (batched adapters vs fallbacks)")
+    parser.add_argument("--baseline", metavar="DIR",
+                        help="only compare: time DIR/ncpa_gym (another version) against this one, in turn")
+    parser.add_argument("--ids", nargs="*", default=None, help="env ids of --baseline (default: all six)")
     args = parser.parse_args(argv)
     scale = 0.1 if args.quick else 1.0
     blocks = 3 if args.quick else 5
+    if args.baseline:
+        for row in baseline_table(args.baseline, args.ids or ncpa_gym.ENV_IDS, args.num_envs, scale, blocks + 2):
+            print(row, flush=True)
+        return
     for row in speed_table(args.num_envs, scale, blocks):
         print(row, flush=True)
     if args.ratio_pixels:
@@ -210,6 +226,98 @@ def _stepper(envs, kind: str):
         return step
     envs.reset(seed=0)
     return envs.step
+
+
+def load_baseline(directory: str):
+    """Import ``directory/ncpa_gym`` as the package ``ncpa_gym_baseline`` and register its envs as
+    ``Baseline-NCPA-*-v0`` (same presets, same wrappers as ``gymnasium.make`` gives ours)."""
+    root = Path(directory) / "ncpa_gym"
+    if not (root / "__init__.py").is_file():
+        raise SystemExit(f"--baseline: no ncpa_gym package in {directory}")
+    if "ncpa_gym_baseline" not in sys.modules:
+        spec = importlib.util.spec_from_file_location("ncpa_gym_baseline", root / "__init__.py",
+                                                      submodule_search_locations=[str(root)])
+        module = importlib.util.module_from_spec(spec)
+        sys.modules["ncpa_gym_baseline"] = module
+        spec.loader.exec_module(module)
+    baseline = sys.modules["ncpa_gym_baseline"]
+    for name in baseline.config.PRESETS:
+        env_id = f"Baseline-NCPA-{name}-v0"
+        if env_id not in gym.registry:
+            gym.register(id=env_id, entry_point="ncpa_gym_baseline.env:NCPAEnv",
+                         vector_entry_point="ncpa_gym_baseline.vector:NCPAVectorEnv", max_episode_steps=20,
+                         kwargs={"preset": name})
+    return baseline
+
+
+def _single_block(env_id: str, steps: int):
+    env = gym.make(env_id, max_episode_steps=10**9)
+    env.reset(seed=0)
+    action = np.zeros(env.action_space.shape, np.float32)
+
+    def block():
+        for _ in range(steps):
+            env.step(action)
+
+    return block
+
+
+def _vector_block(env_id: str, num_envs: int, steps: int):
+    envs = gym.make_vec(env_id, num_envs=num_envs)
+    envs.reset(seed=0)
+    actions = np.zeros(envs.action_space.shape, np.float32)
+
+    def block():
+        for _ in range(steps):
+            envs.step(actions)  # includes the autoresets every 20 steps
+
+    return block
+
+
+def _in_turn(blocks_by_version: dict, items: int, blocks: int) -> dict:
+    """Per CPU second rates of each version's block, run in turn ``blocks`` times after a warm-up."""
+    for block in blocks_by_version.values():
+        block()
+    rates = {version: [] for version in blocks_by_version}
+    for _ in range(blocks):
+        for version, block in blocks_by_version.items():
+            start = time.process_time()
+            block()
+            rates[version].append(items / max(time.process_time() - start, 1e-9))
+    return {version: np.array(r) for version, r in rates.items()}
+
+
+def baseline_table(directory: str, env_ids, num_envs: int = 64, scale: float = 1.0, blocks: int = 7):
+    """Yields markdown rows: each env single and as the ``num_envs`` vector env, the baseline package
+    in ``directory`` and this one timed in turn (one BLAS thread, per CPU second), and the ratio."""
+    load_baseline(directory)
+    yield (f"Before (``{directory}``) / after (this tree), in turn in one process: {os.cpu_count()} CPUs, load "
+           f"average {os.getloadavg()[0]:.1f}, one BLAS thread, medians of {blocks} blocks per CPU second; "
+           "ratio: median of the blockwise after/before (range)")
+    yield ""
+    yield (f"| env | single before | single after | ratio | vector x{num_envs} before | vector x{num_envs} after "
+           "| ratio |")
+    yield "|---|---:|---:|---:|---:|---:|---:|"
+    with threadpool_limits(1):
+        for env_id in env_ids:
+            vvc = "VVC" in env_id
+            cells = []
+            for kind in ("single", "vector"):
+                if kind == "single":
+                    steps = int((300 if vvc else 1500) * scale) + 10
+                    versions = {v: _single_block(prefix + env_id, steps)
+                                for v, prefix in (("before", "Baseline-"), ("after", ""))}
+                    items = steps
+                else:
+                    steps = int((10 if vvc else 60) * scale) + 5
+                    versions = {v: _vector_block(prefix + env_id, num_envs, steps)
+                                for v, prefix in (("before", "Baseline-"), ("after", ""))}
+                    items = steps * num_envs
+                rates = _in_turn(versions, items, blocks)
+                ratio = rates["after"] / rates["before"]
+                cells += [f"{np.median(rates['before']):,.0f}", f"{np.median(rates['after']):,.0f}",
+                          f"x{np.median(ratio):.2f} ({ratio.min():.2f}-{ratio.max():.2f})"]
+            yield f"| {env_id} | " + " | ".join(cells) + " |"
 
 
 RATIO_IDS = ("NCPA-StaticSI-v0", "NCPA-DynamicSI-v0", "NCPA-StaticPC-v0", "NCPA-DynamicPC-v0")
