@@ -8,7 +8,9 @@ against that HCIPy loop at larger pupil samplings (``--ratio-pixels``, 128 by de
 ``--baseline DIR`` times another version of the package (``DIR/ncpa_gym``, e.g. from
 ``git archive REV ncpa_gym | tar -x -C DIR``) against this one, block by block in turn in one
 process, and prints both and their ratio: on a shared machine, where the same code's figures move
-by tens of per cent between runs, those ratios are what a before/after can rely on.
+by tens of per cent between runs, those ratios are what a before/after can rely on. Which version's
+envs are built first moves a figure by a few per cent (memory layout; up to 5-7 % at 128 pupil
+pixels): ``--after-first`` swaps the order, run both.
 
 Figures are medians over repeated blocks, on one BLAS thread, as rates per CPU second of this
 process (robust when the machine is shared) and per wall-clock second (what a user sees on an
@@ -142,11 +144,13 @@ def main(argv=None) -> None:
     parser.add_argument("--baseline", metavar="DIR",
                         help="only compare: time DIR/ncpa_gym (another version) against this one, in turn")
     parser.add_argument("--ids", nargs="*", default=None, help="env ids of --baseline (default: all six)")
+    parser.add_argument("--after-first", action="store_true", help="--baseline: build this tree's envs first")
     args = parser.parse_args(argv)
     scale = 0.1 if args.quick else 1.0
     blocks = 3 if args.quick else 5
     if args.baseline:
-        for row in baseline_table(args.baseline, args.ids or ncpa_gym.ENV_IDS, args.num_envs, scale, blocks + 2):
+        for row in baseline_table(args.baseline, args.ids or ncpa_gym.ENV_IDS, args.num_envs, scale, blocks + 2,
+                                  after_first=args.after_first):
             print(row, flush=True)
         return
     for row in speed_table(args.num_envs, scale, blocks):
@@ -287,13 +291,15 @@ def _in_turn(blocks_by_version: dict, items: int, blocks: int) -> dict:
     return {version: np.array(r) for version, r in rates.items()}
 
 
-def baseline_table(directory: str, env_ids, num_envs: int = 64, scale: float = 1.0, blocks: int = 7):
+def baseline_table(directory: str, env_ids, num_envs: int = 64, scale: float = 1.0, blocks: int = 7,
+                   after_first: bool = False):
     """Yields markdown rows: each env single and as the ``num_envs`` vector env, the baseline package
     in ``directory`` and this one timed in turn (one BLAS thread, per CPU second), and the ratio."""
     load_baseline(directory)
-    yield (f"Before (``{directory}``) / after (this tree), in turn in one process: {os.cpu_count()} CPUs, load "
-           f"average {os.getloadavg()[0]:.1f}, one BLAS thread, medians of {blocks} blocks per CPU second; "
-           "ratio: median of the blockwise after/before (range)")
+    order = (("after", ""), ("before", "Baseline-")) if after_first else (("before", "Baseline-"), ("after", ""))
+    yield (f"Before (``{directory}``) / after (this tree), in turn in one process ({order[0][0]} built first): "
+           f"{os.cpu_count()} CPUs, load average {os.getloadavg()[0]:.1f}, one BLAS thread, medians of {blocks} "
+           "blocks per CPU second; ratio: median of the blockwise after/before (range)")
     yield ""
     yield (f"| env | single before | single after | ratio | vector x{num_envs} before | vector x{num_envs} after "
            "| ratio |")
@@ -305,13 +311,11 @@ def baseline_table(directory: str, env_ids, num_envs: int = 64, scale: float = 1
             for kind in ("single", "vector"):
                 if kind == "single":
                     steps = int((300 if vvc else 1500) * scale) + 10
-                    versions = {v: _single_block(prefix + env_id, steps)
-                                for v, prefix in (("before", "Baseline-"), ("after", ""))}
+                    versions = {v: _single_block(prefix + env_id, steps) for v, prefix in order}
                     items = steps
                 else:
                     steps = int((10 if vvc else 60) * scale) + 5
-                    versions = {v: _vector_block(prefix + env_id, num_envs, steps)
-                                for v, prefix in (("before", "Baseline-"), ("after", ""))}
+                    versions = {v: _vector_block(prefix + env_id, num_envs, steps) for v, prefix in order}
                     items = steps * num_envs
                 rates = _in_turn(versions, items, blocks)
                 ratio = rates["after"] / rates["before"]
