@@ -289,7 +289,10 @@ class PhysicsCore:
         command = actions * self.z_max
         command += self.dm[sel]
         np.minimum(command, self.z_max, out=command)
-        self.dm[sel] = np.maximum(command, self._minus_z_max, out=command)
+        if isinstance(sel, slice):
+            np.maximum(command, self._minus_z_max, out=self.dm)
+        else:
+            self.dm[sel] = np.maximum(command, self._minus_z_max, out=command)
         obs = self._observe(sel, rngs)
         self.images[sel, 1] = self.images[sel, 0]
         self.images[sel, 0] = obs

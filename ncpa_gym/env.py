@@ -173,10 +173,8 @@ class NCPAEnv(PhysicsFacts, gym.Env):
         return {"images": self.core.images[0].copy(), "prev_action": self.core.prev_action[0].copy()}
 
     def _info(self) -> dict[str, Any]:
-        info = {}
-        for key, value in self.core.metrics.items():
-            info[key] = float(value[0]) if value.ndim == 1 else value[0].copy()
-        return info
+        return {key: value[0].copy() if value.ndim > 1 else value.item(0)
+                for key, value in self.core.metrics.items()}
 
     def reset(self, *, seed: int | None = None, options: dict | None = None):
         flatten = parse_reset_options(options, self.config.dynamic)
