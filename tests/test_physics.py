@@ -46,7 +46,10 @@ def test_fast_path_matches_plain_hcipy_propagation(env_id):
         wf = hcipy.Wavefront(wf.electric_field, 1.0, input_stokes_vector=[1, 0, 0, 0])
         reference = prop(vvc(wf)).power
     psf, image = core_images(core, phase)
-    np.testing.assert_allclose(image.ravel(), reference / peak, atol=2e-7 * max(1, reference.max() / peak) + 1e-8)
+    # float32 rounding: ~3e-7 near the PSF core (peak 1, BLAS-kernel dependent); the coronagraphic
+    # images are 1e3 fainter, so their bound is tighter
+    atol = 1e-6 if kind == "SI" else 2e-7 * max(1, reference.max() / peak) + 1e-8
+    np.testing.assert_allclose(image.ravel(), reference / peak, atol=atol)
     np.testing.assert_allclose(psf.ravel(), prop(hcipy.Wavefront(aperture * np.exp(1j * phase), 1.0)).power / peak,
                                atol=1e-6)
 
