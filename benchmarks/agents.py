@@ -36,6 +36,31 @@ def shipped_checkpoint(env_id: str) -> Optional[Path]:
     return path if path.is_file() else None
 
 
+#: the r0 at which the sweep's "transfer" policy was trained (paper Sect. 5.5: the 20 m policy
+#: evaluated at 15 and 10 m)
+R0_TRANSFER_FROM = 20.0
+
+
+def shipped_r0_checkpoint(r0: float) -> Optional[Path]:
+    """The PO4NCPA checkpoint shipped for the r0 sweep at ``r0`` m
+    (``benchmarks/data/po4ncpa_r0_sweep_95m.pt``: dynamic SI, tip/tilt kept), or None."""
+    path = DATA_DIR / f"po4ncpa_r0_sweep_{float(r0):g}m.pt"
+    return path if path.is_file() else None
+
+
+def r0_sweep_agents(r0: float) -> dict[str, str]:
+    """Label -> spec of the shipped r0-sweep policies to run at ``r0``: the one trained at this
+    r0, and below ``R0_TRANSFER_FROM`` the policy trained there (the paper's transfer run)."""
+    out = {}
+    own = shipped_r0_checkpoint(r0)
+    if own is not None:
+        out["po4ncpa (trained at this r0)"] = f"po4ncpa:{_display_path(own)}"
+    source = shipped_r0_checkpoint(R0_TRANSFER_FROM)
+    if source is not None and r0 < R0_TRANSFER_FROM:
+        out[f"po4ncpa (r0 = {R0_TRANSFER_FROM:g} m policy)"] = f"po4ncpa:{_display_path(source)}"
+    return out
+
+
 def default_agents(env_id: str, po4ncpa: Optional[str] = None, shipped: bool = True) -> list[str]:
     """The references, the classical controller of the env's focal plane (``fast-and-furious`` on
     SI, ``efc`` on PC and VVC), plus ``po4ncpa:PATH`` (given, else the shipped checkpoint of

@@ -10,7 +10,7 @@ from pathlib import Path
 from typing import Optional, Sequence
 
 from benchmarks.agents import AGENT_SPECS_HELP, DATA_DIR, agent_labels, build_agent, default_agents, \
-    parse_agent_specs, shipped_checkpoint
+    parse_agent_specs, r0_sweep_agents, shipped_checkpoint
 from benchmarks.cli_common import DEFAULT_ENV, DEFAULT_OUT, CLIError, _add_run_options, _check_env, \
     _display_path, _figures, _Formatter, _listify, _log, _make_env, _make_outdir, _paper_json, \
     _parse_env_kwargs, _run_header, _set_threads, _summary_md, _wrap, _write_json
@@ -178,14 +178,18 @@ def _r0_sweep(args, exp, specs, env_kwargs, outdir: Path) -> int:
         raise CLIError(f"--r0 needs positive values in m, got {args.r0!r}")
     _make_outdir(outdir)
     labels = agent_labels(specs)
+    shipped = not args.agents and not args.po4ncpa  # the shipped per-r0 policies, where there are
+    extra = {r0: r0_sweep_agents(r0) if shipped else {} for r0 in values}
     t0 = time.perf_counter()
-    runs, by_agent = [], {lab: [] for lab in labels}
+    runs = []
+    by_agent = {lab: [None] * len(values) for lab in labels + [lab for r0 in values for lab in extra[r0]]}
     for k, r0 in enumerate(values):
         kw = dict(env_kwargs, r0=r0)
         _log(f"ncpa-bench: r0 = {r0:g} m ({k + 1}/{len(values)})")
-        results, env_info = run_comparison(exp.env_id, specs, env_kwargs=kw, episodes=args.episodes,
-                                           steps=args.steps, seed=args.seed, discard=args.discard,
-                                           progress=not args.no_progress, labels=labels)
+        results, env_info = run_comparison(exp.env_id, specs + list(extra[r0].values()), env_kwargs=kw,
+                                           episodes=args.episodes, steps=args.steps, seed=args.seed,
+                                           discard=args.discard, progress=not args.no_progress,
+                                           labels=labels + list(extra[r0]))
         figs = {}
         if not args.no_figures:
             sub = outdir / f"r0_{r0:g}m"
@@ -196,7 +200,7 @@ def _r0_sweep(args, exp, specs, env_kwargs, outdir: Path) -> int:
                      "ideal_image": _listify(env_info.get("ideal_image")),
                      "agents": {r.agent: r.to_dict() for r in results}})
         for r in results:
-            by_agent[r.agent].append(r)
+            by_agent[r.agent][k] = r
     paper = dict(zip(R0_SWEEP, PAPER_R0_RMS_NM))
     paper_rms = [paper.get(v, float("nan")) for v in values]
     figs = {}
@@ -205,7 +209,7 @@ def _r0_sweep(args, exp, specs, env_kwargs, outdir: Path) -> int:
                                paper_rms=paper_rms if all(v in paper for v in values) else None)
         figs["strehl_vs_r0"] = os.path.relpath(p, outdir)
     wall = time.perf_counter() - t0
-    first = next(iter(by_agent.values()))
+    first = by_agent[labels[0]]
     data = _run_header("paper", args.argv, exp.env_id, env_kwargs, first, wall, exp)
     data["paper_reference"] = _paper_json(exp)
     data["sweep"] = {"parameter": "r0", "unit": "m", "values": list(values),
@@ -215,9 +219,10 @@ def _r0_sweep(args, exp, specs, env_kwargs, outdir: Path) -> int:
     _write_json(outdir / "results.json", data)
     table = sweep_table(values, by_agent, paper)
     r = first[0]
+    shipped_specs = sorted({spec for r0 in values for spec in extra[r0].values()})
     lines = [f"{exp.env_id} with {env_kwargs}; {r.protocol} protocol, {r.n_episodes} episode(s) x "
              f"{r.n_steps} steps per r0, seed {r.seed}.",
-             f"Agents: {', '.join(specs)}. Total wall time {wall:.1f} s.",
+             f"Agents: {', '.join(specs + shipped_specs)}. Total wall time {wall:.1f} s.",
              "Paper: median residual RMS 520 / 1336 / 1902 / 2412 / 3377 nm at r0 = 95 / 30 / 20 / 15 / 10 m "
              "(the NCPA itself: compare with open loop); the paper's training converged down to r0 = 20 m."]
     all_figs = dict(figs)
@@ -276,7 +281,8 @@ def add_parser(sub) -> None:
                    help=f"one of {', '.join(EXPERIMENTS)}")
     p.add_argument("--agents", default=None, metavar="LIST",
                    help=f"comma-separated agent specs ({ref_list}); default: the references, plus "
-                        "--po4ncpa PATH if given (else the shipped checkpoint of the env, if any)")
+                        "--po4ncpa PATH if given (else the shipped checkpoint of the env, if any; "
+                        "r0-sweep: the one shipped for each r0, benchmarks/data/po4ncpa_r0_sweep_R0m.pt)")
     p.add_argument("--po4ncpa", default=None, metavar="PATH", help="a PO4NCPA checkpoint to add to the agents")
     p.add_argument("--r0", default=None, metavar="LIST", help="r0-sweep only: r0 values in m (default 95,30,20,15,10)")
     _add_run_options(p, None)

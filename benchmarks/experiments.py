@@ -182,13 +182,16 @@ def comparison_table(results: Sequence[EvaluationResult], experiment: Optional[E
 
 def sweep_table(values: Sequence[float], results: Mapping[str, Sequence[EvaluationResult]],
                 paper_rms: Optional[Mapping[float, float]] = None) -> str:
-    """Markdown table of a sweep over r0: one row per (r0, agent)."""
+    """Markdown table of a sweep over r0: one row per (r0, agent); an agent not run at an r0
+    (None there) has no row."""
     lines = ["| r0 (m) | agent | Strehl mean | residual RMS median (nm) | paper median RMS (nm) | "
              "control-space RMS median (nm) | reward mean | wall (s) |",
              "|---:|---|---:|---:|---:|---:|---:|---:|"]
     for k, v in enumerate(values):
         for lab, rs in results.items():
             r = rs[k]
+            if r is None:
+                continue
             p = "-"
             if paper_rms is not None and agent_kind(r) == "open-loop" and float(v) in paper_rms:
                 p = f"{paper_rms[float(v)]:.0f}"

@@ -297,21 +297,23 @@ def plot_sweep(values: Sequence[float], results: Mapping[str, Sequence[Evaluatio
                title: Optional[str] = None) -> str:
     """Strehl and residual RMS versus a swept parameter, one line per agent.
 
-    ``results[agent][k]`` is the result at ``values[k]``; ``paper_rms``: the paper's median
-    residual RMS (nm) at the same values, drawn as black crosses.
+    ``results[agent][k]`` is the result at ``values[k]`` (None: not run there); ``paper_rms``:
+    the paper's median residual RMS (nm) at the same values, drawn as black crosses.
     """
     x = np.asarray(values, dtype=np.float64)
     colors = agent_colors(list(results))
     fig, (a1, a2) = plt.subplots(1, 2, figsize=(13, 4.8))
     zero_ctrl: list[str] = []
-    for lab, rs in results.items():
+    for lab, all_rs in results.items():
+        run = [k for k, r in enumerate(all_rs) if r is not None]  # an agent may miss some values
+        xs, rs = x[run], [all_rs[k] for k in run]
         s = [100 * r.strehl_mean for r in rs]
-        a1.plot(x, s, color=colors[lab], marker="o", lw=1.8, label=lab)
-        a2.plot(x, [r.residual_rms_nm_median for r in rs], color=colors[lab], marker="o", lw=1.8,
+        a1.plot(xs, s, color=colors[lab], marker="o", lw=1.8, label=lab)
+        a2.plot(xs, [r.residual_rms_nm_median for r in rs], color=colors[lab], marker="o", lw=1.8,
                 label=f"{lab}: total")
         ctrl = np.array([r.residual_rms_control_nm_median for r in rs])
         if np.any(ctrl >= RMS_FLOOR_NM):
-            a2.plot(x, np.maximum(ctrl, RMS_FLOOR_NM), color=colors[lab], marker="s", lw=1.0, ls="--",
+            a2.plot(xs, np.maximum(ctrl, RMS_FLOOR_NM), color=colors[lab], marker="s", lw=1.0, ls="--",
                     label=f"{lab}: control space")
         else:
             zero_ctrl.append(lab)

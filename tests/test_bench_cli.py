@@ -54,6 +54,8 @@ class _Runs(dict):
                    "--out", str(tmp / "pc"), "--no-progress"),
             "dyn": ("paper", "dynamic-si", "--agents", "open-loop,fitting-delay", "--steps", "30",
                     "--out", str(tmp / "dyn"), "--no-progress"),
+            "r0": ("paper", "r0-sweep", "--r0", "95,15", "--steps", "25", "--out", str(tmp / "r0"),
+                   "--no-progress"),
             "envs": ("envs", "--no-progress"),
             "bad_env": ("compare", "--env", "NCPA-Nope-v0", "--agents", "open-loop", "--out", str(tmp / "x")),
             "bad_agent": ("compare", "--agents", "open-loop,pid-controller", "--out", str(tmp / "x")),
@@ -272,10 +274,28 @@ def test_sign_ambiguity_tables(tmp_path, capsys):
         assert plus > zero > minus  # correcting the even modes helps, doubling them hurts
 
 
-def test_r0_sweep_loads_no_shipped_policy():
-    """The shipped PO4NCPA policies were trained on the registered physics: the r0 sweep (tip/tilt
-    kept) runs the references and the classical controller only, unless --po4ncpa names one."""
+def test_r0_sweep_loads_no_shipped_policy_of_the_registered_physics():
+    """The shipped dynamic-SI policy was trained with tip/tilt removed: the r0 sweep (tip/tilt
+    kept) does not take it as its default PO4NCPA, unless --po4ncpa names one."""
     from benchmarks.agents import default_agents
 
     assert not any(s.startswith("po4ncpa") for s in default_agents("NCPA-DynamicSI-v0", shipped=False))
     assert default_agents("NCPA-DynamicSI-v0", "x.pt", shipped=False)[-1] == "po4ncpa:x.pt"
+
+
+def test_r0_sweep_runs_the_policy_shipped_for_each_r0(runs):
+    """Where a policy trained at an r0 is shipped (benchmarks/data/po4ncpa_r0_sweep_95m.pt), the
+    sweep runs it at that r0 only, next to the references; elsewhere its row is absent."""
+    from benchmarks.agents import r0_sweep_agents, shipped_r0_checkpoint
+
+    assert shipped_r0_checkpoint(95) is not None and shipped_r0_checkpoint(15) is None
+    assert list(r0_sweep_agents(95)) == ["po4ncpa (trained at this r0)"]
+    rc, out, err = runs["r0"]
+    assert rc == 0, err[-3000:]
+    rows = [line for line in out.splitlines() if line.startswith("| ") and "po4ncpa" in line]
+    assert len(rows) == 1 and rows[0].startswith("| 95 | po4ncpa (trained at this r0) |")
+    data = json.loads((runs.tmp / "r0" / "results.json").read_text())
+    assert [sorted(run["agents"]) for run in data["runs"]] == [
+        sorted(["open-loop", "fitting", "fitting-delay", "fast-and-furious", "po4ncpa (trained at this r0)"]),
+        sorted(["open-loop", "fitting", "fitting-delay", "fast-and-furious"])]
+    _check_png(runs.tmp / "r0" / "strehl_vs_r0.png")

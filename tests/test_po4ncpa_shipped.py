@@ -9,25 +9,22 @@ import pytest
 import torch
 
 import ncpa_gym  # noqa: F401  (registers the envs)
-from benchmarks.agents import DATA_DIR, default_agents, shipped_checkpoint
+from benchmarks.agents import DATA_DIR, default_agents, shipped_checkpoint, shipped_r0_checkpoint
 from po4ncpa_agent import PO4NCPA
 
 torch.set_num_threads(1)
 SHIPPED = {"NCPA-DynamicSI-v0": "po4ncpa_dynamic_si.pt", "NCPA-DynamicPC-v0": "po4ncpa_dynamic_pc.pt"}
+#: the r0 sweep's (dynamic SI, tip/tilt kept): r0 -> file
+SHIPPED_R0 = {95.0: "po4ncpa_r0_sweep_95m.pt"}
 
 
-@pytest.mark.parametrize("env_id", sorted(SHIPPED))
-def test_shipped_dynamic_checkpoint(env_id):
-    path = DATA_DIR / SHIPPED[env_id]
-    assert shipped_checkpoint(env_id) == path
-    assert any(spec.startswith("po4ncpa:") and spec.endswith(SHIPPED[env_id])
-               for spec in default_agents(env_id))
+def _check_small_and_continuing(path, env_id, env_kwargs):
     assert path.stat().st_size < 5e6  # inference only: no replay data, no optimiser state
     data = torch.load(path, map_location="cpu", weights_only=True)
     assert data["buffer"] is None and data["optimizers"] is None
-
     agent = PO4NCPA.load(path, verbose=0)
-    assert agent.env_id == env_id and agent.buffer.num_episodes == 0
+    assert agent.env_id == env_id and agent.env_kwargs == env_kwargs
+    assert agent.buffer.num_episodes == 0
     # trained with the continuing schedule under a time limit: flat resets for the first 80 % of
     # the training time, then every episode continued the last one
     flat = np.array([h["flatten_dm"] for h in agent.history])
@@ -37,10 +34,25 @@ def test_shipped_dynamic_checkpoint(env_id):
     assert agent.schedule_seconds is not None
     assert abs(seconds[switch - 1] - 0.8 * agent.schedule_seconds) < 60.0
     assert agent.train_seconds <= agent.schedule_seconds + 120.0
-
-    env = gym.make(env_id)
+    env = gym.make(env_id, **env_kwargs)
     obs, _ = env.reset(seed=0)
     for _ in range(5):
         action, _ = agent.predict(obs)
         assert env.action_space.contains(action)
         obs, *_ = env.step(action)
+
+
+@pytest.mark.parametrize("env_id", sorted(SHIPPED))
+def test_shipped_dynamic_checkpoint(env_id):
+    path = DATA_DIR / SHIPPED[env_id]
+    assert shipped_checkpoint(env_id) == path
+    assert any(spec.startswith("po4ncpa:") and spec.endswith(SHIPPED[env_id])
+               for spec in default_agents(env_id))
+    _check_small_and_continuing(path, env_id, {})
+
+
+@pytest.mark.parametrize("r0", sorted(SHIPPED_R0))
+def test_shipped_r0_sweep_checkpoint(r0):
+    path = DATA_DIR / SHIPPED_R0[r0]
+    assert shipped_r0_checkpoint(r0) == path
+    _check_small_and_continuing(path, "NCPA-DynamicSI-v0", {"remove_tip_tilt": False})
