@@ -49,14 +49,7 @@ def median_rate(run_block, items_per_block: int, blocks: int) -> tuple[float, fl
 
 
 def single_env_rate(env_id: str, steps: int, blocks: int, **env_kwargs) -> float:
-    env = gym.make(env_id, max_episode_steps=10**9, **env_kwargs)
-    env.reset(seed=0)
-    action = np.zeros(env.action_space.shape, np.float32)
-
-    def block():
-        for _ in range(steps):
-            env.step(action)
-
+    block = _single_block(env_id, steps, **env_kwargs)
     block()  # warm-up
     return median_rate(block, steps, blocks)
 
@@ -68,14 +61,7 @@ def vector_env_rate(env_id: str, num_envs: int, steps: int, blocks: int, threads
 
 
 def _vector_env_rate(env_id: str, num_envs: int, steps: int, blocks: int) -> float:
-    envs = gym.make_vec(env_id, num_envs=num_envs)
-    envs.reset(seed=0)
-    actions = np.zeros(envs.action_space.shape, np.float32)
-
-    def block():
-        for _ in range(steps):
-            envs.step(actions)  # includes the autoresets every 20 steps
-
+    block = _vector_block(env_id, num_envs, steps)
     block()
     return median_rate(block, steps * num_envs, blocks)
 
@@ -254,8 +240,9 @@ def load_baseline(directory: str):
     return baseline
 
 
-def _single_block(env_id: str, steps: int):
-    env = gym.make(env_id, max_episode_steps=10**9)
+def _single_block(env_id: str, steps: int, **env_kwargs):
+    """``steps`` steps of one env of ``env_id`` with zero actions (reset once, here)."""
+    env = gym.make(env_id, max_episode_steps=10**9, **env_kwargs)
     env.reset(seed=0)
     action = np.zeros(env.action_space.shape, np.float32)
 
