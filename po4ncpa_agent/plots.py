@@ -88,6 +88,10 @@ def plot_learning_curve(history: Sequence[dict[str, Any]], path: str | Path, *,
         sec = ax1.secondary_xaxis("top", functions=(
             lambda x: np.interp(x, ep, wall), lambda m: np.interp(m, wall, ep)))
         sec.set_xlabel(wall_label)
+        # the mapping is clamped at the last episode: ticks past the end would pile up there
+        from matplotlib.ticker import MaxNLocator
+        ticks = MaxNLocator(7).tick_values(0.0, float(wall[-1]))
+        sec.set_xticks(ticks[(ticks >= 0) & (ticks <= wall[-1])])
     if title:
         fig.suptitle(title, fontsize=10)
     fig.tight_layout()
