@@ -100,7 +100,7 @@ class ExactModelTrainer:
         self.episode_steps = env.spec.max_episode_steps or 20
         k, size = self.optics.z_max.numel(), self.optics.ideal_image.shape[0]
         self.policy = Policy(size, k, cfg.policy_channels, cfg.policy_hidden, cfg.activation,
-                             cfg.action_scale, cfg.patch)
+                             cfg.action_scale, cfg.patch, cfg.policy_film)
         self.optimizer = torch.optim.Adam(self.policy.parameters(), lr=cfg.lr_policy,
                                           weight_decay=cfg.weight_decay)
         self.bank = self.optics.screens(self.rng.integers(0, EVAL_SEED, bank_size))
@@ -137,6 +137,10 @@ class ExactModelTrainer:
         self.optimizer.step()
         with torch.no_grad():
             action = self._act(live["o"], live["o_prev"], live["a_prev"])
+            if cfg.exploration_std:  # as the agent explores while collecting its episodes
+                noise = torch.as_tensor(self.rng.normal(0.0, cfg.exploration_std, action.shape),
+                                        dtype=action.dtype)
+                action = (action + noise).clamp(-1.0, 1.0)
             live["dm"] = optics.step_dm(live["dm"], action)
             live["o_prev"], live["a_prev"] = live["o"], action
             live["o"], _ = optics.observe(live["screen"], live["dm"])
