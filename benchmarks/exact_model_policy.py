@@ -100,7 +100,7 @@ class ExactModelTrainer:
         self.episode_steps = env.spec.max_episode_steps or 20
         k, size = self.optics.z_max.numel(), self.optics.ideal_image.shape[0]
         self.policy = Policy(size, k, cfg.policy_channels, cfg.policy_hidden, cfg.activation,
-                             cfg.action_scale, cfg.patch, cfg.policy_film)
+                             cfg.action_scale, cfg.patch)
         self.optimizer = torch.optim.Adam(self.policy.parameters(), lr=cfg.lr_policy,
                                           weight_decay=cfg.weight_decay)
         self.bank = self.optics.screens(self.rng.integers(0, EVAL_SEED, bank_size))

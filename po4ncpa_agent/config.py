@@ -186,11 +186,6 @@ class PO4NCPAConfig:
     policy_hidden: tuple[int, ...] = (256,)
     """Widths of the policy fully connected layers; a_{t-1} is concatenated at the first one."""
 
-    policy_film: bool = False
-    """Beyond the paper: the first policy FC layer is also multiplied by ``1 + W a_{t-1}`` (FiLM
-    on the previous command; W starts at zero), giving the policy products of image features
-    and the diversity command (:class:`~po4ncpa_agent.models.Policy`). False = the paper's."""
-
     action_scale: float = 1.0
     """The policy outputs ``action_scale * tanh(.)``, clipped to the action space."""
 

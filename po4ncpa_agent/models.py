@@ -368,18 +368,11 @@ class EnsembleDynamics(nn.Module):
 
 # ---------------------------------------------------------------------------------------- policy
 class Policy(nn.Module):
-    """Deterministic CNN policy pi(s_t) -> a_t in [-action_scale, action_scale]^N.
-
-    ``film`` (beyond the paper): the first FC layer's pre-activation is also multiplied by
-    ``1 + W a_{t-1}`` (FiLM conditioning on the previous command, W zero at the start), so that
-    the policy holds products of image features and the diversity command. Reading a mode whose
-    image is quadratic in it (the even modes in SI, every mode behind a perfect coronagraph) from
-    the change between two frames is such a product; concatenation alone must approximate it.
-    """
+    """Deterministic CNN policy pi(s_t) -> a_t in [-action_scale, action_scale]^N."""
 
     def __init__(self, image_size: int, action_dim: int, channels: Sequence[int] = (8, 16),
                  hidden: Sequence[int] = (256,), activation: str = "silu",
-                 action_scale: float = 1.0, patch: int = 3, film: bool = False):
+                 action_scale: float = 1.0, patch: int = 3):
         super().__init__()
         self.image_size, self.action_dim = int(image_size), int(action_dim)
         self.action_scale = float(action_scale)
@@ -403,10 +396,6 @@ class Policy(nn.Module):
         with torch.no_grad():
             self.out.weight.mul_(0.01)
             self.out.bias.zero_()
-        # made last, so that the other layers draw the paper's policy's initial weights
-        self.film = nn.Linear(self.action_dim, int(hidden[0]), bias=False) if film else None
-        if self.film is not None:
-            nn.init.zeros_(self.film.weight)  # starts as the paper's policy
 
     def forward(self, images: torch.Tensor, prev_action: torch.Tensor) -> torch.Tensor:
         h = images
@@ -416,11 +405,8 @@ class Policy(nn.Module):
             else:
                 h = self._act(conv(h))
         h = torch.cat([h.flatten(1), prev_action], dim=-1)
-        for i, fc in enumerate(self.fcs):
-            pre = fc(h)
-            if i == 0 and self.film is not None:
-                pre = pre * (1.0 + self.film(prev_action))
-            h = self._act(pre)
+        for fc in self.fcs:
+            h = self._act(fc(h))
         return self.action_scale * torch.tanh(self.out(h))
 
 

@@ -80,32 +80,6 @@ def test_policy_shapes_bounds_and_gradients(batch):
         assert p.grad is not None and p.grad.abs().sum() > 0, name
 
 
-def test_film_policy_starts_as_the_papers_and_learns_products(batch):
-    """``policy_film``: the same output as the paper's policy at the start (W = 0); every
-    parameter, W included, gets a gradient; once W is set, the first layer's pre-activation is
-    the paper's times (1 + W a_{t-1})."""
-    images, prev, _ = batch
-    torch.manual_seed(0)
-    plain = Policy(33, N, channels=(8, 16), hidden=(64,))
-    torch.manual_seed(0)
-    film = Policy(33, N, channels=(8, 16), hidden=(64,), film=True)
-    assert plain.film is None and film.film.weight.shape == (64, N)
-    torch.testing.assert_close(film(images, prev), plain(images, prev), rtol=0, atol=0)
-    film(images, prev).sum().backward()
-    for name, p in film.named_parameters():
-        assert p.grad is not None and p.grad.abs().sum() > 0, name
-    with torch.no_grad():
-        film.film.weight.normal_(0, 0.3)
-    captured = {}
-    film.fcs[0].register_forward_hook(lambda m, i, o: captured.update(pre=o))
-    h = film(images, prev)
-    features = film.fcs[0](torch.cat([film._act(film.convs[1](film._act(film.convs[0](images))))
-                                      .flatten(1), prev], dim=-1))
-    torch.testing.assert_close(captured["pre"], features)
-    expected = film.out(film._act(features * (1 + prev @ film.film.weight.T)))
-    torch.testing.assert_close(h, film.action_scale * torch.tanh(expected), rtol=1e-5, atol=1e-6)
-
-
 def test_model_return_gradient_reaches_policy_through_the_ensemble(batch):
     """Policy gradient through an imagined roll-out: reward of the ensemble-mean chained state."""
     images, prev, _ = batch
