@@ -15,7 +15,8 @@ from po4ncpa_agent import PO4NCPA
 torch.set_num_threads(1)
 SHIPPED = {"NCPA-DynamicSI-v0": "po4ncpa_dynamic_si.pt", "NCPA-DynamicPC-v0": "po4ncpa_dynamic_pc.pt"}
 #: the r0 sweep's (dynamic SI, tip/tilt kept): r0 -> file
-SHIPPED_R0 = {95.0: "po4ncpa_r0_sweep_95m.pt"}
+SHIPPED_R0 = {95.0: "po4ncpa_r0_sweep_95m.pt", 30.0: "po4ncpa_r0_sweep_30m.pt",
+              20.0: "po4ncpa_r0_sweep_20m.pt"}
 
 
 def _check_small_and_continuing(path, env_id, env_kwargs):
@@ -55,4 +56,6 @@ def test_shipped_dynamic_checkpoint(env_id):
 def test_shipped_r0_sweep_checkpoint(r0):
     path = DATA_DIR / SHIPPED_R0[r0]
     assert shipped_r0_checkpoint(r0) == path
-    _check_small_and_continuing(path, "NCPA-DynamicSI-v0", {"remove_tip_tilt": False})
+    # 95 m is the registered default; the others were trained with r0 given
+    kwargs = {"remove_tip_tilt": False} if r0 == 95.0 else {"remove_tip_tilt": False, "r0": r0}
+    _check_small_and_continuing(path, "NCPA-DynamicSI-v0", kwargs)
