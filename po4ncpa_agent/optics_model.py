@@ -210,8 +210,8 @@ class OpticsDynamics(nn.Module):
 
     @torch.no_grad()
     def infer(self, frames: torch.Tensor, offsets: torch.Tensor, z0: torch.Tensor | None = None,
-              iterations: int | None = None, twin_restart: bool = True, chunk: int = 16
-              ) -> torch.Tensor:
+              iterations: int | None = None, twin_restart: bool = True, chunk: int = 16,
+              prior: torch.Tensor | None = None, prior_weight: float = 0.0) -> torch.Tensor:
         """Latent state z (B, n_latent) whose images best fit observed frames.
 
         ``frames`` (B, J, m, m) are observations; frame j is modelled as the image of
@@ -222,16 +222,30 @@ class OpticsDynamics(nn.Module):
         ``twin_restart`` a second fit starts from the twin of the first solution and the lower
         cost wins (the twin is a local minimum whenever the diversity is weak); with
         ``zonal_iterations`` the zonal stage follows.
+
+        ``prior`` (B, K + M) and ``prior_weight`` w > 0: a recursive fit, started from the prior
+        and pulled towards it by ``w * mean curvature * |z - prior|^2`` (a Kalman-like update of a
+        state carried from the previous frames; ``benchmarks/state_fit_quality.py``). It is the
+        prior, not a twin restart, that picks the even modes' sign then, so ``twin_restart``
+        must be False.
         """
         if frames.dim() != 4 or offsets.dim() != 3 or offsets.shape[:2] != frames.shape[:2]:
             raise ValueError(f"frames (B, J, m, m) and offsets (B, J, K) expected, got "
                              f"{tuple(frames.shape)} and {tuple(offsets.shape)}")
+        if prior is not None:
+            if not prior_weight > 0 or twin_restart or z0 is not None:
+                raise ValueError("a prior needs prior_weight > 0, twin_restart=False and no z0 "
+                                 "(the fit starts from the prior)")
+            if prior.shape != (frames.shape[0], self.n_modal):
+                raise ValueError(f"prior must be (B, {self.n_modal}), got {tuple(prior.shape)}")
         iterations = self.iterations if iterations is None else int(iterations)
         twin = self.twin_matrix() if twin_restart else None
         out = []
         for s in range(0, frames.shape[0], chunk):
             f, o = frames[s: s + chunk], offsets[s: s + chunk]
-            z, cost = self._gauss_newton(f, o, None if z0 is None else z0[s: s + chunk], iterations)
+            p = None if prior is None else prior[s: s + chunk]
+            start = p if p is not None else (None if z0 is None else z0[s: s + chunk])
+            z, cost = self._gauss_newton(f, o, start, iterations, p, prior_weight)
             if twin is not None:
                 z2, cost2 = self._gauss_newton(f, o, z @ twin.T, iterations)
                 z = torch.where((cost2 < cost)[:, None], z2, z)
@@ -264,7 +278,7 @@ class OpticsDynamics(nn.Module):
         x = x.detach()
         return torch.cat([x[:, :self.n_modal], x[:, self.n_modal:] * mask], dim=1)
 
-    def _gauss_newton(self, frames, offsets, z, iterations):
+    def _gauss_newton(self, frames, offsets, z, iterations, prior=None, prior_weight=0.0):
         ideal = self._ideal()
         target = (frames ** 3 + ideal[2]).flatten(2)  # (B, J, m*m)
         # Poisson-like weights: the faint halo, where the high-order modes show, counts too.
@@ -275,11 +289,15 @@ class OpticsDynamics(nn.Module):
         damping = torch.full((b,), 1e-3, dtype=frames.dtype, device=frames.device)
         eye = torch.eye(p, dtype=frames.dtype, device=frames.device)
 
-        def cost(z):
+        def cost(z, prior_scale=None):
             image = self._image_parts(self.phase(z[:, None] + off), ideal)[2].flatten(2)
-            return (((image - target) * weight) ** 2).sum(dim=(1, 2))
+            out = (((image - target) * weight) ** 2).sum(dim=(1, 2))
+            if prior_scale is not None:
+                out = out + prior_weight * prior_scale * ((z - prior) ** 2).sum(dim=1)
+            return out
 
-        current = cost(z)
+        current = cost(z) if prior is None else None
+        prior_scale = None
         for _ in range(iterations):
             image, jac = self._jacobian(z[:, None] + off, ideal)
             residual = ((image - target) * weight).flatten(1)  # (B, J*m*m)
@@ -287,10 +305,16 @@ class OpticsDynamics(nn.Module):
             jtj = jac.transpose(1, 2) @ jac
             grad = (jac.transpose(1, 2) @ residual[..., None])[..., 0]
             scale = jtj.diagonal(dim1=1, dim2=2).mean(dim=1).clamp_min(1e-12)
+            if prior is not None:
+                if prior_scale is None:  # the prior term's weight: the curvature at the start, kept
+                    prior_scale = scale
+                    current = cost(z, prior_scale)
+                grad = grad + prior_weight * prior_scale[:, None] * (z - prior)
+                jtj = jtj + (prior_weight * prior_scale)[:, None, None] * eye
             lhs = jtj + (damping * scale)[:, None, None] * eye + (self.ridge * scale)[:, None, None] * eye
             step = torch.linalg.solve(lhs, -(grad + self.ridge * scale[:, None] * z))
             trial = z + step
-            new = cost(trial)
+            new = cost(trial, prior_scale)
             better = new <= current
             z = torch.where(better[:, None], trial, z)
             current = torch.where(better, new, current)

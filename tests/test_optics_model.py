@@ -135,6 +135,32 @@ def test_windowed_fit_gives_each_window_its_own_state():
         fit_episode(model, frames, actions, max_frames=8, window=1)
 
 
+def test_recursive_fit_carries_the_even_sign_that_one_frame_pair_cannot_tell():
+    """Two frames with no diversity leave an even mode's sign open; the same fit pulled towards a
+    prior near the truth (the previous state, as a recursive fit carries it) lands on the right
+    side, and an overwhelming prior weight returns the prior itself."""
+    model = OpticsDynamics.from_env(gym.make("NCPA-StaticSI-v0"), extra_modes=0, iterations=10)
+    truth = torch.zeros(1, model.n_latent)
+    truth[0, 0] = 0.15  # focus (Noll 4): even, its image the same for +-0.15 without diversity
+    offsets = torch.zeros(1, 2, model.n_commands)
+    with torch.no_grad():
+        frames = model.render(truth[:, None] + model.pad(offsets))
+    twins = torch.zeros_like(truth)
+    twins[0, 0] = -0.15
+    for start, expected in ((truth * 0.6, truth), (twins * 0.6, twins)):
+        z = model.infer(frames, offsets, twin_restart=False, prior=start, prior_weight=1e-3)
+        assert torch.allclose(z, expected, atol=0.01), (z[0, :3], expected[0, :3])
+    prior = truth * 0.6
+    z = model.infer(frames, offsets, twin_restart=False, prior=prior, prior_weight=1e6)
+    assert torch.allclose(z, prior, atol=1e-4)
+    for kwargs in ({"prior_weight": 0.0, "twin_restart": False}, {"prior_weight": 1.0},
+                   {"prior_weight": 1.0, "twin_restart": False, "z0": prior}):
+        with pytest.raises(ValueError, match="prior"):
+            model.infer(frames, offsets, prior=prior, **kwargs)
+    with pytest.raises(ValueError, match="prior must be"):
+        model.infer(frames, offsets, prior=prior[:, :3], prior_weight=1.0, twin_restart=False)
+
+
 def test_dynamic_env_states_follow_the_dm_across_continuing_episodes():
     """On a dynamic env, a continuing episode starts where the DM was: its stored positions go
     on from the previous episode's last one, and the windowed states explain the env's frames."""
