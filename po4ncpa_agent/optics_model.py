@@ -224,10 +224,10 @@ class OpticsDynamics(nn.Module):
         ``zonal_iterations`` the zonal stage follows.
 
         ``prior`` (B, K + M) and ``prior_weight`` w > 0: a recursive fit, started from the prior
-        and pulled towards it by ``w * mean curvature * |z - prior|^2`` (a Kalman-like update of a
-        state carried from the previous frames; ``benchmarks/state_fit_quality.py``). It is the
-        prior, not a twin restart, that picks the even modes' sign then, so ``twin_restart``
-        must be False.
+        and pulled towards it by ``w * c * |z - prior|^2``, c the mean curvature of the fit at the
+        prior (a Kalman-like update of a state carried from the previous frames;
+        ``benchmarks/state_fit_quality.py``). It is the prior, not a twin restart, that picks the
+        even modes' sign then, so ``twin_restart`` must be False.
         """
         if frames.dim() != 4 or offsets.dim() != 3 or offsets.shape[:2] != frames.shape[:2]:
             raise ValueError(f"frames (B, J, m, m) and offsets (B, J, K) expected, got "
