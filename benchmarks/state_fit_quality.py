@@ -51,8 +51,8 @@ def closed_loop(agent, env_id: str, steps: int, seed: int):
         pos.append(info["dm_coeffs"] / z_max)
         truth.append(-(info["ncpa_coeffs"] - info["dm_coeffs"]) / z_max)
     mask = even_radial_order(core.config.first_noll, len(z_max))
-    as_t = lambda x: torch.as_tensor(np.array(x), dtype=torch.float32)  # noqa: E731
-    return as_t(frames), as_t(pos), np.array(truth), z_max, mask
+    frames, pos = (torch.as_tensor(np.array(x), dtype=torch.float32) for x in (frames, pos))
+    return frames, pos, np.array(truth), z_max, mask
 
 
 def windowed(model, frames, pos, ends, window):
@@ -90,11 +90,13 @@ def main(argv: list[str] | None = None) -> int:
         parser.error("--from-step must be in [10, --steps]")
     torch.set_num_threads(args.threads)
     from po4ncpa_agent import PO4NCPA
+    from po4ncpa_agent.optics_model import OpticsDynamics
 
     agent = PO4NCPA.load(args.checkpoint, verbose=0)
     model = agent.dynamics
-    if model is None or not hasattr(model, "infer"):
-        parser.error("the checkpoint's dynamics model is not the optics model")
+    if not isinstance(model, OpticsDynamics) or model.zonal_iterations:
+        parser.error("the checkpoint's dynamics model must be the modal optics model "
+                     "(dynamics_model='optics', no zonal stage)")
     model.eval()
     env_id = args.env or agent.env_id
     frames, pos, truth, z_max, even = closed_loop(agent, env_id, args.steps, args.seed)
