@@ -31,7 +31,7 @@ import torch
 from .buffer import ReplayBuffer
 from .config import PO4NCPAConfig, resolve_device
 from .models import EnsembleDynamics, Policy, frozen, relative_loss
-from .optics_model import OpticsDynamics, fit_episode
+from .optics_model import OpticsDynamics, fit_episode, track_episode
 
 CHECKPOINT_FORMAT = "po4ncpa-checkpoint"
 CHECKPOINT_VERSION = 1
@@ -132,6 +132,9 @@ class PO4NCPA:
         # the DM position (action units) at the start of the latest episode and now: what the
         # controller commanded, carried over when an episode continues the previous one
         self._dm_start = self._dm_now = np.zeros(self.action_dim, np.float32)
+        # ``optics_track_weight``: the tracked state of the latest episode's last frame, which a
+        # continuing episode starts from (None after a flat start)
+        self._track_carry: torch.Tensor | None = None
         self.timings = {"env": 0.0, "dynamics": 0.0, "policy": 0.0, "pretrain": 0.0}
         self.history: list[dict[str, float]] = []  # one row per training episode
         self._writer = None
@@ -312,7 +315,8 @@ class PO4NCPA:
                 t_dyn = t_pol = 0.0
                 if self.optics:  # the optics model's state of the new episode (phase diversity)
                     t0 = time.perf_counter()
-                    self.fit_episode_states(ep["steps"], self._dm_start)
+                    self.fit_episode_states(ep["steps"], self._dm_start,
+                                            continues=not self._last_flatten)
                     t_dyn += time.perf_counter() - t0
                 if not warmup or cfg.train_during_warmup:
                     if self.num_episodes == cfg.warmup_episodes and cfg.dynamics_pretrain_iterations:
@@ -447,11 +451,14 @@ class PO4NCPA:
         envs.close()
         return self.train_dynamics(cfg.dynamics_pretrain_iterations)
 
-    def fit_episode_states(self, steps: int, start: np.ndarray | None = None) -> None:
+    def fit_episode_states(self, steps: int, start: np.ndarray | None = None,
+                           continues: bool = False) -> None:
         """Fit the optics model's state to the newest episode's frames (o_0..o_J, J + 1 =
-        ``optics_fit_frames``, or windows of ``optics_fit_window`` frames), each at its known DM
-        position from ``start`` (default flat), and store every transition's latent z_t and DM
-        position d_t (action units, clipped as the env clips its DM)."""
+        ``optics_fit_frames``, or windows of ``optics_fit_window`` frames, or tracked frame by
+        frame with ``optics_track_weight``), each at its known DM position from ``start``
+        (default flat), and store every transition's latent z_t and DM position d_t (action
+        units, clipped as the env clips its DM). ``continues``: the episode continues the
+        previous one (its o_0 is that one's last frame), whose tracked state it then starts from."""
         assert isinstance(self.dynamics, OpticsDynamics)
         buf = self.buffer
         idx = np.arange(len(buf) - steps, len(buf))
@@ -459,9 +466,15 @@ class PO4NCPA:
         frames = np.concatenate([buf.frames.data[frame_ids[:1, 1]], buf.frames.data[frame_ids[:, 2]]])
         actions = torch.from_numpy(buf.action.data[idx]).to(self.device)
         start_t = None if start is None else torch.from_numpy(start).to(self.device)
-        latent, position = fit_episode(self.dynamics, torch.from_numpy(frames).to(self.device),
-                                       actions, self.config.optics_fit_frames, start_t,
-                                       self.config.optics_fit_window)
+        frames_t, cfg = torch.from_numpy(frames).to(self.device), self.config
+        if cfg.optics_track_weight:
+            latent, position, self._track_carry = track_episode(
+                self.dynamics, frames_t, actions, cfg.optics_track_weight,
+                cfg.optics_track_frames, cfg.optics_fit_window, cfg.optics_track_iterations,
+                start_t, self._track_carry if continues else None)
+        else:
+            latent, position = fit_episode(self.dynamics, frames_t, actions,
+                                           cfg.optics_fit_frames, start_t, cfg.optics_fit_window)
         buf.set_latent(idx, latent.cpu().numpy(), position.cpu().numpy())
 
     def train_dynamics(self, iterations: int) -> float:

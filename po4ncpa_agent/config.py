@@ -155,6 +155,21 @@ class PO4NCPAConfig:
     taking the state of its window (dynamic envs, where the screen moves between frames; beyond
     the paper, as the optics model is). Dynamic envs need W >= 2."""
 
+    optics_track_weight: float = 0.0
+    """``dynamics_model="optics"``, dynamic envs (beyond the paper): > 0 tracks the state frame
+    by frame instead of fitting windows (``optics_model.track_episode``): each frame's state is
+    fitted to its last ``optics_track_frames`` frames, pulled towards the previous state moved by
+    the DM change with this weight (relative to the fit's curvature), and carried over when an
+    episode continues the previous one; the first state of a fresh episode is a fit of its first
+    ``optics_fit_window`` frames. 0 = the windows of ``optics_fit_window``."""
+
+    optics_track_frames: int = 2
+    """``optics_track_weight > 0``: frames per tracked fit (the newest one and its past)."""
+
+    optics_track_iterations: int = 6
+    """``optics_track_weight > 0``: Gauss-Newton iterations per tracked fit (from the moved
+    previous state, no twin restart: the past picks the sign)."""
+
     dyn_channels: tuple[int, ...] = (8, 16)
     """Channels of the dynamics encoder convolutions (a ``patch`` x ``patch`` stride-``patch``
     convolution, then 3x3 stride-2 ones); the decoder mirrors them with additive skips."""
@@ -260,6 +275,13 @@ class PO4NCPAConfig:
         need(self.optics_fit_window == 0 or self.optics_fit_window >= 2,
              "optics_fit_window must be 0 (one fit per episode) or >= 2 frames")
         need(self.optics_zonal_iterations >= 0, "optics_zonal_iterations must be >= 0")
+        need(self.optics_track_weight >= 0, "optics_track_weight must be >= 0")
+        need(self.optics_track_frames >= 1, "optics_track_frames must be >= 1")
+        need(self.optics_track_iterations >= 1, "optics_track_iterations must be >= 1")
+        need(not self.optics_track_weight or (self.optics_fit_window >= 2
+                                              and not self.optics_zonal_iterations),
+             "optics_track_weight > 0 needs optics_fit_window >= 2 (the first fit of an "
+             "episode) and optics_zonal_iterations = 0 (the tracked state is modal)")
         need(0.0 <= self.optics_clip_leak <= 1.0, "optics_clip_leak must be in [0, 1]")
         need(self.dyn_joint_layers in (1, 2), "dyn_joint_layers must be 1 or 2")
         need(self.dyn_gate_channels >= 0, "dyn_gate_channels must be >= 0")
@@ -343,6 +365,12 @@ PRESETS["optics"] = PRESETS["optics-si-2h"].replace(optics_zonal_iterations=100,
 # beyond the paper: the optics model on the dynamic envs, its state fitted per 7-frame window
 # (at 10 m/s and 10 frames/s the screen moves 1 m, 2.5 % of the pupil, between frames)
 PRESETS["optics-dynamic"] = PRESETS["optics-si-2h"].replace(optics_fit_window=7)
+# beyond the paper: the same, the state tracked frame by frame (2-frame fits pulled towards the
+# previous state). Even / odd state errors (benchmarks/state_fit_quality.py, shipped dynamic-SI
+# model): 70 / 67 nm against 166 / 100 nm for the 7-frame windows on 20-step episodes from a flat
+# DM, 49 / 38 against 209 / 100 nm in closed loop (lam 0.001: 72 / 60 and 54 / 41; 0.01: 78 / 77
+# and 49 / 37)
+PRESETS["optics-dynamic-tracked"] = PRESETS["optics-dynamic"].replace(optics_track_weight=0.003)
 
 
 def resolve_device(device: str) -> str:

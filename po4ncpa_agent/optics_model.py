@@ -33,7 +33,7 @@ from torch import nn
 
 from .models import frozen
 
-__all__ = ["OpticsDynamics", "cube_root", "episode_offsets", "fit_episode"]
+__all__ = ["OpticsDynamics", "cube_root", "episode_offsets", "fit_episode", "track_episode"]
 
 
 def cube_root(x: torch.Tensor) -> torch.Tensor:
@@ -374,6 +374,44 @@ def fit_episode(model: OpticsDynamics, frames: torch.Tensor, actions: torch.Tens
     owner = torch.searchsorted(first, steps, right=True) - 1
     latent = z[owner] + model.pad(relative[:-1] - relative[first[owner]])
     return latent, position[:-1]
+
+
+def track_episode(model: OpticsDynamics, frames: torch.Tensor, actions: torch.Tensor,
+                  prior_weight: float, frames_per_fit: int = 2, first_window: int = 7,
+                  iterations: int = 6, start: torch.Tensor | None = None,
+                  carry: torch.Tensor | None = None
+                  ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """Beyond the paper: the states of a dynamic episode tracked frame by frame, as a recursive
+    estimator carries its estimate. Arguments as ``fit_episode``; returns the latent z_t (T, P)
+    and DM position d_t (T, K) of every step, and the state of the last frame o_T (P,).
+
+    The state of o_0 is ``carry`` (the previous episode's last state, when this episode continues
+    it: o_0 is then that episode's o_T) or a fit of the first ``first_window`` frames. The state
+    of each later frame o_e is fitted to its last ``frames_per_fit`` frames, started from and
+    pulled towards the previous state moved by the known DM change
+    (``OpticsDynamics.infer(prior=..., prior_weight=...)``): the sign that one frame pair leaves
+    open comes from the past, and the state follows the moving screen."""
+    if frames_per_fit < 1 or first_window < 1:
+        raise ValueError("frames_per_fit and first_window must be >= 1")
+    if carry is not None and carry.shape != (model.n_modal,):
+        raise ValueError(f"carry must be ({model.n_modal},), got {tuple(carry.shape)}")
+    position = episode_offsets(actions, start=start)
+    rel = position - position[0]
+    if carry is None:
+        w = min(first_window, len(frames))
+        z = model.infer(frames[None, :w], rel[None, :w])
+    else:
+        z = carry[None].to(frames.dtype)
+    states = [z[0]]
+    for e in range(1, len(frames)):
+        first = max(0, e - frames_per_fit + 1)
+        prior = z + model.pad(rel[e] - rel[e - 1], model.n_modal)
+        z = model.infer(frames[None, first: e + 1], (rel[first: e + 1] - rel[e])[None],
+                        iterations=iterations, twin_restart=False, prior=prior,
+                        prior_weight=prior_weight)
+        states.append(z[0])
+    states = torch.stack(states)
+    return states[:-1], position[:-1], states[-1]
 
 
 def episode_offsets(actions: torch.Tensor, limit: float = 1.0,

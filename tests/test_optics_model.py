@@ -10,7 +10,8 @@ import torch
 
 import ncpa_gym  # noqa: F401  (registers the envs)
 from po4ncpa_agent import PO4NCPA, PRESETS
-from po4ncpa_agent.optics_model import OpticsDynamics, episode_offsets, fit_episode
+from po4ncpa_agent.optics_model import (OpticsDynamics, episode_offsets, fit_episode,
+                                        track_episode)
 
 torch.set_num_threads(1)
 
@@ -95,6 +96,9 @@ def test_bad_envs_and_inputs_are_refused():
         OpticsDynamics.from_env(gym.make("NCPA-StaticVVC-v0", noise=False))
     with pytest.raises(ValueError, match="optics_fit_window"):  # one state per episode
         PO4NCPA("NCPA-DynamicSI-v0", PRESETS["optics-si-2h"], verbose=0)
+    for bad in ({"optics_fit_window": 0}, {"optics_zonal_iterations": 5}):  # tracking needs both
+        with pytest.raises(ValueError, match="optics_track_weight"):
+            PRESETS["optics-dynamic-tracked"].replace(**bad)
     model = OpticsDynamics.from_env(gym.make("NCPA-StaticSI-v0"), extra_modes=0)
     with pytest.raises(ValueError, match="offsets"):
         model.infer(torch.zeros(1, 2, 33, 33), torch.zeros(1, 3, 55))
@@ -161,15 +165,50 @@ def test_recursive_fit_carries_the_even_sign_that_one_frame_pair_cannot_tell():
         model.infer(frames, offsets, prior=prior[:, :3], prior_weight=1.0, twin_restart=False)
 
 
-def test_dynamic_env_states_follow_the_dm_across_continuing_episodes():
+def test_tracked_state_follows_a_drifting_even_aberration_with_the_sign_of_its_past():
+    """Frames of a growing focus and astigmatism with no diversity at all: each frame pair leaves
+    the sign open (the twin renders the same frames), so the tracked state takes it from the
+    carried state, and follows the drift rather than holding the prior."""
+    model = OpticsDynamics.from_env(gym.make("NCPA-StaticSI-v0"), extra_modes=0, iterations=10)
+    steps = 8
+    truth = torch.zeros(steps + 1, model.n_latent)
+    truth[:, 0] = 0.15 + 0.01 * torch.arange(steps + 1)  # focus (Noll 4), growing
+    truth[:, 1] = 0.08  # astigmatism (Noll 5)
+    actions = torch.zeros(steps, model.n_commands)
+    with torch.no_grad():
+        frames = model.render(truth)
+    for carry, expected in ((truth[0], truth), (-truth[0], -truth)):  # the twin: z -> -z
+        latent, position, last = track_episode(model, frames, actions, 0.003, carry=carry)
+        assert torch.equal(latent[0], carry) and torch.equal(position, torch.zeros(steps, model.n_commands))
+        assert torch.allclose(latent, expected[:-1], atol=0.01), (latent[:, :2], expected[:, :2])
+        assert torch.allclose(last, expected[-1], atol=0.01)  # moved by 0.08 from the carry
+    # a fresh episode starts from a fit of its first frames (which the twin renders alike; the
+    # fit takes them as one state, blurring the drift)
+    latent, _, _ = track_episode(model, frames, actions, 0.003, first_window=3)
+    assert min((latent - s * truth[:-1]).abs().max() for s in (1, -1)) < 0.02
+    with pytest.raises(ValueError, match="carry"):
+        track_episode(model, frames, actions, 0.003, carry=truth[0, :3])
+    with pytest.raises(ValueError, match="frames_per_fit"):
+        track_episode(model, frames, actions, 0.003, frames_per_fit=0)
+
+
+@pytest.mark.parametrize("preset", ["optics-dynamic", "optics-dynamic-tracked"])
+def test_dynamic_env_states_follow_the_dm_across_continuing_episodes(preset):
     """On a dynamic env, a continuing episode starts where the DM was: its stored positions go
-    on from the previous episode's last one, and the windowed states explain the env's frames."""
-    cfg = PRESETS["optics-dynamic"].replace(warmup_episodes=3, flatten_dm_fraction=0.3,
-                                            optics_extra_modes=5, optics_fit_iterations=4,
-                                            optics_fit_window=3, device="cpu", seed=2)
+    on from the previous episode's last one, and the windowed or tracked states explain the
+    env's frames; a tracked continuing episode starts from the previous one's last state."""
+    cfg = PRESETS[preset].replace(warmup_episodes=3, flatten_dm_fraction=0.3,
+                                  optics_extra_modes=5, optics_fit_iterations=4,
+                                  optics_fit_window=3, device="cpu", seed=2)
     agent = PO4NCPA("NCPA-DynamicSI-v0", cfg, verbose=0, env_kwargs={"max_episode_steps": 6})
-    agent.learn(3)
+    carried = []
+    agent.learn(3, callback=lambda a, _: carried.append(a._track_carry))
     assert [h["flatten_dm"] for h in agent.history] == [1.0, 0.0, 0.0]
+    if cfg.optics_track_weight:
+        first, _ = agent.buffer.model_states(np.array([6, 12]))
+        assert torch.equal(first, torch.stack(carried[:2]))
+    else:
+        assert carried == [None] * 3
     _, position = agent.buffer.model_states(np.arange(18))
     actions = torch.from_numpy(agent.buffer.action.data[:18])
     np.testing.assert_allclose(position.numpy(), episode_offsets(actions)[:-1].numpy(), atol=1e-5)

@@ -39,6 +39,6 @@ def test_truth_is_the_latent_the_model_renders_the_frames_from():
 
 def test_short_run_prints_the_table(capsys):
     assert sfq.main(["--steps", "20", "--from-step", "10", "--windows", "2",
-                     "--recursive", "2:0.01", "--iterations", "2"]) == 0
+                     "--tracked", "2:0.01", "--iterations", "2"]) == 0
     out = capsys.readouterr().out
-    assert "| window of 2 frames |" in out and "| recursive, 2 frames, lam 0.01 |" in out
+    assert "| window of 2 frames |" in out and "| tracked, 2 frames, lam 0.01 |" in out
