@@ -43,8 +43,10 @@ def even_radial_order(first_noll: int, count: int) -> np.ndarray:
 
 
 def closed_loop(agent, env_id: str, steps: int, seed: int):
-    """Frames, DM positions (action units) and true states (action units) of one episode."""
-    env = gym.make(env_id, max_episode_steps=steps)
+    """Frames, DM positions (action units) and true states (action units) of one episode, on
+    the env the agent was trained on (its env kwargs: an r0-sweep policy's r0 and tip/tilt)."""
+    kwargs = {k: v for k, v in agent.env_kwargs.items() if k != "max_episode_steps"}
+    env = gym.make(env_id, max_episode_steps=steps, **kwargs)
     obs, info = env.reset(seed=seed)
     core = env.unwrapped.core
     z_max = np.asarray(core.z_max)
