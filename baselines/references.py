@@ -159,6 +159,8 @@ REFERENCES: dict[str, Callable[[Any], Any]] = {
 CLASSICAL: dict[str, str] = {
     "fast-and-furious": "baselines.fast_and_furious:FastAndFurious",
     "efc": "baselines.efc:EFC",
+    # beyond the paper: the optics model of the env's calibration with state feedback (SI, PC)
+    "optics-feedback": "po4ncpa_agent.feedback:from_calibration",
 }
 
 
@@ -193,6 +195,8 @@ AGENT_LOADERS: dict[str, Callable[[str, Any], Any]] = {
     "a2c": _sb3_loader("A2C"),
     "ddpg": _sb3_loader("DDPG"),
     "po4ncpa": _lazy_loader("po4ncpa_agent", "PO4NCPA"),
+    # beyond the paper: the checkpoint's optics model with state feedback in place of its policy
+    "po4ncpafeedback": _lazy_loader("po4ncpa_agent.feedback", "TrackedStateFeedback"),
 }
 
 

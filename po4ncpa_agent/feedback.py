@@ -1,0 +1,172 @@
+"""Beyond the paper: state feedback on the optics model's tracked state, no policy network.
+
+PO4NCPA learns a policy (images -> command) by back-propagating the imagined reward through its
+dynamics model. This controller keeps the model and drops the policy: it tracks the model's
+latent state frame by frame, as ``track_episode`` does in training (a fit of the last
+``frames_per_fit`` frames pulled towards the previous state moved by the known DM change), and
+commands ``-gain`` times its DM-mode part, an integrator on the estimated residual. It measures
+what the learned policy leaves on the table with the same model and frames
+(``docs/reproduction.md``, section 3).
+
+Three things a tracked state needs in closed loop, found by measurement:
+
+- **A start with diversity.** From a flat DM one frame cannot tell the even modes' sign; the
+  first ``probe_steps`` commands are small known random probes (``probe_std``, seeded), and the
+  first state is fitted to all those frames (with the model's twin restart).
+- **A twin check every frame.** An integrator on the tracked state locks onto the twin (the even
+  modes' sign flipped) within ~40 steps: its commands then push the wrong way and the prior keeps
+  the wrong sign (measured: 99.3-99.4 % Strehl for 40 steps, then a divergence to ~80 %).
+  With ``twin_frames > 0`` a second fit is started from the twin of the prior, and the one whose
+  images fit the last ``twin_frames`` frames better is kept. Behind the perfect coronagraph,
+  where at small phase the image is second order in every mode, the fits from the negated prior
+  and its twin compete too.
+- **Known diversity.** Near convergence the commands are small, and so is what two frames say of
+  the even modes' sign (their image is second order in them): the twin picks go wrong now and
+  then. An alternating ``+-dither`` on the even modes keeps the diversity up (1000 steps of
+  dynamic SI, seed 0: 98.69 % without it at gain 0.5, 98.99 % with 0.1, 99.11 % with 0.1 at
+  gain 0.7, the defaults).
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Any, Mapping
+
+import numpy as np
+import torch
+
+from .optics_model import OpticsDynamics
+
+__all__ = ["TrackedStateFeedback", "from_calibration"]
+
+
+class TrackedStateFeedback:
+    """Integrator on the optics model's tracked state (SB3 ``predict`` protocol, one SI or PC env).
+
+    Args:
+        model: the (modal) optics model; :meth:`load` takes a PO4NCPA checkpoint's.
+        gain: integrator gain on the estimated residual.
+        prior_weight: weight of the pull towards the previous state (``track_episode``'s).
+        frames_per_fit: frames per tracked fit (the newest and its past).
+        twin_frames: frames of the twin check (0: none).
+        iterations: Gauss-Newton iterations per tracked fit.
+        probe_steps: known random probes at an episode's start, before the first fit.
+        probe_std: their standard deviation, in action units.
+        dither: a known diversity added to every later command, in action units: +-dither on
+            each mode whose sign one frame does not show (SI: the even modes, those the twin
+            negates; behind the perfect coronagraph: every mode), alternating frame by frame.
+        seed: seed of the probes (the same probes at every episode start).
+    """
+
+    name = "po4ncpa-feedback"
+
+    def __init__(self, model: OpticsDynamics, gain: float = 0.7, prior_weight: float = 0.003,
+                 frames_per_fit: int = 2, twin_frames: int = 4, iterations: int = 6,
+                 probe_steps: int = 6, probe_std: float = 0.1, dither: float = 0.1, seed: int = 0):
+        if not isinstance(model, OpticsDynamics) or model.zonal_iterations:
+            raise ValueError("TrackedStateFeedback needs the modal optics model "
+                             "(dynamics_model='optics', no zonal stage)")
+        if not 0 < gain <= 1:
+            raise ValueError(f"gain must be in (0, 1], got {gain}")
+        if not prior_weight > 0:
+            raise ValueError(f"prior_weight must be > 0, got {prior_weight}")
+        if frames_per_fit < 1 or iterations < 1 or twin_frames < 0:
+            raise ValueError("frames_per_fit and iterations must be >= 1, twin_frames >= 0")
+        if probe_steps < 1 or not probe_std > 0:
+            raise ValueError("probe_steps must be >= 1 and probe_std > 0 (the first fit needs "
+                             "diversity)")
+        if not 0 <= dither < 1:
+            raise ValueError(f"dither must be in [0, 1), got {dither}")
+        self.model = model.eval()
+        self.gain, self.prior_weight = float(gain), float(prior_weight)
+        self.frames_per_fit, self.twin_frames = int(frames_per_fit), int(twin_frames)
+        self.iterations, self.probe_steps, self.probe_std = int(iterations), int(probe_steps), float(probe_std)
+        self.dither, self.seed = float(dither), int(seed)
+        self.action_dim = model.n_commands
+        self._twin = model.twin_matrix()
+        # the sign candidates of the tracked fit, and the modes the dither moves: on SI the
+        # twin -phi(-x) (even modes negated); behind the perfect coronagraph every mode is second
+        # order at small phase, so -phi and its twin too, and the dither moves every mode
+        eye = torch.eye(model.n_modal)
+        if model.coronagraph == "perfect":
+            self._starts = [eye, self._twin, -eye, -self._twin]
+            self._dithered = torch.ones(self.action_dim)
+        else:
+            self._starts = [eye, self._twin]
+            self._dithered = (torch.diagonal(self._twin)[: self.action_dim] < 0).float()
+        self._keep = max(self.frames_per_fit, self.twin_frames, self.probe_steps + 1)
+        self._started = False
+
+    @classmethod
+    def load(cls, path: str | Path, env: Any = None, **kwargs: Any) -> "TrackedStateFeedback":
+        """The controller on the optics model of a PO4NCPA checkpoint (``env`` is not needed)."""
+        from .agent import PO4NCPA
+
+        agent = PO4NCPA.load(path, verbose=0)
+        out = cls(agent.dynamics, **kwargs)
+        out.env_id, out.image_shape = agent.env_id, getattr(agent, "image_shape", None)
+        return out
+
+    def reset(self) -> None:
+        """Forget the episode: flat DM, no frames, no state; the probes start again."""
+        self._frames: list[torch.Tensor] = []
+        self._positions: list[torch.Tensor] = []
+        self._position = torch.zeros(self.action_dim)
+        self._state: torch.Tensor | None = None
+        self._probes = torch.Generator().manual_seed(self.seed)
+        self._step = 0
+
+    @torch.no_grad()
+    def predict(self, observation: Mapping[str, Any], state: Any = None, episode_start: Any = None,
+                deterministic: bool = True) -> tuple[np.ndarray, Any]:
+        """The next command from an observation of one env; a reset's observation (no previous
+        action, ``o_{t-1} = o_t``) or ``episode_start`` starts a new episode from a flat DM."""
+        images = np.asarray(observation["images"], dtype=np.float32)
+        prev = np.asarray(observation["prev_action"])
+        if images.ndim != 3 or prev.shape != (self.action_dim,):
+            raise ValueError(f"{self.name} controls one env: images (2, m, m) and prev_action "
+                             f"({self.action_dim},) expected, got {images.shape} and {prev.shape}")
+        fresh = not np.any(prev) and np.array_equal(images[0], images[1])
+        if not self._started or fresh or (episode_start is not None and np.any(episode_start)):
+            self.reset()
+            self._started = True
+        self._frames = (self._frames + [torch.from_numpy(images[0])])[-self._keep:]
+        self._positions = (self._positions + [self._position.clone()])[-self._keep:]
+        self._update_state()
+        if self._state is None:
+            action = self.probe_std * torch.randn(self.action_dim, generator=self._probes)
+        else:
+            sign = 1.0 if self._step % 2 else -1.0
+            action = -self.gain * self._state[: self.action_dim] + sign * self.dither * self._dithered
+        action = action.clamp(-1.0, 1.0)
+        self._position = (self._position + action).clamp(-1.0, 1.0)  # the env's DM clip
+        self._step += 1
+        return action.numpy().astype(np.float32), state
+
+    def _update_state(self) -> None:
+        model = self.model
+        frames, positions = torch.stack(self._frames), torch.stack(self._positions)
+        rel = positions - positions[-1]
+        if self._step < self.probe_steps:
+            return
+        if self._state is None:  # the first fit: every frame since the episode's start
+            self._state = model.infer(frames[None], rel[None])[0]
+            return
+        prior = self._state + model.pad(positions[-1] - positions[-2], model.n_modal)
+        first = len(frames) - min(self.frames_per_fit, len(frames))
+        starts = self._starts if self.twin_frames else self._starts[:1]
+        fit = [model.infer(frames[None, first:], rel[None, first:], iterations=self.iterations,
+                           twin_restart=False, prior=(prior @ m.T)[None],
+                           prior_weight=self.prior_weight)[0] for m in starts]
+        k = len(frames) - min(self.twin_frames, len(frames))
+        offsets = model.pad(rel[k:], model.n_modal)
+        cost = torch.stack([((model.render(z[None] + offsets) - frames[k:]) ** 2).sum()
+                            for z in fit])
+        self._state = fit[int(cost.argmin())]
+
+
+def from_calibration(env: Any, **kwargs: Any) -> TrackedStateFeedback:
+    """The controller on the optics model of an env's calibration alone (``OpticsDynamics.from_env``:
+    pupil, DM mode maps and stroke, focal sampling; nothing learnt, never the aberration), for an
+    env no PO4NCPA checkpoint was trained on: agent spec ``optics-feedback``."""
+    return TrackedStateFeedback(OpticsDynamics.from_env(env), **kwargs)

@@ -1,0 +1,111 @@
+"""po4ncpa_agent.feedback: state feedback on the optics model's tracked state, on the real env."""
+
+from __future__ import annotations
+
+import gymnasium as gym
+import numpy as np
+import pytest
+import torch
+
+import ncpa_gym  # noqa: F401
+from baselines.references import make_agent
+from benchmarks import state_fit_quality as sfq
+from benchmarks.agents import DATA_DIR, parse_agent_specs
+from po4ncpa_agent.feedback import TrackedStateFeedback
+from po4ncpa_agent.optics_model import OpticsDynamics
+
+torch.set_num_threads(1)
+CHECKPOINT = DATA_DIR / "po4ncpa_dynamic_si.pt"
+
+
+def run(controller, steps, seed=0):
+    env = gym.make("NCPA-DynamicSI-v0", max_episode_steps=steps)
+    obs, info = env.reset(seed=seed)
+    strehl, actions = [info["strehl"]], []
+    for _ in range(steps):
+        action, _ = controller.predict(obs)
+        obs, _, _, _, info = env.step(action)
+        strehl.append(info["strehl"])
+        actions.append(action)
+    return np.array(strehl), np.array(actions)
+
+
+@pytest.fixture(scope="module")
+def controller():
+    return make_agent(f"po4ncpa-feedback:{CHECKPOINT}")
+
+
+def test_the_spec_loads_the_checkpoints_model(controller):
+    assert parse_agent_specs(f"po4ncpa-feedback:{CHECKPOINT}") == [f"po4ncpafeedback:{CHECKPOINT}"]
+    assert isinstance(controller, TrackedStateFeedback)
+    assert isinstance(controller.model, OpticsDynamics) and controller.action_dim == 55
+    assert controller.env_id == "NCPA-DynamicSI-v0"
+
+
+def test_closes_the_loop_on_the_moving_screen(controller):
+    """After its 6 probes the loop converges well above open loop (96.9 %): at steps 10-60 of
+    seed 0 a median of 99.1 %, a mean of 98.6 % (a wrong twin pick dips to 93.5 % and recovers)."""
+    strehl, actions = run(controller, 60)
+    assert np.median(strehl[10:]) > 0.99 and strehl[10:].mean() > 0.98
+    assert np.all(np.abs(actions) <= 1.0) and actions.dtype == np.float32
+
+
+def test_the_dither_alternates_on_the_even_modes(controller):
+    """Fed the same frames, a controller without dither commands the same first fitted action
+    less the dither: +-dither on exactly the modes of even radial order (Noll 4-6, 11-15, ...)."""
+    env = gym.make("NCPA-DynamicSI-v0")
+    obs, _ = env.reset(seed=2)
+    plain = TrackedStateFeedback(controller.model, dither=0.0)
+    dithered = TrackedStateFeedback(controller.model, dither=0.1)
+    for step in range(8):
+        a_plain, _ = plain.predict(obs)
+        a_dither, _ = dithered.predict(obs)
+        if step >= 6:
+            break
+        obs, _, _, _, _ = env.step(a_plain)
+    even = sfq.even_radial_order(4, 55)
+    diff = a_dither - a_plain  # step 6: the first fit, the same state in both
+    free = np.abs(a_plain) < 0.85  # where the dither is not cut by the clip at +-1
+    assert free[even].sum() >= 20
+    np.testing.assert_allclose(np.abs(diff[even & free]), 0.1, atol=1e-4)
+    assert np.all(np.sign(diff[even & free]) == np.sign(diff[even & free][0]))
+    np.testing.assert_allclose(diff[~even], 0.0, atol=1e-4)
+
+
+def test_a_new_episode_replays_the_same_probes(controller):
+    _, first = run(controller, 8, seed=1)
+    _, again = run(controller, 8, seed=1)
+    np.testing.assert_array_equal(first[:6], again[:6])  # the probes, seeded per episode
+    np.testing.assert_allclose(first, again, atol=1e-6)  # and the fitted commands after them
+
+
+def test_bad_input_is_refused(controller):
+    env = gym.make("NCPA-DynamicSI-v0")
+    obs, _ = env.reset(seed=0)
+    batched = {k: np.stack([v, v]) for k, v in obs.items()}
+    with pytest.raises(ValueError, match="controls one env"):
+        controller.predict(batched)
+    with pytest.raises(ValueError, match="gain"):
+        TrackedStateFeedback(controller.model, gain=1.5)
+    with pytest.raises(ValueError, match="diversity"):
+        TrackedStateFeedback(controller.model, probe_steps=0)
+    with pytest.raises(ValueError, match="modal optics model"):
+        TrackedStateFeedback(torch.nn.Linear(2, 2))
+
+
+def test_on_a_calibration_alone_behind_the_perfect_coronagraph():
+    """``optics-feedback``: the model of the env's calibration, nothing learnt. Behind the perfect
+    coronagraph it takes the negated fits as candidates and dithers every mode; after its probes
+    the coronagraphic light falls below open loop's (2.8 % on this screen)."""
+    env = gym.make("NCPA-DynamicPC-v0", max_episode_steps=40)
+    controller = make_agent("optics-feedback", env)
+    assert isinstance(controller, TrackedStateFeedback) and len(controller._starts) == 4
+    assert controller._dithered.sum() == 55
+    obs, info = env.reset(seed=0)
+    light = []
+    for _ in range(40):
+        action, _ = controller.predict(obs)
+        obs, _, _, _, info = env.step(action)
+        light.append(info["coronagraphic_light"])
+    light = np.array(light)
+    assert np.median(light[15:]) < 0.5 * 0.0276
