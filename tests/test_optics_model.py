@@ -182,10 +182,17 @@ def test_tracked_state_follows_a_drifting_even_aberration_with_the_sign_of_its_p
         assert torch.equal(latent[0], carry) and torch.equal(position, torch.zeros(steps, model.n_commands))
         assert torch.allclose(latent, expected[:-1], atol=0.01), (latent[:, :2], expected[:, :2])
         assert torch.allclose(last, expected[-1], atol=0.01)  # moved by 0.08 from the carry
-    # a fresh episode starts from a fit of its first frames (which the twin renders alike; the
-    # fit takes them as one state, blurring the drift)
-    latent, _, _ = track_episode(model, frames, actions, 0.003, first_window=3)
-    assert min((latent - s * truth[:-1]).abs().max() for s in (1, -1)) < 0.02
+    # a fresh episode starts from a fit of its first frames; without diversity that fit cannot
+    # leave zero (the image is even in the even modes, so their gradient vanishes there), with
+    # two known probes it finds the sign (taking the first frames as one state blurs the drift)
+    # and tracking goes on from it: states as frames, DM positions included
+    probes = actions.clone()
+    probes[0, 0], probes[1, 1] = 0.05, -0.05
+    moved = truth + model.pad(episode_offsets(probes))
+    with torch.no_grad():
+        probed = model.render(moved)
+    latent, _, last = track_episode(model, probed, probes, 0.003, first_window=3)
+    assert (latent - moved[:-1]).abs().max() < 0.02 and (last - moved[-1]).abs().max() < 0.01
     with pytest.raises(ValueError, match="carry"):
         track_episode(model, frames, actions, 0.003, carry=truth[0, :3])
     with pytest.raises(ValueError, match="frames_per_fit"):
