@@ -120,7 +120,10 @@ class TrackedStateFeedback:
     def predict(self, observation: Mapping[str, Any], state: Any = None, episode_start: Any = None,
                 deterministic: bool = True) -> tuple[np.ndarray, Any]:
         """The next command from an observation of one env; a reset's observation (no previous
-        action, ``o_{t-1} = o_t``) or ``episode_start`` starts a new episode from a flat DM."""
+        action, ``o_{t-1} = o_t``) or ``episode_start`` starts a new episode, probes first. The
+        state is fitted relative to the DM's own positions, so only the clip's bookkeeping
+        assumes the DM flat there (an episode that continues with the DM where it was is probed
+        again, as a new one)."""
         images = np.asarray(observation["images"], dtype=np.float32)
         prev = np.asarray(observation["prev_action"])
         if images.ndim != 3 or prev.shape != (self.action_dim,):
