@@ -109,3 +109,16 @@ def test_on_a_calibration_alone_behind_the_perfect_coronagraph():
         light.append(info["coronagraphic_light"])
     light = np.array(light)
     assert np.median(light[15:]) < 0.5 * 0.0276
+
+
+def test_the_tuning_benchmark_prints_a_row_per_setting(capsys):
+    from benchmarks import feedback_tuning
+
+    assert feedback_tuning.main(["--steps", "9", "--discard", "7", "--grid", "gain=0.5,0.7",
+                                 "--grid", "dither=0"]) == 0
+    out = capsys.readouterr().out
+    assert "| gain | dither | strehl mean (%) |" in out
+    rows = [line for line in out.splitlines() if line.startswith("| 0.")]
+    assert len(rows) == 2 and rows[0].startswith("| 0.5 | 0 |")
+    with pytest.raises(SystemExit):
+        feedback_tuning.main(["--grid", "gains=0.5"])
