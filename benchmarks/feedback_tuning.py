@@ -87,9 +87,7 @@ def main(argv: list[str] | None = None) -> int:
         env_id, model = args.env or agent.env_id, agent.dynamics
         kwargs = {k: v for k, v in agent.env_kwargs.items() if k != "max_episode_steps"}
     env = gym.make(env_id, max_episode_steps=args.steps, **kwargs)
-    focal = env.unwrapped.core.optics.focal_type
-    metric = "strehl" if focal == "SI" else "coronagraphic_light"
-    scale = 100.0
+    metric = "strehl" if env.unwrapped.core.optics.focal_type == "SI" else "coronagraphic_light"
     source = "the env's calibration" if args.calibration else args.checkpoint
     print(f"{env_id} {kwargs or ''}, {source}: {args.steps} steps, seed {args.seed}, {metric} over "
           f"steps {args.discard}..\n")
@@ -101,7 +99,7 @@ def main(argv: list[str] | None = None) -> int:
         controller = (from_calibration(env, **settings) if model is None
                       else TrackedStateFeedback(model, **settings))
         start = time.perf_counter()
-        trace = run(controller, env, args.steps, args.seed, metric)[args.discard:] * scale
+        trace = run(controller, env, args.steps, args.seed, metric)[args.discard:] * 100.0
         cells = [f"{v:g}" for v in values] + [f"{trace.mean():.3f}", f"{np.median(trace):.3f}",
                                              f"{time.perf_counter() - start:.0f}"]
         print("| " + " | ".join(cells) + " |", flush=True)

@@ -161,6 +161,9 @@ class TrackedStateFeedback:
         fit = [model.infer(frames[None, first:], rel[None, first:], iterations=self.iterations,
                            twin_restart=False, prior=(prior @ m.T)[None],
                            prior_weight=self.prior_weight)[0] for m in starts]
+        if len(fit) == 1:
+            self._state = fit[0]
+            return
         k = len(frames) - min(self.twin_frames, len(frames))
         offsets = model.pad(rel[k:], model.n_modal)
         cost = torch.stack([((model.render(z[None] + offsets) - frames[k:]) ** 2).sum()
