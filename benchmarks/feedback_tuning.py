@@ -5,9 +5,16 @@
         --grid dither=0.05,0.1
 
 One episode per setting on the same screen (``--seed``), from a flat DM; prints the mean and
-median of the env's figure over steps ``--discard``.. (Strehl on SI, coronagraphic light on PC)
-and the wall time. The controller's defaults were chosen this way on seed 0 (its first 1000
-steps); evaluate a choice on other seeds with ``ncpa-bench paper``.
+median of the env's figure over steps ``--discard``.. (Strehl on SI, coronagraphic light on PC),
+the error budget of the state estimate and the wall time. The controller's defaults were chosen
+this way on seed 0 (the first 1000 steps of SI, 300 of PC); evaluate a choice on other seeds
+with ``ncpa-bench paper``.
+
+The error budget: each step, the estimated state's DM-mode part against the true residual's
+coefficients in the model's modes (a least-squares fit of the env's residual phase over the
+pupil), as the phase variance (rad^2) of the error, split into the modes the twin negates (even)
+and the others. ``--true-state`` gives the controller the true state in place of its estimate
+once its fit has started: the control law's own limit (gain 1, no dither: fitting + delay).
 """
 
 from __future__ import annotations
@@ -24,7 +31,10 @@ import ncpa_gym  # noqa: F401  (registers the envs)
 from benchmarks.agents import DATA_DIR
 
 SETTINGS = {"gain": float, "dither": float, "prior_weight": float, "frames_per_fit": int,
-            "twin_frames": int, "iterations": int, "probe_steps": int, "probe_std": float}
+            "twin_frames": int, "iterations": int, "probe_steps": int, "probe_std": float,
+            "extra_modes": int}
+"""The settings ``--grid`` takes; ``extra_modes`` (the model's Zernike modes beyond the DM's) only
+with ``--calibration``: a checkpoint's model keeps those it was trained with."""
 
 
 def parse_grid(items: list[str]) -> dict[str, list]:
@@ -40,14 +50,50 @@ def parse_grid(items: list[str]) -> dict[str, list]:
     return grid
 
 
-def run(controller, env, steps: int, seed: int, metric: str) -> np.ndarray:
+def run(controller, env, steps: int, seed: int, metric: str, truth=None
+        ) -> np.ndarray | tuple[np.ndarray, np.ndarray]:
+    """The env's ``metric`` per step; with a :class:`StateTruth`, also the estimate's error
+    variances (even, odd) per step (NaN before the first fit)."""
     obs, _ = env.reset(seed=seed)
-    out = []
+    out, errors = [], []
     for _ in range(steps):
         action, _ = controller.predict(obs)
+        if truth is not None:
+            errors.append(truth.error_variances(controller._state))
         obs, _, _, _, info = env.step(action)
         out.append(info[metric])
-    return np.array(out)
+    return np.array(out) if truth is None else (np.array(out), np.array(errors))
+
+
+class StateTruth:
+    """The true state of the last observed frame in an optics model's modes, and the phase
+    variance of an estimate's error on the commanded modes."""
+
+    def __init__(self, model, env):
+        core = env.unwrapped.core
+        self._core, self._scale = core, core.rad_per_nm
+        self._maps = torch.cat([model.command_maps, model.extra_maps]).detach().double().flatten(1)
+        weights = torch.as_tensor(np.asarray(core.optics.aperture), dtype=torch.float64)
+        self._root = weights.sqrt()
+        self._weights = weights / weights.sum()
+        self._k = model.n_commands
+        self._even = torch.diagonal(model.twin_matrix())[: self._k] < 0
+
+    def __call__(self) -> torch.Tensor:
+        phase = np.nan_to_num(self._core.residual_phase_nm(0).ravel()) * self._scale
+        target = torch.as_tensor(phase, dtype=torch.float64) * self._root
+        return torch.linalg.lstsq((self._maps * self._root).T, target[:, None]).solution[:, 0]
+
+    def error_variances(self, state) -> tuple[float, float]:
+        if state is None:
+            return float("nan"), float("nan")
+        error = (state.double() - self())[: self._k]
+
+        def variance(e):
+            phase = e @ self._maps[: self._k]
+            phase = phase - (phase * self._weights).sum()
+            return float((phase ** 2 * self._weights).sum())
+        return variance(error * self._even), variance(error * ~self._even)
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -62,6 +108,8 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--grid", action="append", default=[], metavar="NAME=V1,V2",
                         help=f"a setting and its values (repeatable): {', '.join(SETTINGS)}")
+    parser.add_argument("--true-state", action="store_true",
+                        help="the true state in place of the estimate: the control law's limit")
     parser.add_argument("--threads", type=int, default=1)
     args = parser.parse_args(argv)
     if not 0 <= args.discard < args.steps:
@@ -70,6 +118,8 @@ def main(argv: list[str] | None = None) -> int:
         grid = parse_grid(args.grid)
     except ValueError as exc:
         parser.error(str(exc))
+    if "extra_modes" in grid and not args.calibration:
+        parser.error("--grid extra_modes=... needs --calibration (a checkpoint's model keeps its modes)")
     torch.set_num_threads(args.threads)
     from po4ncpa_agent.feedback import TrackedStateFeedback, from_calibration
     from po4ncpa_agent.optics_model import OpticsDynamics
@@ -91,19 +141,40 @@ def main(argv: list[str] | None = None) -> int:
     source = "the env's calibration" if args.calibration else args.checkpoint
     print(f"{env_id} {kwargs or ''}, {source}: {args.steps} steps, seed {args.seed}, {metric} over "
           f"steps {args.discard}..\n")
+    if args.true_state:
+        print("The true state in place of the estimate (--true-state).\n")
     names = list(grid)
-    print("| " + " | ".join(names + [f"{metric} mean (%)", "median (%)", "wall (s)"]) + " |")
-    print("|" + "---:|" * (len(names) + 3))
+    print("| " + " | ".join(names + [f"{metric} mean (%)", "median (%)", "error even (rad^2)",
+                                     "error odd (rad^2)", "wall (s)"]) + " |")
+    print("|" + "---:|" * (len(names) + 5))
     for values in itertools.product(*grid.values()) if grid else [()]:
         settings = dict(zip(names, values))
         controller = (from_calibration(env, **settings) if model is None
                       else TrackedStateFeedback(model, **settings))
+        truth = StateTruth(controller.model, env)
+        if args.true_state:
+            controller = _with_true_state(controller, truth)
         start = time.perf_counter()
-        trace = run(controller, env, args.steps, args.seed, metric)[args.discard:] * 100.0
-        cells = [f"{v:g}" for v in values] + [f"{trace.mean():.3f}", f"{np.median(trace):.3f}",
-                                             f"{time.perf_counter() - start:.0f}"]
+        trace, errors = run(controller, env, args.steps, args.seed, metric, truth)
+        trace, errors = trace[args.discard:] * 100.0, errors[args.discard:]
+        cells = [f"{v:g}" for v in values] + [
+            f"{trace.mean():.3f}", f"{np.median(trace):.3f}",
+            *(f"{np.nanmean(e):.5f}" if np.isfinite(e).any() else "-" for e in errors.T),
+            f"{time.perf_counter() - start:.0f}"]
         print("| " + " | ".join(cells) + " |", flush=True)
     return 0
+
+
+def _with_true_state(controller, truth):
+    """``controller`` that replaces its fitted state by the truth after each update."""
+    update = controller._update_state
+
+    def update_then_replace():
+        update()
+        if controller._state is not None:
+            controller._state = truth().float()
+    controller._update_state = update_then_replace
+    return controller
 
 
 if __name__ == "__main__":

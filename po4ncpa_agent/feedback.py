@@ -24,7 +24,18 @@ Three things a tracked state needs in closed loop, found by measurement:
   the even modes' sign (their image is second order in them): the twin picks go wrong now and
   then. An alternating ``+-dither`` on the even modes keeps the diversity up (1000 steps of
   dynamic SI, seed 0: 98.69 % without it at gain 0.5, 98.99 % with 0.1, 99.11 % with 0.1 at
-  gain 0.7, the defaults).
+  gain 0.7).
+
+The defaults depend on the focal plane (``DEFAULTS``), chosen on the first 1000 steps of seed 0
+of each dynamic env (``benchmarks/feedback_tuning.py``). On SI an error budget against the true
+residual set them: with the calibration's model at 50 extra modes, gain 0.7 and dither 0.1
+(99.13 % Strehl), the estimate's error costs about 0.2 point (phase variance 0.0014 rad^2 on the
+even modes, 0.0007 on the odd ones; slowly varying, lag-1 correlation 0.8: a bias of the model
+rather than noise), the dither 0.10 point and the gain's lag about 0.07 (the true state in place of the
+estimate: 99.42 %, 99.52 % without dither, 99.58 % at gain 1, i.e. fitting + delay). 100 extra
+modes take the odd modes' error from 0.0007 to 0.0003 (99.19 %); a smaller error then allows gain
+1.0 and a dither of 0.06 (99.30 %). ``from_calibration`` builds its model with 100 extra modes on SI;
+a checkpoint's model keeps the extra modes it was trained with (50; 99.21 % at these settings).
 """
 
 from __future__ import annotations
@@ -37,7 +48,18 @@ import torch
 
 from .optics_model import OpticsDynamics
 
-__all__ = ["TrackedStateFeedback", "from_calibration"]
+__all__ = ["DEFAULTS", "TrackedStateFeedback", "from_calibration"]
+
+DEFAULTS = {"none": {"gain": 1.0, "dither": 0.06, "extra_modes": 100},
+            "perfect": {"gain": 1.0, "dither": 0.08, "extra_modes": 50}}
+"""Defaults per coronagraph of the model (``"none"``: standard imaging): the controller's gain
+and dither, and the extra modes of :func:`from_calibration`'s model. Behind the perfect
+coronagraph (300 steps of dynamic PC, seed 0, mean light over steps 20..): gain 0.7 / 0.9 / 1.0
+at dither 0.1 gave 0.630 / 0.561 / 0.554 %, dither 0.05 / 0.07 / 0.08 at gain 1.0 (0.9 for
+0.05) 0.667 / 0.551 / 0.522 %; 100 extra modes the same light as 50 (0.523 against 0.551 % at
+dither 0.07, 0.631 against 0.630 % at gain 0.7) at 1.6-2 x the time. The true state in place of
+the estimate gives 0.175 % without dither (fitting + delay) and 0.253 % with 0.07: there the
+estimate's error, not the dither, is the larger cost."""
 
 
 class TrackedStateFeedback:
@@ -45,7 +67,8 @@ class TrackedStateFeedback:
 
     Args:
         model: the (modal) optics model; :meth:`load` takes a PO4NCPA checkpoint's.
-        gain: integrator gain on the estimated residual.
+        gain: integrator gain on the estimated residual (None: ``DEFAULTS`` of the model's
+            coronagraph).
         prior_weight: weight of the pull towards the previous state (``track_episode``'s).
         frames_per_fit: frames per tracked fit (the newest and its past).
         twin_frames: frames of the twin check (0: none).
@@ -54,18 +77,23 @@ class TrackedStateFeedback:
         probe_std: their standard deviation, in action units.
         dither: a known diversity added to every later command, in action units: +-dither on
             each mode whose sign one frame does not show (SI: the even modes, those the twin
-            negates; behind the perfect coronagraph: every mode), alternating frame by frame.
+            negates; behind the perfect coronagraph: every mode), alternating frame by frame
+            (None: ``DEFAULTS``).
         seed: seed of the probes (the same probes at every episode start).
     """
 
     name = "po4ncpa-feedback"
 
-    def __init__(self, model: OpticsDynamics, gain: float = 0.7, prior_weight: float = 0.003,
-                 frames_per_fit: int = 2, twin_frames: int = 4, iterations: int = 6,
-                 probe_steps: int = 6, probe_std: float = 0.1, dither: float = 0.1, seed: int = 0):
+    def __init__(self, model: OpticsDynamics, gain: float | None = None,
+                 prior_weight: float = 0.003, frames_per_fit: int = 2, twin_frames: int = 4,
+                 iterations: int = 6, probe_steps: int = 6, probe_std: float = 0.1,
+                 dither: float | None = None, seed: int = 0):
         if not isinstance(model, OpticsDynamics) or model.zonal_iterations:
             raise ValueError("TrackedStateFeedback needs the modal optics model "
                              "(dynamics_model='optics', no zonal stage)")
+        defaults = DEFAULTS[model.coronagraph]
+        gain = defaults["gain"] if gain is None else gain
+        dither = defaults["dither"] if dither is None else dither
         if not 0 < gain <= 1:
             raise ValueError(f"gain must be in (0, 1], got {gain}")
         if not prior_weight > 0:
@@ -171,8 +199,15 @@ class TrackedStateFeedback:
         self._state = fit[int(cost.argmin())]
 
 
-def from_calibration(env: Any, **kwargs: Any) -> TrackedStateFeedback:
+def from_calibration(env: Any, extra_modes: int | None = None, **kwargs: Any
+                     ) -> TrackedStateFeedback:
     """The controller on the optics model of an env's calibration alone (``OpticsDynamics.from_env``:
-    pupil, DM mode maps and stroke, focal sampling; nothing learnt, never the aberration), for an
-    env no PO4NCPA checkpoint was trained on: agent spec ``optics-feedback``."""
-    return TrackedStateFeedback(OpticsDynamics.from_env(env), **kwargs)
+    pupil, DM mode maps and stroke, focal sampling, ``extra_modes`` Zernike modes beyond the DM's;
+    nothing learnt, never the aberration), for an env no PO4NCPA checkpoint was trained on: agent
+    spec ``optics-feedback``. ``extra_modes`` None: ``DEFAULTS`` of the env's focal plane."""
+    core = getattr(env.unwrapped, "core", None)
+    if core is None:
+        raise ValueError("the optics model needs an ncpa_gym env (env.unwrapped.core)")
+    if extra_modes is None:
+        extra_modes = DEFAULTS["perfect" if core.optics.focal_type == "PC" else "none"]["extra_modes"]
+    return TrackedStateFeedback(OpticsDynamics.from_env(env, extra_modes=extra_modes), **kwargs)

@@ -44,9 +44,9 @@ def test_the_spec_loads_the_checkpoints_model(controller):
 
 def test_closes_the_loop_on_the_moving_screen(controller):
     """After its 6 probes the loop converges well above open loop (96.9 %): at steps 10-60 of
-    seed 0 a median of 99.1 %, a mean of 98.6 % (a wrong twin pick dips to 93.5 % and recovers)."""
+    seed 0 a median and a mean of 99.4 %, none below 98.3 %."""
     strehl, actions = run(controller, 60)
-    assert np.median(strehl[10:]) > 0.99 and strehl[10:].mean() > 0.98
+    assert np.median(strehl[10:]) > 0.99 and strehl[10:].mean() > 0.985
     assert np.all(np.abs(actions) <= 1.0) and actions.dtype == np.float32
 
 
@@ -117,8 +117,28 @@ def test_the_tuning_benchmark_prints_a_row_per_setting(capsys):
     assert feedback_tuning.main(["--steps", "9", "--discard", "7", "--grid", "gain=0.5,0.7",
                                  "--grid", "dither=0"]) == 0
     out = capsys.readouterr().out
-    assert "| gain | dither | strehl mean (%) |" in out
+    assert "| gain | dither | strehl mean (%) | median (%) | error even (rad^2) |" in out
     rows = [line for line in out.splitlines() if line.startswith("| 0.")]
     assert len(rows) == 2 and rows[0].startswith("| 0.5 | 0 |")
+    cells = [row.split("|")[1:-1] for row in rows]
+    assert all(0 < float(c[4]) < 0.1 and 0 < float(c[5]) < 0.1 for c in cells)  # error variances
     with pytest.raises(SystemExit):
         feedback_tuning.main(["--grid", "gains=0.5"])
+    with pytest.raises(SystemExit):  # a checkpoint's model keeps its modes
+        feedback_tuning.main(["--grid", "extra_modes=100"])
+
+
+def test_the_true_state_leaves_no_estimate_error_and_does_better(capsys):
+    """``--true-state``: the control law on the true residual (gain 1, no dither: fitting + delay),
+    the error columns zero; over steps 8-20 it is above the estimate-driven loop."""
+    from benchmarks import feedback_tuning
+
+    means = []
+    for extra in ([], ["--true-state"]):
+        assert feedback_tuning.main(["--calibration", "--steps", "20", "--discard", "8", "--grid",
+                                     "gain=1", "--grid", "dither=0", *extra]) == 0
+        row = [line for line in capsys.readouterr().out.splitlines() if line.startswith("| 1 ")][0]
+        cells = row.split("|")[1:-1]
+        means.append(float(cells[2]))
+    assert float(cells[4]) < 1e-9 and float(cells[5]) < 1e-9
+    assert means[1] > means[0]
