@@ -142,3 +142,19 @@ def test_the_true_state_leaves_no_estimate_error_and_does_better(capsys):
         means.append(float(cells[2]))
     assert float(cells[4]) < 1e-9 and float(cells[5]) < 1e-9
     assert means[1] > means[0]
+
+
+def test_defaults_follow_the_focal_plane():
+    """``DEFAULTS``: SI gain 1.0, dither 0.06, 100 extra calibration modes; the perfect
+    coronagraph gain 1.0, dither 0.08, 50; a non-NCPA env is refused by name."""
+    from po4ncpa_agent.feedback import DEFAULTS, from_calibration
+
+    si = from_calibration(gym.make("NCPA-DynamicSI-v0"))
+    pc = from_calibration(gym.make("NCPA-DynamicPC-v0"))
+    assert (si.gain, si.dither, si.model.n_extra) == (1.0, 0.06, 100)
+    assert (pc.gain, pc.dither, pc.model.n_extra) == (1.0, 0.08, 50)
+    assert DEFAULTS["none"]["gain"] == si.gain and DEFAULTS["perfect"]["dither"] == pc.dither
+    chosen = from_calibration(gym.make("NCPA-DynamicSI-v0"), extra_modes=7, gain=0.5)
+    assert (chosen.gain, chosen.model.n_extra) == (0.5, 7)
+    with pytest.raises(ValueError, match="ncpa_gym env"):
+        from_calibration(gym.make("CartPole-v1"))
