@@ -26,16 +26,18 @@ Three things a tracked state needs in closed loop, found by measurement:
   dynamic SI, seed 0: 98.69 % without it at gain 0.5, 98.99 % with 0.1, 99.11 % with 0.1 at
   gain 0.7).
 
-The defaults depend on the focal plane (``DEFAULTS``), chosen on the first 1000 steps of seed 0
-of each dynamic env (``benchmarks/feedback_tuning.py``). On SI an error budget against the true
-residual set them: with the calibration's model at 50 extra modes, gain 0.7 and dither 0.1
-(99.13 % Strehl), the estimate's error costs about 0.2 point (phase variance 0.0014 rad^2 on the
+The defaults depend on the focal plane (``DEFAULTS``), chosen on seed 0 of each dynamic env (its
+first 1000 steps on SI, 300 on PC; ``benchmarks/feedback_tuning.py``). On SI an error budget
+against the true residual set them: with the calibration's model at 50 extra modes, gain 0.7 and
+dither 0.1 (99.13 % Strehl), the estimate's error costs about 0.3 point (phase variance 0.0014 rad^2 on the
 even modes, 0.0007 on the odd ones; slowly varying, lag-1 correlation 0.8: a bias of the model
 rather than noise), the dither 0.10 point and the gain's lag about 0.07 (the true state in place of the
 estimate: 99.42 %, 99.52 % without dither, 99.58 % at gain 1, i.e. fitting + delay). 100 extra
 modes take the odd modes' error from 0.0007 to 0.0003 (99.19 %); a smaller error then allows gain
-1.0 and a dither of 0.06 (99.30 %). ``from_calibration`` builds its model with 100 extra modes on SI;
-a checkpoint's model keeps the extra modes it was trained with (50; 99.21 % at these settings).
+1.0 and a dither of 0.06 (99.30 %; over 5000 steps 99.28 % on seeds 0 and 1, fitting + delay
+99.53 %). ``from_calibration`` builds its model with 100 extra modes on SI; a checkpoint's model
+keeps the extra modes it was trained with (the shipped dynamic-SI one: 50, 99.16 % over the same
+1000 steps, 99.02 / 99.09 % over 5000).
 """
 
 from __future__ import annotations
