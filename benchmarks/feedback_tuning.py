@@ -59,7 +59,7 @@ def run(controller, env, steps: int, seed: int, metric: str, truth=None
     for _ in range(steps):
         action, _ = controller.predict(obs)
         if truth is not None:
-            errors.append(truth.error_variances(controller._state))
+            errors.append(truth.error_variances(controller.state))
         obs, _, _, _, info = env.step(action)
         out.append(info[metric])
     return np.array(out) if truth is None else (np.array(out), np.array(errors))
@@ -74,15 +74,16 @@ class StateTruth:
         self._core, self._scale = core, core.rad_per_nm
         self._maps = torch.cat([model.command_maps, model.extra_maps]).detach().double().flatten(1)
         weights = torch.as_tensor(np.asarray(core.optics.aperture), dtype=torch.float64)
-        self._root = weights.sqrt()
+        root = weights.sqrt()
+        # the weighted least squares of a phase on the maps, once: (N,) -> (P,)
+        self._fit = torch.linalg.pinv((self._maps * root).T) * root
         self._weights = weights / weights.sum()
         self._k = model.n_commands
         self._even = torch.diagonal(model.twin_matrix())[: self._k] < 0
 
     def __call__(self) -> torch.Tensor:
         phase = np.nan_to_num(self._core.residual_phase_nm(0).ravel()) * self._scale
-        target = torch.as_tensor(phase, dtype=torch.float64) * self._root
-        return torch.linalg.lstsq((self._maps * self._root).T, target[:, None]).solution[:, 0]
+        return self._fit @ torch.as_tensor(phase, dtype=torch.float64)
 
     def error_variances(self, state) -> tuple[float, float]:
         if state is None:

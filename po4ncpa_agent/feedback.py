@@ -126,6 +126,7 @@ class TrackedStateFeedback:
             self._dithered = (torch.diagonal(self._twin)[: self.action_dim] < 0).float()
         self._keep = max(self.frames_per_fit, self.twin_frames, self.probe_steps + 1)
         self._started = False
+        self._state: torch.Tensor | None = None
 
     @classmethod
     def load(cls, path: str | Path, env: Any = None, **kwargs: Any) -> "TrackedStateFeedback":
@@ -142,9 +143,14 @@ class TrackedStateFeedback:
         self._frames: list[torch.Tensor] = []
         self._positions: list[torch.Tensor] = []
         self._position = torch.zeros(self.action_dim)
-        self._state: torch.Tensor | None = None
+        self._state = None
         self._probes = torch.Generator().manual_seed(self.seed)
         self._step = 0
+
+    @property
+    def state(self) -> torch.Tensor | None:
+        """The tracked latent state of the newest frame (None during the probes)."""
+        return self._state
 
     @torch.no_grad()
     def predict(self, observation: Mapping[str, Any], state: Any = None, episode_start: Any = None,

@@ -151,7 +151,7 @@ def test_defaults_follow_the_focal_plane():
 
     si = from_calibration(gym.make("NCPA-DynamicSI-v0"))
     pc = from_calibration(gym.make("NCPA-DynamicPC-v0"))
-    assert (si.gain, si.dither, si.model.n_extra) == (1.0, 0.06, 100)
+    assert (si.gain, si.dither, si.model.n_extra) == (1.0, 0.06, 100) and si.state is None
     assert (pc.gain, pc.dither, pc.model.n_extra) == (1.0, 0.08, 50)
     assert DEFAULTS["none"]["gain"] == si.gain and DEFAULTS["perfect"]["dither"] == pc.dither
     chosen = from_calibration(gym.make("NCPA-DynamicSI-v0"), extra_modes=7, gain=0.5)
