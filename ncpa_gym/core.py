@@ -114,7 +114,9 @@ class PhysicsCore:
         self._m1_t = np.ascontiguousarray(optics.m1.T)
         self._ideal_field_t = np.ascontiguousarray(optics.ideal_field.T)
         if cfg.focal_plane == "VVC":
-            self._vortex_cols = optics.vortex_operator.transpose(0, 2, 1).copy()  # (2, P, n*n)
+            self._vortex_left = optics.vortex_left  # (P, 2 r)
+            self._vortex_right = optics.vortex_right  # (2, r, kv ku)
+            self._vortex_basis = optics.vortex_basis  # (m, kv), (ku, m)
         self.ideal_image = self._ideal_image()
         # Photon counts: photons per pixel = image (normalised by the ideal peak) * peak_photons.
         q = cfg.pixels_per_lambda_d
@@ -197,11 +199,21 @@ class PhysicsCore:
         psf = _power(focal_t, optics.ideal_peak).transpose(0, 2, 1)
         if kind == "SI":
             return psf, psf
+        # The two vortex operators, factored (``optics.vortex_left/right/basis``): 40 % of the bytes
+        # of the dense matrices, which a single env's step is bound by.
         pupil = field.reshape(b, -1)[:, optics.vortex_pixels]
-        plus = pupil @ self._vortex_cols[0]
-        minus = pupil @ self._vortex_cols[1]
-        coro = 0.5 * (plus.real**2 + plus.imag**2 + minus.real**2 + minus.imag**2) / optics.ideal_peak
-        return psf, coro.reshape(b, m, m)
+        reduced = pupil @ self._vortex_left  # (b, 2 r)
+        right = self._vortex_right
+        r = right.shape[1]
+        basis_v, basis_u = self._vortex_basis
+        kv, ku = basis_v.shape[1], basis_u.shape[0]
+        z = np.empty((2, b, kv * ku), dtype=np.complex64)
+        np.matmul(reduced[:, :r], right[0], out=z[0])
+        np.matmul(reduced[:, r:], right[1], out=z[1])
+        half = (z.reshape(2 * b * kv, ku) @ basis_u).reshape(2 * b, kv, m)
+        fields = np.matmul(basis_v, half).reshape(2, b, m, m)
+        powers = _power(fields, 2.0 * optics.ideal_peak)
+        return psf, np.add(powers[0], powers[1], out=powers[0])
 
     def _observe(self, sel, rngs) -> np.ndarray:
         """Image the frames prepared for ``sel`` (slice or indices): returns o and fills ``metrics``."""

@@ -170,3 +170,53 @@ def test_screen_rms_with_tip_tilt_kept_matches_paper_r0_sweep(r0, paper_rms_nm):
     envs = gym.make_vec("NCPA-StaticSI-v0", num_envs=300, remove_tip_tilt=False, r0=r0)
     _, infos = envs.reset(seed=0)
     assert np.median(infos["residual_rms_nm"]) == pytest.approx(paper_rms_nm, rel=0.08)
+
+
+def test_vvc_factored_operator_matches_plain_hcipy_scalar_vortices():
+    """The env's VVC image (the SVD-truncated operators, ``optics.vortex_left/right/basis``) against
+    plain HCIPy: scalar vortices of charge +2 and -2 (the two circular polarisations), the Lyot
+    stop and the focal propagation, in float64, for a batch of random aberrated ELT-pupil fields.
+    Both the factored path and the dense complex64 operator stay within float32 rounding: a few
+    1e-9 of the PSF peak, 2e-8 for the bright tilted field (the bounds here are 1.4e-8 and 5.7e-8,
+    tighter than the 2e-7 above)."""
+    core = gym.make("NCPA-StaticVVC-v0").unwrapped.core
+    optics = core.optics
+    grid, aperture, prop, peak = hcipy_setup(core)
+    lyot = hcipy.Apodizer(make_lyot_stop(grid))
+    vortices = [hcipy.VortexCoronagraph(grid, charge, lyot_stop=lyot, q=VORTEX_Q) for charge in (2, -2)]
+    rng = np.random.default_rng(3)
+    phases = [rng.standard_normal(grid.size) * rms for rms in (0.0, 0.05, 0.5, 2.0)]
+    # and a bright one: 0.5 lambda/D of tilt and 0.3 rad (the image peaks at 4.7e-2 of the PSF's)
+    phases.append(2 * np.pi * 0.5 * grid.x / TELESCOPE_DIAMETER + rng.standard_normal(grid.size) * 0.3)
+    phases = np.array(phases)
+    references = []
+    for phase in phases:
+        wf = hcipy.Wavefront(aperture * np.exp(1j * phase), 1.0)
+        references.append(np.mean([prop(vortex(wf)).power for vortex in vortices], axis=0) / peak)
+    references = np.array(references)
+    n = core.config.pupil_pixels
+    fields = (optics.aperture * np.exp(1j * phases)).astype(np.complex64)
+    _, images = core._images_from_field(fields.reshape(-1, n, n))  # one batch of 5
+    assert images.dtype == np.float32
+    assert references.max() > 2e-2
+    # float32 rounding: 1e-8 of the PSF peak plus 1e-6 of the brightest pixel (2e-8 at 4.7e-2)
+    atol = 1e-8 + 1e-6 * references.max(axis=1, keepdims=True)
+    assert np.all(np.abs(images.reshape(len(phases), -1) - references) <= atol)
+    for i, phase in enumerate(phases):  # one at a time (the single-env shapes) gives the same
+        assert np.all(np.abs(core_images(core, phase)[1].ravel() - images[i].ravel()) <= atol[i])
+    # The dense operators (the calibration's Jacobian and the exact-model policy use them), loaded
+    # on first use, agree with HCIPy to the same bound.
+    dense = optics.vortex_operator
+    assert dense.shape == (2, 33 * 33, optics.vortex_pixels.size)
+    pupil = fields[:, optics.vortex_pixels]
+    dense_images = np.mean([np.abs(pupil @ op.T) ** 2 for op in dense], axis=0) / optics.ideal_peak
+    assert np.all(np.abs(dense_images - references) <= atol)
+
+
+def test_vvc_dense_operator_is_loaded_only_on_first_use():
+    from ncpa_gym.optics import build_optics
+    optics = build_optics.__wrapped__(48, "VVC")  # a fresh instance (build_optics is lru-cached)
+    assert "vortex_operator" not in optics.__dict__
+    assert optics.vortex_left.shape[1] == 2 * optics.vortex_right.shape[1]
+    assert optics.vortex_operator is optics.vortex_operator  # loaded once, then kept
+    assert build_optics.__wrapped__(48, "SI").vortex_operator is None
