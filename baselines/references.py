@@ -197,6 +197,8 @@ AGENT_LOADERS: dict[str, Callable[[str, Any], Any]] = {
     "po4ncpa": _lazy_loader("po4ncpa_agent", "PO4NCPA"),
     # beyond the paper: the checkpoint's optics model with state feedback in place of its policy
     "po4ncpafeedback": _lazy_loader("po4ncpa_agent.feedback", "TrackedStateFeedback"),
+    # beyond the paper: a PO4NCPA policy on the optics model's tracked state (po4ncpa train-latent)
+    "po4ncpalatent": _lazy_loader("po4ncpa_agent.latent_policy", "LatentPolicyAgent"),
 }
 
 

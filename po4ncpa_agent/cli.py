@@ -6,6 +6,7 @@ Examples::
     po4ncpa train --resume runs/si.pt --episodes 4000 --checkpoint runs/si.pt   # continue to 4000
     po4ncpa evaluate --checkpoint runs/si.pt --episodes 100
     po4ncpa info --checkpoint runs/si.pt
+    po4ncpa train-latent --env NCPA-DynamicSI-v0 --time-limit 60 --checkpoint runs/latent.pt
 
 ``--episodes`` is the TOTAL number of training episodes (warm-up included); with ``--resume`` the
 run continues from the checkpoint's episode count up to it.
@@ -14,6 +15,7 @@ run continues from the checkpoint's episode count up to it.
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import os
 import sys
@@ -21,7 +23,7 @@ import time
 from pathlib import Path
 from typing import Any, Sequence
 
-from .config import PRESETS, PO4NCPAConfig
+from .config import LATENT_FIELD_DOCS, PRESETS, LatentPolicyConfig, PO4NCPAConfig
 
 
 def _bool(text: str) -> bool:
@@ -142,6 +144,30 @@ def build_parser() -> argparse.ArgumentParser:
     ev.add_argument("--device", choices=["cpu", "cuda", "auto"], default="cpu")
     ev.add_argument("--json", action="store_true", help="print the result as JSON")
 
+    lt = sub.add_parser("train-latent", help="train the latent-state policy (beyond the paper)",
+                        description="Train a PO4NCPA policy on the optics model's tracked state "
+                                    "(po4ncpa_agent.latent_policy, beyond the paper).")
+    lt.add_argument("--env", required=True, help="env id, an SI or PC env")
+    lt.add_argument("--env-kwargs", type=_env_kwargs, default=None,
+                    help='JSON keywords for gymnasium.make')
+    lt.add_argument("--model", default="calibration", metavar="calibration|PATH",
+                    help="the optics model: the env's calibration (default) or a PO4NCPA "
+                         "checkpoint's")
+    lt.add_argument("--episodes", type=int, default=1_000_000, help="training episodes")
+    lt.add_argument("--time-limit", type=float, default=None, metavar="MINUTES",
+                    help="stop after this much training time (schedule and lr decay follow it)")
+    lt.add_argument("--checkpoint", required=True, help="output file (also written every "
+                                                         "--checkpoint-every episodes)")
+    lt.add_argument("--checkpoint-every", type=int, default=100)
+    lt.add_argument("--logdir", help="TensorBoard log directory")
+    lt.add_argument("--threads", type=int, default=None, help="torch threads")
+    lt.add_argument("--no-progress", action="store_true", help="no progress bar")
+    for f in dataclasses.fields(LatentPolicyConfig):  # its numeric options, annotations as text
+        typ = {"int": int, "float": float}.get(f.type)
+        if typ is not None:
+            lt.add_argument("--" + f.name.replace("_", "-"), type=typ, default=None,
+                            dest=f"latent_{f.name}", help=LATENT_FIELD_DOCS.get(f.name))
+
     info = sub.add_parser("info", help="print a checkpoint's config and counters")
     info.add_argument("--checkpoint", required=True)
 
@@ -250,6 +276,48 @@ def cmd_train(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_train_latent(args: argparse.Namespace) -> int:
+    import gymnasium as gym
+    import ncpa_gym  # noqa: F401  (registers the NCPA envs)
+    import torch
+
+    from .latent_policy import LatentPolicyAgent
+
+    changes = {k[len("latent_"):]: v for k, v in vars(args).items()
+               if k.startswith("latent_") and v is not None}
+    if args.time_limit is not None and not args.time_limit > 0:
+        raise SystemExit("po4ncpa train-latent: --time-limit must be > 0 minutes")
+    if args.episodes < 1 or args.checkpoint_every < 1:
+        raise SystemExit("po4ncpa train-latent: --episodes and --checkpoint-every must be >= 1")
+    try:
+        cfg = LatentPolicyConfig(**changes)
+        env = gym.make(args.env, **(args.env_kwargs or {}))
+    except (TypeError, ValueError, gym.error.Error) as exc:
+        raise SystemExit(f"po4ncpa train-latent: {exc}")
+    if args.threads is not None:
+        torch.set_num_threads(args.threads)
+    model = None
+    if args.model != "calibration":
+        if not Path(args.model).is_file():
+            raise SystemExit(f"po4ncpa train-latent: --model {args.model}: no such file")
+        from .agent import PO4NCPA
+        model = PO4NCPA.load(args.model, verbose=0).dynamics
+    try:
+        agent = LatentPolicyAgent(env, cfg, model=model, tensorboard_log=args.logdir)
+    except ValueError as exc:
+        raise SystemExit(f"po4ncpa train-latent: {exc}")
+    t0 = time.perf_counter()
+    agent.learn(args.episodes, progress_bar=not args.no_progress,
+                time_limit=None if args.time_limit is None else 60.0 * args.time_limit,
+                checkpoint_path=args.checkpoint, checkpoint_every=args.checkpoint_every)
+    last = agent.history[-min(len(agent.history), 50):]
+    key = agent.figure_key
+    mean = sum(r[key] for r in last) / max(len(last), 1)
+    print(f"trained {agent.num_episodes} episodes in {time.perf_counter() - t0:.0f} s; mean "
+          f"{key} of the last {len(last)}: {mean:.5f}; checkpoint: {args.checkpoint}")
+    return 0
+
+
 def cmd_evaluate(args: argparse.Namespace) -> int:
     if not Path(args.checkpoint).is_file():
         raise SystemExit(f"po4ncpa evaluate: --checkpoint {args.checkpoint}: no such file")
@@ -316,7 +384,12 @@ def cmd_plot(args: argparse.Namespace) -> int:
                 out[name] = float(value)
             except ValueError:
                 raise SystemExit(f"po4ncpa plot: expected {flag}, got {item!r}")
-    agent = PO4NCPA.load(args.checkpoint, verbose=0)
+    from .latent_policy import LatentPolicyAgent
+
+    try:  # either kind of checkpoint: the two histories share their keys
+        agent = LatentPolicyAgent.load(args.checkpoint)
+    except ValueError:
+        agent = PO4NCPA.load(args.checkpoint, verbose=0)
     if not agent.history:
         raise SystemExit(f"po4ncpa plot: {args.checkpoint} holds no training history")
     out = plot_learning_curve(agent.history, args.out, references=refs, title=args.title,
@@ -336,6 +409,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     try:
         if args.command == "train":
             return cmd_train(args)
+        if args.command == "train-latent":
+            return cmd_train_latent(args)
         if args.command == "evaluate":
             return cmd_evaluate(args)
         if args.command == "plot":

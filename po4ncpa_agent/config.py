@@ -373,6 +373,47 @@ PRESETS["optics-dynamic"] = PRESETS["optics-si-2h"].replace(optics_fit_window=7)
 PRESETS["optics-dynamic-tracked"] = PRESETS["optics-dynamic"].replace(optics_track_weight=0.003)
 
 
+@dataclass(frozen=True)
+class LatentPolicyConfig:
+    """Training configuration of :class:`LatentPolicyAgent` (paper values where the paper has one)."""
+
+    hidden: int = 256
+    """Width of the actor's hidden layer (beside its linear part)."""
+    lr: float = 1e-3
+    """Adam learning rate of the actor at the start."""
+    lr_final: float = 1e-5
+    """Its value at the end of training: a cosine decay over the progress of ``learn`` (the larger
+    of its episode and time fractions). The reward's cube root makes it V-shaped in the odd
+    modes' error, so a constant rate leaves the command jittering by about the rate."""
+    policy_iterations: int = 10
+    """Actor steps per live episode."""
+    batch_size: int = 256
+    """Imagined roll-outs per actor step (the paper's minibatch is 64; 256 averages the cube
+    root's rough gradient)."""
+    horizon: tuple[int, int] = (2, 7)
+    """Imagined horizon H, drawn uniformly in [low, high] per step (the paper's)."""
+    grad_clip: float = 1.0
+    """Gradient-norm clip of the actor steps."""
+    buffer_size: int = 50_000
+    """Stored (state, position) pairs, the newest kept."""
+    flatten_dm_fraction: float = 0.8
+    """Dynamic envs: flat DM at reset for this fraction of the episodes (or of the time limit),
+    then each episode continues where the last ended (the paper's schedule)."""
+    seed: int = 0
+    """Seed of the actor's initialisation, the minibatches and the env resets."""
+
+    def __post_init__(self):
+        lo, hi = self.horizon
+        if not 1 <= lo <= hi:
+            raise ValueError(f"horizon must be (low, high) with 1 <= low <= high, got {self.horizon}")
+        if self.policy_iterations < 0 or self.batch_size < 1 or self.buffer_size < 1:
+            raise ValueError("policy_iterations >= 0, batch_size >= 1 and buffer_size >= 1 expected")
+        if not self.lr > 0 or not self.lr_final > 0 or not self.grad_clip > 0:
+            raise ValueError("lr, lr_final and grad_clip must be > 0")
+        if not 0.0 <= self.flatten_dm_fraction <= 1.0:
+            raise ValueError("flatten_dm_fraction must be in [0, 1]")
+
+
 def resolve_device(device: str) -> str:
     """Turn "auto" into "cuda" when available, else "cpu"."""
     import torch
@@ -384,9 +425,9 @@ def resolve_device(device: str) -> str:
     return device
 
 
-def _parse_field_docs() -> dict[str, str]:
+def _parse_field_docs(cls: type | None = None) -> dict[str, str]:
     try:
-        src = textwrap.dedent(inspect.getsource(PO4NCPAConfig))
+        src = textwrap.dedent(inspect.getsource(cls or PO4NCPAConfig))
     except (OSError, TypeError):  # pragma: no cover - source not available (frozen app)
         return {}
     body = ast.parse(src).body[0].body  # type: ignore[attr-defined]
@@ -399,3 +440,5 @@ def _parse_field_docs() -> dict[str, str]:
 
 
 _FIELD_DOCS = _parse_field_docs()
+LATENT_FIELD_DOCS = _parse_field_docs(LatentPolicyConfig)
+"""Field name -> docstring of :class:`LatentPolicyConfig` (the ``po4ncpa train-latent`` help)."""

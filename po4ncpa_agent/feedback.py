@@ -127,6 +127,7 @@ class TrackedStateFeedback:
         self._keep = max(self.frames_per_fit, self.twin_frames, self.probe_steps + 1)
         self._started = False
         self._state: torch.Tensor | None = None
+        self.reset()
 
     @classmethod
     def load(cls, path: str | Path, env: Any = None, **kwargs: Any) -> "TrackedStateFeedback":
@@ -176,11 +177,22 @@ class TrackedStateFeedback:
             action = self.probe_std * torch.randn(self.action_dim, generator=self._probes)
         else:
             sign = 1.0 if self._step % 2 else -1.0
-            action = -self.gain * self._state[: self.action_dim] + sign * self.dither * self._dithered
+            action = self._command(self._state, self._position) + sign * self.dither * self._dithered
         action = action.clamp(-1.0, 1.0)
         self._position = (self._position + action).clamp(-1.0, 1.0)  # the env's DM clip
         self._step += 1
         return action.numpy().astype(np.float32), state
+
+    @property
+    def frame_position(self) -> torch.Tensor | None:
+        """The DM position (action units, as the controller books it) at the newest frame, the
+        one :attr:`state` describes (None before the first frame)."""
+        return self._positions[-1].clone() if self._positions else None
+
+    def _command(self, state: torch.Tensor, position: torch.Tensor) -> torch.Tensor:
+        """The correction for a tracked state at a DM position (the dither is added after): the
+        integrator, ``-gain`` times the state's DM-mode part."""
+        return -self.gain * state[: self.action_dim]
 
     def _update_state(self) -> None:
         model = self.model

@@ -1,0 +1,126 @@
+"""po4ncpa_agent.latent_policy: the PO4NCPA policy on the optics model's tracked state, on the real env."""
+
+from __future__ import annotations
+
+import gymnasium as gym
+import numpy as np
+import pytest
+import torch
+
+import ncpa_gym  # noqa: F401
+from baselines.references import make_agent
+from benchmarks.agents import parse_agent_specs
+from po4ncpa_agent import LatentPolicyAgent, LatentPolicyConfig
+from po4ncpa_agent.cli import main as po4ncpa_main
+from po4ncpa_agent.latent_policy import LatentActor, imagined_return
+from po4ncpa_agent.optics_model import OpticsDynamics
+
+torch.set_num_threads(1)
+
+
+@pytest.fixture(scope="module")
+def env():
+    return gym.make("NCPA-DynamicSI-v0", max_episode_steps=10)
+
+
+@pytest.fixture(scope="module")
+def model(env):
+    return OpticsDynamics.from_env(env, extra_modes=10)
+
+
+def test_an_untrained_actor_commands_nothing(model):
+    actor = LatentActor(model.n_modal, model.n_commands, hidden=16)
+    z = torch.randn(4, model.n_modal)
+    assert torch.equal(actor(z, torch.zeros(4, model.n_commands)), torch.zeros(4, model.n_commands))
+
+
+def test_the_imagined_step_is_the_env_clip_and_the_models_image(model, env):
+    """One imagined step of an actor commanding -z: the DM modes of the state are removed (up to the
+    clip), and the return is the env's reward of the model's image of the moved state."""
+    class Integrator(torch.nn.Module):
+        n_modal, n_commands = model.n_modal, model.n_commands
+
+        def forward(self, z, d):
+            return -z[:, : model.n_commands]
+
+    z = torch.cat([0.1 * torch.randn(3, model.n_commands), torch.randn(3, model.n_extra)], 1)
+    z[0, 0] = 1.5  # beyond the stroke: the action is clipped to -1, the state keeps 0.5
+    ret = imagined_return(model, Integrator(), z, torch.zeros(3, model.n_commands), 1,
+                          env.unwrapped.reward_fn)
+    moved = z.clone()
+    moved[:, : model.n_commands] = 0
+    moved[0, 0] = 0.5
+    torch.testing.assert_close(ret, env.unwrapped.reward_fn(model.render(moved)))
+
+
+def test_actor_steps_approach_the_integrators_return(env, model):
+    """Adam steps through the optics model alone take an actor from zero to more than half-way to
+    the return of the exact correction -z of held-out states (seeded; measured 73 %)."""
+    agent = LatentPolicyAgent(env, LatentPolicyConfig(hidden=16, batch_size=64, lr=3e-3), model=model)
+    g = torch.Generator().manual_seed(0)
+    z = torch.cat([0.1 * torch.randn(600, model.n_commands, generator=g),
+                   0.3 * torch.randn(600, model.n_extra, generator=g)], 1)
+    agent._states, agent._positions = z[100:], torch.zeros(500, model.n_commands)
+    held, d = z[:100], torch.zeros(100, model.n_commands)
+    reward_fn = env.unwrapped.reward_fn
+    corrected = held.clone()
+    corrected[:, : model.n_commands] = 0
+    with torch.no_grad():
+        before = imagined_return(model, agent.actor, held, d, 2, reward_fn).mean()
+        best = 2 * reward_fn(model.render(corrected)).mean()
+    agent.train_actor(120)
+    with torch.no_grad():
+        after = imagined_return(model, agent.actor, held, d, 2, reward_fn).mean()
+    assert (after - before) / (best - before) > 0.5
+
+
+def test_learn_follows_the_continuing_schedule_and_round_trips(env, model, tmp_path):
+    """4 episodes at flatten_dm_fraction 0.5: two from a flat DM, then two that continue; the
+    tracked states after the probes are stored; save / load gives the same commands."""
+    cfg = LatentPolicyConfig(hidden=16, batch_size=16, policy_iterations=2, flatten_dm_fraction=0.5)
+    agent = LatentPolicyAgent(env, cfg, model=model, tensorboard_log=tmp_path / "tb")
+    agent.learn(4, progress_bar=False, checkpoint_path=tmp_path / "a.pt", checkpoint_every=2)
+    assert [h["flatten_dm"] for h in agent.history] == [1.0, 1.0, 0.0, 0.0]
+    assert agent.num_timesteps == 40 and len(agent._states) == 2 * 4 + 2 * 10
+    assert all(0.5 < h["strehl_last"] <= 1.0 for h in agent.history)
+    loaded = LatentPolicyAgent.load(tmp_path / "a.pt")
+    assert loaded.num_episodes == 4 and loaded.env_id == "NCPA-DynamicSI-v0"
+    obs, _ = env.reset(seed=5)
+    for _ in range(8):
+        a, _ = agent.predict(obs)
+        b, _ = loaded.predict(obs)
+        np.testing.assert_array_equal(a, b)
+        obs, *_ = env.step(a)
+
+
+def test_the_cli_the_spec_and_the_learning_curve(tmp_path):
+    """``po4ncpa train-latent`` on static PC writes a checkpoint that the agent spec loads and
+    ``po4ncpa plot`` draws (its history has PO4NCPA's keys, the coronagraphic light included)."""
+    path = tmp_path / "cli.pt"
+    assert po4ncpa_main(["train-latent", "--env", "NCPA-StaticPC-v0", "--env-kwargs",
+                         '{"max_episode_steps": 8}', "--episodes", "1", "--hidden", "8",
+                         "--policy-iterations", "1", "--checkpoint", str(path), "--no-progress",
+                         "--threads", "1"]) == 0
+    assert parse_agent_specs(f"po4ncpa-latent:{path}") == [f"po4ncpalatent:{path}"]
+    agent = make_agent(f"po4ncpalatent:{path}")
+    assert isinstance(agent, LatentPolicyAgent) and agent.action_dim == 55
+    assert agent.env_id == "NCPA-StaticPC-v0" and agent.image_shape == (33, 33)
+    assert agent.figure_key == "coronagraphic_light_last"
+    assert 0 < agent.history[0]["coronagraphic_light_last"] < 1
+    assert po4ncpa_main(["plot", "--checkpoint", str(path), "--out", str(tmp_path / "c.png")]) == 0
+    assert (tmp_path / "c.png").stat().st_size > 10_000
+
+
+def test_bad_input_is_refused(env, model, tmp_path):
+    with pytest.raises(ValueError, match="horizon"):
+        LatentPolicyConfig(horizon=(3, 2))
+    with pytest.raises(ValueError, match="lr"):
+        LatentPolicyConfig(lr_final=0.0)
+    with pytest.raises(ValueError, match="env or a model"):
+        LatentPolicyAgent()
+    torch.save({"format": "something else"}, tmp_path / "x.pt")
+    with pytest.raises(ValueError, match="not a latent-policy checkpoint"):
+        LatentPolicyAgent.load(tmp_path / "x.pt")
+    with pytest.raises(SystemExit, match="no such file"):
+        po4ncpa_main(["train-latent", "--env", "NCPA-StaticSI-v0", "--model", str(tmp_path / "no.pt"),
+                      "--checkpoint", str(tmp_path / "y.pt")])
