@@ -15,7 +15,8 @@ from typing import Any, Optional, Sequence
 
 from benchmarks.cli_common import CLIError, _display_path, _first_line, _log
 
-__all__ = ["DATA_DIR", "REFERENCE_SPECS", "AGENT_SPECS_HELP", "shipped_checkpoint", "default_agents",
+__all__ = ["DATA_DIR", "REFERENCE_SPECS", "AGENT_SPECS_HELP", "shipped_checkpoint",
+           "shipped_latent_checkpoint", "default_agents",
            "parse_agent_specs", "agent_labels", "build_agent"]
 
 DATA_DIR = Path(__file__).resolve().parent / "data"
@@ -26,14 +27,22 @@ CLASSICAL_BY_FOCAL = {"SI": "fast-and-furious", "PC": "efc", "VVC": "efc"}
 AGENT_SPECS_HELP = ", ".join(REFERENCE_SPECS) + ", fast-and-furious, efc, optics-feedback, po4ncpa:PATH, po4ncpa-feedback:PATH, po4ncpa-latent:PATH, ppo:PATH, sac:PATH, td3:PATH, a2c:PATH, ddpg:PATH"
 
 
-def shipped_checkpoint(env_id: str) -> Optional[Path]:
+def shipped_checkpoint(env_id: str, prefix: str = "po4ncpa") -> Optional[Path]:
     """The PO4NCPA checkpoint shipped for ``env_id`` (``benchmarks/data/po4ncpa_static_si.pt`` for
-    NCPA-StaticSI-v0, ...), or None when the file is not there."""
+    NCPA-StaticSI-v0, ...; ``prefix`` is the file name's start), or None when the file is not
+    there."""
     m = re.fullmatch(r"NCPA-(Static|Dynamic)(SI|PC|VVC)-v\d+", env_id)
     if not m:
         return None
-    path = DATA_DIR / f"po4ncpa_{m.group(1).lower()}_{m.group(2).lower()}.pt"
+    path = DATA_DIR / f"{prefix}_{m.group(1).lower()}_{m.group(2).lower()}.pt"
     return path if path.is_file() else None
+
+
+def shipped_latent_checkpoint(env_id: str) -> Optional[Path]:
+    """The latent-state PO4NCPA checkpoint (beyond the paper, ``po4ncpa train-latent``) shipped for
+    ``env_id`` (``benchmarks/data/po4ncpa_latent_dynamic_si.pt`` for NCPA-DynamicSI-v0, ...), or
+    None."""
+    return shipped_checkpoint(env_id, "po4ncpa_latent")
 
 
 #: the r0 at which the sweep's "transfer" policy was trained (paper Sect. 5.5: the 20 m policy
@@ -65,7 +74,9 @@ def default_agents(env_id: str, po4ncpa: Optional[str] = None, shipped: bool = T
     """The references, the classical controller of the env's focal plane (``fast-and-furious`` on
     SI, ``efc`` on PC and VVC), plus ``po4ncpa:PATH`` (given, else the shipped checkpoint of
     ``env_id`` if any and ``shipped``: an experiment that changes the env's physics, such as the
-    r0 sweep's kept tip/tilt, passes False, as the shipped policies were trained on the defaults)."""
+    r0 sweep's kept tip/tilt, passes False, as the shipped policies were trained on the defaults)
+    and, with ``shipped``, ``po4ncpa-latent:PATH``, the latent-state policy shipped for
+    ``env_id`` if any (beyond the paper)."""
     specs = list(REFERENCE_SPECS)
     m = re.fullmatch(r"NCPA-(?:Static|Dynamic)(SI|PC|VVC)-v\d+", env_id)
     if m:
@@ -73,6 +84,9 @@ def default_agents(env_id: str, po4ncpa: Optional[str] = None, shipped: bool = T
     ckpt = po4ncpa if po4ncpa else (shipped_checkpoint(env_id) if shipped else None)
     if ckpt:
         specs.append(f"po4ncpa:{_display_path(ckpt)}")
+    latent = shipped_latent_checkpoint(env_id) if shipped else None
+    if latent:
+        specs.append(f"po4ncpa-latent:{_display_path(latent)}")
     return specs
 
 def parse_agent_specs(text: str | Sequence[str]) -> list[str]:

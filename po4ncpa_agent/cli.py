@@ -162,8 +162,8 @@ def build_parser() -> argparse.ArgumentParser:
     lt.add_argument("--logdir", help="TensorBoard log directory")
     lt.add_argument("--threads", type=int, default=None, help="torch threads")
     lt.add_argument("--no-progress", action="store_true", help="no progress bar")
-    for f in dataclasses.fields(LatentPolicyConfig):  # its numeric options, annotations as text
-        typ = {"int": int, "float": float}.get(f.type)
+    for f in dataclasses.fields(LatentPolicyConfig):  # its scalar options, annotations as text
+        typ = {"int": int, "float": float, "str": str}.get(f.type)
         if typ is not None:
             lt.add_argument("--" + f.name.replace("_", "-"), type=typ, default=None,
                             dest=f"latent_{f.name}", help=LATENT_FIELD_DOCS.get(f.name))

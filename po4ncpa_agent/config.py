@@ -379,6 +379,9 @@ class LatentPolicyConfig:
 
     hidden: int = 256
     """Width of the actor's hidden layer (beside its linear part)."""
+    actor_inputs: str = "all"
+    """The state the actor sees: ``"all"`` (every modal coefficient, the extra modes beyond the
+    DM's included) or ``"dm"`` (the DM modes' part only), beside the DM position."""
     lr: float = 1e-3
     """Adam learning rate of the actor at the start."""
     lr_final: float = 1e-5
@@ -412,6 +415,8 @@ class LatentPolicyConfig:
             raise ValueError("lr, lr_final and grad_clip must be > 0")
         if not 0.0 <= self.flatten_dm_fraction <= 1.0:
             raise ValueError("flatten_dm_fraction must be in [0, 1]")
+        if self.actor_inputs not in ("all", "dm"):
+            raise ValueError(f"actor_inputs must be 'all' or 'dm', got {self.actor_inputs!r}")
 
 
 def resolve_device(device: str) -> str:

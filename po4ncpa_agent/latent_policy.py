@@ -44,15 +44,20 @@ FORMAT = "po4ncpa-latent-1"
 
 class LatentActor(nn.Module):
     """Command ``a = W s + MLP(s)`` of a latent state ``s = (z, d)``: the model's modal state z
-    (DM modes, then the extra ones) and the DM position d (action units). Both output layers start
-    at zero, so an untrained actor commands nothing."""
+    (DM modes, then the extra ones; with ``inputs="dm"`` the DM modes only) and the DM position d
+    (action units). Both output layers start at zero, so an untrained actor commands nothing."""
 
-    def __init__(self, n_modal: int, n_commands: int, hidden: int = 256):
+    INPUTS = ("all", "dm")
+
+    def __init__(self, n_modal: int, n_commands: int, hidden: int = 256, inputs: str = "all"):
         super().__init__()
         if hidden < 1:
             raise ValueError("hidden must be >= 1")
+        if inputs not in self.INPUTS:
+            raise ValueError(f"inputs must be one of {self.INPUTS}, got {inputs!r}")
         self.n_modal, self.n_commands, self.hidden = int(n_modal), int(n_commands), int(hidden)
-        n_in = self.n_modal + self.n_commands
+        self.inputs = inputs
+        n_in = (self.n_modal if inputs == "all" else self.n_commands) + self.n_commands
         self.linear = nn.Linear(n_in, n_commands)
         self.mlp = nn.Sequential(nn.Linear(n_in, hidden), nn.Tanh(), nn.Linear(hidden, n_commands))
         for layer in (self.linear, self.mlp[-1]):
@@ -60,7 +65,7 @@ class LatentActor(nn.Module):
             nn.init.zeros_(layer.bias)
 
     def forward(self, z: torch.Tensor, position: torch.Tensor) -> torch.Tensor:
-        s = torch.cat([z, position], dim=-1)
+        s = torch.cat([z if self.inputs == "all" else z[..., : self.n_commands], position], dim=-1)
         return self.linear(s) + self.mlp(s)
 
 
@@ -128,7 +133,8 @@ class LatentPolicyAgent:
         for p in self.model.parameters():
             p.requires_grad_(False)
         torch.manual_seed(self.config.seed)
-        self.actor = LatentActor(model.n_modal, model.n_commands, self.config.hidden)
+        self.actor = LatentActor(model.n_modal, model.n_commands, self.config.hidden,
+                                 self.config.actor_inputs)
         self.controller_kwargs = dict(controller_kwargs or {})
         self.controller = LatentPolicyController(self.model, self.actor, **self.controller_kwargs)
         self.action_dim = model.n_commands

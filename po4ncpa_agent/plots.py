@@ -43,21 +43,26 @@ def plot_learning_curve(history: Sequence[dict[str, Any]], path: str | Path, *,
         wall, wall_label = train_s / 60.0, "training wall time [min]"
     light = np.array([h.get("coronagraphic_light_last", np.nan) for h in history], float)
     has_light = bool(np.isfinite(light).any())
-    fig, axes = plt.subplots(3 if has_light else 2, 1, figsize=(8, 9.0 if has_light else 6.5),
+    # a history may hold the coronagraphic light alone: then no Strehl panel
+    has_strehl = bool(np.isfinite(strehl).any()) or not has_light
+    panels = 1 + has_strehl + has_light
+    fig, axes = plt.subplots(panels, 1, figsize=(8, 2.5 + 2.0 * panels + (panels == 3) * 0.5),
                              sharex=True)
-    ax1, ax2 = axes[0], axes[1]
+    ax1 = axes[0]
+    ax2 = axes[1] if has_strehl else None
     ax1.plot(ep, -reward, color="lightsteelblue", lw=0.6, label="raw")
     ax1.plot(ep, _smooth(-reward, smooth), color="navy", lw=1.5, label=f"moving average ({smooth})")
     ax1.set_yscale("log")
     ax1.set_ylabel("negative episode reward")
-    ax2.plot(ep, 100 * strehl, color="lightsteelblue", lw=0.6)
-    ax2.plot(ep, 100 * _smooth(strehl, smooth), color="navy", lw=1.5,
-             label="training episodes, last step")
     colors = ["tab:red", "tab:green", "tab:orange", "tab:purple"]
-    for (name, value), c in zip((references or {}).items(), colors):
-        ax2.axhline(100 * value, color=c, ls="--", lw=1, label=f"{name}: {100 * value:.2f} %")
+    if has_strehl:
+        ax2.plot(ep, 100 * strehl, color="lightsteelblue", lw=0.6)
+        ax2.plot(ep, 100 * _smooth(strehl, smooth), color="navy", lw=1.5,
+                 label="training episodes, last step")
+        for (name, value), c in zip((references or {}).items(), colors):
+            ax2.axhline(100 * value, color=c, ls="--", lw=1, label=f"{name}: {100 * value:.2f} %")
     if has_light:
-        ax3 = axes[2]
+        ax3 = axes[-1]
         ax3.plot(ep, 100 * light, color="lightsteelblue", lw=0.6)
         ax3.plot(ep, 100 * _smooth(light, smooth), color="navy", lw=1.5,
                  label="training episodes, last step")
@@ -78,11 +83,12 @@ def plot_learning_curve(history: Sequence[dict[str, Any]], path: str | Path, *,
             ax.axvline(switch, color="tab:brown", ls=":", lw=1)
         ax1.text(switch, ax1.get_ylim()[1], " continuing episodes", va="top", fontsize=8,
                  color="tab:brown")
-    lo = np.nanpercentile(100 * strehl[warm == 0], 1) if (warm == 0).any() else 90
-    ax2.set_ylim(max(min(lo, 95.0) - 0.5, 0), 100)
+    if has_strehl:
+        lo = np.nanpercentile(100 * strehl[warm == 0], 1) if (warm == 0).any() else 90
+        ax2.set_ylim(max(min(lo, 95.0) - 0.5, 0), 100)
+        ax2.set_ylabel("Strehl ratio [%]")
+        ax2.legend(fontsize=8, loc="lower right")
     axes[-1].set_xlabel("training episode")
-    ax2.set_ylabel("Strehl ratio [%]")
-    ax2.legend(fontsize=8, loc="lower right")
     ax1.legend(fontsize=8, loc="upper right")
     if len(wall) and wall[-1] > 0:
         sec = ax1.secondary_xaxis("top", functions=(

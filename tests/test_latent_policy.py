@@ -34,6 +34,18 @@ def test_an_untrained_actor_commands_nothing(model):
     assert torch.equal(actor(z, torch.zeros(4, model.n_commands)), torch.zeros(4, model.n_commands))
 
 
+def test_a_dm_input_actor_ignores_the_extra_modes(model):
+    actor = LatentActor(model.n_modal, model.n_commands, hidden=8, inputs="dm")
+    torch.nn.init.normal_(actor.linear.weight)
+    z, d = torch.randn(3, model.n_modal), torch.zeros(3, model.n_commands)
+    moved = z.clone()
+    moved[:, model.n_commands:] += 1.0
+    torch.testing.assert_close(actor(z, d), actor(moved, d))
+    assert not torch.equal(actor(z, d), actor(2 * z, d))
+    with pytest.raises(ValueError, match="inputs"):
+        LatentActor(model.n_modal, model.n_commands, inputs="images")
+
+
 def test_the_imagined_step_is_the_env_clip_and_the_models_image(model, env):
     """One imagined step of an actor commanding -z: the DM modes of the state are removed (up to the
     clip), and the return is the env's reward of the model's image of the moved state."""
@@ -116,6 +128,8 @@ def test_bad_input_is_refused(env, model, tmp_path):
         LatentPolicyConfig(horizon=(3, 2))
     with pytest.raises(ValueError, match="lr"):
         LatentPolicyConfig(lr_final=0.0)
+    with pytest.raises(ValueError, match="actor_inputs"):
+        LatentPolicyConfig(actor_inputs="pixels")
     with pytest.raises(ValueError, match="env or a model"):
         LatentPolicyAgent()
     torch.save({"format": "something else"}, tmp_path / "x.pt")

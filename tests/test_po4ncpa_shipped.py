@@ -59,3 +59,38 @@ def test_shipped_r0_sweep_checkpoint(r0):
     # 95 m is the registered default; the others were trained with r0 given
     kwargs = {"remove_tip_tilt": False} if r0 == 95.0 else {"remove_tip_tilt": False, "r0": r0}
     _check_small_and_continuing(path, "NCPA-DynamicSI-v0", kwargs)
+
+
+#: the latent-state policies shipped beside them (beyond the paper, ``po4ncpa train-latent``)
+SHIPPED_LATENT = {"NCPA-DynamicSI-v0": "po4ncpa_latent_dynamic_si.pt",
+                  "NCPA-StaticPC-v0": "po4ncpa_latent_static_pc.pt",
+                  "NCPA-DynamicPC-v0": "po4ncpa_latent_dynamic_pc.pt"}
+
+
+@pytest.mark.parametrize("env_id", sorted(SHIPPED_LATENT))
+def test_shipped_latent_checkpoint(env_id):
+    """Small, picked by default, trained on its env (dynamic: flat resets for the first 80 % of
+    the training time, then continuing episodes), and it acts in the env."""
+    from benchmarks.agents import shipped_latent_checkpoint
+    from po4ncpa_agent import LatentPolicyAgent
+
+    path = DATA_DIR / SHIPPED_LATENT[env_id]
+    assert shipped_latent_checkpoint(env_id) == path and path.stat().st_size < 5e6
+    assert any(spec.startswith("po4ncpa-latent:") and spec.endswith(SHIPPED_LATENT[env_id])
+               for spec in default_agents(env_id))
+    agent = LatentPolicyAgent.load(path)
+    assert agent.env_id == env_id
+    flat = np.array([h["flatten_dm"] for h in agent.history])
+    if "Dynamic" in env_id:
+        seconds = np.array([h["train_seconds"] for h in agent.history])
+        switch = int(np.argmax(flat == 0))
+        assert flat[0] == 1 and switch > 0 and not flat[switch:].any()
+        assert abs(seconds[switch - 1] - 0.8 * seconds[-1]) < 60.0
+    else:
+        assert flat.all()
+    env = gym.make(env_id)
+    obs, _ = env.reset(seed=0)
+    for _ in range(8):  # past the probes: the actor's commands
+        action, _ = agent.predict(obs)
+        assert env.action_space.contains(action)
+        obs, *_ = env.step(action)
