@@ -50,7 +50,7 @@ import torch
 
 from .optics_model import OpticsDynamics
 
-__all__ = ["DEFAULTS", "TrackedStateFeedback", "from_calibration"]
+__all__ = ["DEFAULTS", "TrackedStateFeedback", "calibration_model", "from_calibration"]
 
 DEFAULTS = {"none": {"gain": 1.0, "dither": 0.06, "extra_modes": 100},
             "perfect": {"gain": 1.0, "dither": 0.08, "extra_modes": 50}}
@@ -225,9 +225,15 @@ def from_calibration(env: Any, extra_modes: int | None = None, **kwargs: Any
     pupil, DM mode maps and stroke, focal sampling, ``extra_modes`` Zernike modes beyond the DM's;
     nothing learnt, never the aberration), for an env no PO4NCPA checkpoint was trained on: agent
     spec ``optics-feedback``. ``extra_modes`` None: ``DEFAULTS`` of the env's focal plane."""
+    return TrackedStateFeedback(calibration_model(env, extra_modes), **kwargs)
+
+
+def calibration_model(env: Any, extra_modes: int | None = None) -> OpticsDynamics:
+    """``OpticsDynamics.from_env`` with ``extra_modes`` from ``DEFAULTS`` of the env's focal plane
+    when None."""
     core = getattr(env.unwrapped, "core", None)
     if core is None:
         raise ValueError("the optics model needs an ncpa_gym env (env.unwrapped.core)")
     if extra_modes is None:
         extra_modes = DEFAULTS["perfect" if core.optics.focal_type == "PC" else "none"]["extra_modes"]
-    return TrackedStateFeedback(OpticsDynamics.from_env(env, extra_modes=extra_modes), **kwargs)
+    return OpticsDynamics.from_env(env, extra_modes=extra_modes)

@@ -33,7 +33,7 @@ import torch
 from torch import nn
 
 from .config import LatentPolicyConfig
-from .feedback import DEFAULTS, TrackedStateFeedback
+from .feedback import TrackedStateFeedback, calibration_model
 from .optics_model import OpticsDynamics
 
 __all__ = ["LatentActor", "LatentPolicyConfig", "LatentPolicyController", "LatentPolicyAgent",
@@ -124,11 +124,7 @@ class LatentPolicyAgent:
         if model is None:
             if env is None:
                 raise ValueError("LatentPolicyAgent needs an env or a model")
-            core = getattr(env.unwrapped, "core", None)
-            if core is None:
-                raise ValueError("the optics model needs an ncpa_gym env (env.unwrapped.core)")
-            kind = "perfect" if core.optics.focal_type == "PC" else "none"
-            model = OpticsDynamics.from_env(env, extra_modes=DEFAULTS[kind]["extra_modes"])
+            model = calibration_model(env)
         self.model = model.eval()
         for p in self.model.parameters():
             p.requires_grad_(False)
