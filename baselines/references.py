@@ -161,6 +161,8 @@ CLASSICAL: dict[str, str] = {
     "efc": "baselines.efc:EFC",
     # beyond the paper: the optics model of the env's calibration with state feedback (SI, PC)
     "optics-feedback": "po4ncpa_agent.feedback:from_calibration",
+    # beyond the paper: the same, with the frozen-flow forecast at the env's configured wind
+    "optics-feedback-forecast": "po4ncpa_agent.feedback:forecast_from_calibration",
 }
 
 

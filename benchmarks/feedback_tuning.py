@@ -3,6 +3,7 @@
     python -m benchmarks.feedback_tuning --steps 1000 --grid gain=0.5,0.7 --grid dither=0,0.1
     python -m benchmarks.feedback_tuning --calibration --env NCPA-DynamicPC-v0 --steps 300 \\
         --grid dither=0.05,0.1
+    python -m benchmarks.feedback_tuning --calibration --forecast --steps 300 --grid dither=0.04,0.06
 
 One episode per setting on the same screen (``--seed``), from a flat DM; prints the mean and
 median of the env's figure over steps ``--discard``.. (Strehl on SI, coronagraphic light on PC),
@@ -111,6 +112,9 @@ def main(argv: list[str] | None = None) -> int:
                         help=f"a setting and its values (repeatable): {', '.join(SETTINGS)}")
     parser.add_argument("--true-state", action="store_true",
                         help="the true state in place of the estimate: the control law's limit")
+    parser.add_argument("--forecast", action="store_true",
+                        help="the frozen-flow forecast at the env's configured wind (beyond the "
+                             "paper; po4ncpa_agent.frozen_flow)")
     parser.add_argument("--threads", type=int, default=1)
     args = parser.parse_args(argv)
     if not 0 <= args.discard < args.steps:
@@ -148,8 +152,15 @@ def main(argv: list[str] | None = None) -> int:
     print("| " + " | ".join(names + [f"{metric} mean (%)", "median (%)", "error even (rad^2)",
                                      "error odd (rad^2)", "wall (s)"]) + " |")
     print("|" + "---:|" * (len(names) + 5))
+    if args.forecast:
+        from po4ncpa_agent.frozen_flow import env_wind
+
+        print(f"The frozen-flow forecast at the env's wind, {env_wind(env)[0]:.3f} pixels per "
+              "frame (--forecast).\n")
     for values in itertools.product(*grid.values()) if grid else [()]:
         settings = dict(zip(names, values))
+        if args.forecast:
+            settings["forecast_wind"] = env_wind(env)
         controller = (from_calibration(env, **settings) if model is None
                       else TrackedStateFeedback(model, **settings))
         truth = StateTruth(controller.model, env)

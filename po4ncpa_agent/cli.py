@@ -153,6 +153,9 @@ def build_parser() -> argparse.ArgumentParser:
     lt.add_argument("--model", default="calibration", metavar="calibration|PATH",
                     help="the optics model: the env's calibration (default) or a PO4NCPA "
                          "checkpoint's")
+    lt.add_argument("--forecast", action="store_true",
+                    help="track and correct with the frozen-flow forecast at the env's "
+                         "configured wind (po4ncpa_agent.frozen_flow; beyond the paper)")
     lt.add_argument("--episodes", type=int, default=1_000_000, help="training episodes")
     lt.add_argument("--time-limit", type=float, default=None, metavar="MINUTES",
                     help="stop after this much training time (schedule and lr decay follow it)")
@@ -302,8 +305,13 @@ def cmd_train_latent(args: argparse.Namespace) -> int:
             raise SystemExit(f"po4ncpa train-latent: --model {args.model}: no such file")
         from .agent import PO4NCPA
         model = PO4NCPA.load(args.model, verbose=0).dynamics
+    controller_kwargs = {}
+    if args.forecast:
+        from .frozen_flow import env_wind
+        controller_kwargs["forecast_wind"] = env_wind(env)
     try:
-        agent = LatentPolicyAgent(env, cfg, model=model, tensorboard_log=args.logdir)
+        agent = LatentPolicyAgent(env, cfg, model=model, controller_kwargs=controller_kwargs,
+                                  tensorboard_log=args.logdir)
     except ValueError as exc:
         raise SystemExit(f"po4ncpa train-latent: {exc}")
     t0 = time.perf_counter()

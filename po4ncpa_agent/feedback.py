@@ -38,6 +38,14 @@ modes take the odd modes' error from 0.0007 to 0.0003 (99.19 %); a smaller error
 99.53 %). ``from_calibration`` builds its model with 100 extra modes on SI; a checkpoint's model
 keeps the extra modes it was trained with (the shipped dynamic-SI one: 50, 99.16 % over the same
 1000 steps, 99.02 / 99.09 % over 5000).
+
+Beyond that, ``forecast_wind`` moves the tracked aberration between frames by the frozen-flow
+forecast of :mod:`.frozen_flow`: the fit's older frames and its prior sit where the screen was,
+not where it is, and the command corrects the next frame's forecast. Holding the aberration from
+frame to frame was the estimate's bias above: with the forecast at the env's wind the even and
+odd errors fall to 0.0002 / 0.0001 rad^2 (300 steps of dynamic SI, seed 0) and the mean Strehl
+over 5000 steps rises from 99.28 to 99.45 / 99.47 % (seeds 0 / 1; fitting + delay 99.53 %), the
+median to fitting + delay's (``docs/reproduction.md``, section 3).
 """
 
 from __future__ import annotations
@@ -48,9 +56,11 @@ from typing import Any, Mapping
 import numpy as np
 import torch
 
+from .frozen_flow import FrozenFlowForecast, env_wind
 from .optics_model import OpticsDynamics
 
-__all__ = ["DEFAULTS", "TrackedStateFeedback", "calibration_model", "from_calibration"]
+__all__ = ["DEFAULTS", "TrackedStateFeedback", "calibration_model", "forecast_from_calibration",
+           "from_calibration"]
 
 DEFAULTS = {"none": {"gain": 1.0, "dither": 0.06, "extra_modes": 100},
             "perfect": {"gain": 1.0, "dither": 0.08, "extra_modes": 50}}
@@ -82,6 +92,12 @@ class TrackedStateFeedback:
             negates; behind the perfect coronagraph: every mode), alternating frame by frame
             (None: ``DEFAULTS``).
         seed: seed of the probes (the same probes at every episode start).
+        forecast_wind: beyond the paper: None, or the wind (x, y, pupil pixels per frame) of a
+            frozen-flow forecast of the aberration (:class:`~.frozen_flow.FrozenFlowForecast`;
+            :func:`~.frozen_flow.env_wind` reads an env's): the tracked fit and its prior then
+            move the aberration between frames, and the command corrects the forecast of the
+            next frame instead of the last frame's estimate. None holds the aberration from
+            frame to frame (the design without a forecast).
     """
 
     name = "po4ncpa-feedback"
@@ -89,7 +105,8 @@ class TrackedStateFeedback:
     def __init__(self, model: OpticsDynamics, gain: float | None = None,
                  prior_weight: float = 0.003, frames_per_fit: int = 2, twin_frames: int = 4,
                  iterations: int = 6, probe_steps: int = 6, probe_std: float = 0.1,
-                 dither: float | None = None, seed: int = 0):
+                 dither: float | None = None, seed: int = 0,
+                 forecast_wind: tuple[float, float] | None = None):
         if not isinstance(model, OpticsDynamics) or model.zonal_iterations:
             raise ValueError("TrackedStateFeedback needs the modal optics model "
                              "(dynamics_model='optics', no zonal stage)")
@@ -107,6 +124,15 @@ class TrackedStateFeedback:
                              "diversity)")
         if not 0 <= dither < 1:
             raise ValueError(f"dither must be in [0, 1), got {dither}")
+        if forecast_wind is not None:
+            try:
+                wind = np.asarray(forecast_wind, dtype=np.float64)
+            except (TypeError, ValueError):
+                wind = np.array([np.nan])
+            if wind.shape != (2,) or not np.isfinite(wind).all():
+                raise ValueError(f"forecast_wind must be None or (x, y) pixels per frame, got "
+                                 f"{forecast_wind!r}")
+            forecast_wind = (float(wind[0]), float(wind[1]))
         self.model = model.eval()
         self.gain, self.prior_weight = float(gain), float(prior_weight)
         self.frames_per_fit, self.twin_frames = int(frames_per_fit), int(twin_frames)
@@ -125,6 +151,9 @@ class TrackedStateFeedback:
             self._starts = [eye, self._twin]
             self._dithered = (torch.diagonal(self._twin)[: self.action_dim] < 0).float()
         self._keep = max(self.frames_per_fit, self.twin_frames, self.probe_steps + 1)
+        self.forecast_wind = forecast_wind
+        self._transition = (None if forecast_wind is None
+                            else FrozenFlowForecast.for_model(model).transition(forecast_wind))
         self._started = False
         self._state: torch.Tensor | None = None
         self.reset()
@@ -177,11 +206,20 @@ class TrackedStateFeedback:
             action = self.probe_std * torch.randn(self.action_dim, generator=self._probes)
         else:
             sign = 1.0 if self._step % 2 else -1.0
-            action = self._command(self._state, self._position) + sign * self.dither * self._dithered
+            action = self._command(self.command_state, self._position)
+            action = action + sign * self.dither * self._dithered
         action = action.clamp(-1.0, 1.0)
         self._position = (self._position + action).clamp(-1.0, 1.0)  # the env's DM clip
         self._step += 1
         return action.numpy().astype(np.float32), state
+
+    @property
+    def command_state(self) -> torch.Tensor | None:
+        """The state the next command corrects: the tracked state moved one frame ahead by the
+        forecast (the tracked state itself without one; None during the probes)."""
+        if self._state is None:
+            return None
+        return self._state + self._drift(self._positions[-1])
 
     @property
     def frame_position(self) -> torch.Tensor | None:
@@ -190,9 +228,18 @@ class TrackedStateFeedback:
         return self._positions[-1].clone() if self._positions else None
 
     def _command(self, state: torch.Tensor, position: torch.Tensor) -> torch.Tensor:
-        """The correction for a tracked state at a DM position (the dither is added after): the
-        integrator, ``-gain`` times the state's DM-mode part."""
+        """The correction for a state (the tracked one, or its forecast for the next frame) at a
+        DM position (the dither is added after): the integrator, ``-gain`` times the state's
+        DM-mode part."""
         return -self.gain * state[: self.action_dim]
+
+    def _drift(self, position: torch.Tensor) -> torch.Tensor:
+        """The forecast change of the tracked state's aberration over one frame (zero without a
+        forecast), the DM at ``position``."""
+        if self._transition is None:
+            return torch.zeros(self.model.n_modal)
+        aberration = self._state - self.model.pad(position, self.model.n_modal)
+        return aberration @ self._transition - aberration
 
     def _update_state(self) -> None:
         model = self.model
@@ -203,20 +250,24 @@ class TrackedStateFeedback:
         if self._state is None:  # the first fit: every frame since the episode's start
             self._state = model.infer(frames[None], rel[None])[0]
             return
-        prior = self._state + model.pad(positions[-1] - positions[-2], model.n_modal)
+        drift = self._drift(positions[-2])
+        prior = self._state + model.pad(positions[-1] - positions[-2], model.n_modal) + drift
+        # frame j sits at the known DM offset, less the aberration's forecast drift since then
+        age = torch.arange(len(frames) - 1, -1, -1, dtype=rel.dtype)[:, None]
+        offsets = model.pad(rel, model.n_modal) - age * drift
         first = len(frames) - min(self.frames_per_fit, len(frames))
         starts = self._starts if self.twin_frames else self._starts[:1]
-        fit = [model.infer(frames[None, first:], rel[None, first:], iterations=self.iterations,
-                           twin_restart=False, prior=(prior @ m.T)[None],
-                           prior_weight=self.prior_weight)[0] for m in starts]
+        fit = [model.infer(frames[None, first:], offsets[None, first:],
+                           iterations=self.iterations, twin_restart=False,
+                           prior=(prior @ m.T)[None], prior_weight=self.prior_weight)[0]
+               for m in starts]
         if len(fit) == 1:
             self._state = fit[0]
-            return
-        k = len(frames) - min(self.twin_frames, len(frames))
-        offsets = model.pad(rel[k:], model.n_modal)
-        cost = torch.stack([((model.render(z[None] + offsets) - frames[k:]) ** 2).sum()
-                            for z in fit])
-        self._state = fit[int(cost.argmin())]
+        else:
+            k = len(frames) - min(self.twin_frames, len(frames))
+            cost = torch.stack([((model.render(z[None] + offsets[k:]) - frames[k:]) ** 2).sum()
+                                for z in fit])
+            self._state = fit[int(cost.argmin())]
 
 
 def from_calibration(env: Any, extra_modes: int | None = None, **kwargs: Any
@@ -226,6 +277,12 @@ def from_calibration(env: Any, extra_modes: int | None = None, **kwargs: Any
     nothing learnt, never the aberration), for an env no PO4NCPA checkpoint was trained on: agent
     spec ``optics-feedback``. ``extra_modes`` None: ``DEFAULTS`` of the env's focal plane."""
     return TrackedStateFeedback(calibration_model(env, extra_modes), **kwargs)
+
+
+def forecast_from_calibration(env: Any, **kwargs: Any) -> TrackedStateFeedback:
+    """:func:`from_calibration` with the frozen-flow forecast at the env's configured wind
+    (:func:`~.frozen_flow.env_wind`; beyond the paper): agent spec ``optics-feedback-forecast``."""
+    return from_calibration(env, forecast_wind=env_wind(env), **kwargs)
 
 
 def calibration_model(env: Any, extra_modes: int | None = None) -> OpticsDynamics:

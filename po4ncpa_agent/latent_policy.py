@@ -249,8 +249,8 @@ class LatentPolicyAgent:
         done = False
         while not done:
             action, _ = self.controller.predict(self._obs)
-            if self.controller.state is not None:
-                states.append(self.controller.state.clone())
+            if self.controller.state is not None:  # what the actor corrected (forecast or not)
+                states.append(self.controller.command_state)
                 positions.append(self.controller.frame_position)
             self._obs, reward, terminated, truncated, info = self.env.step(action)
             rewards.append(float(reward))

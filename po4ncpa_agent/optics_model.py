@@ -216,8 +216,9 @@ class OpticsDynamics(nn.Module):
 
         ``frames`` (B, J, m, m) are observations; frame j is modelled as the image of
         ``z + offsets[:, j]`` (``offsets`` (B, J, K), in action units: the known command history
-        relative to the state being fitted). Damped Gauss-Newton on the intensity residual
-        (Poisson-like weights) from the modal state ``z0`` (B, K + M; default zero), the damping
+        relative to the state being fitted; (B, J, K + M): offsets of the whole modal state, such
+        as a forecast drift of the aberration between the frames). Damped Gauss-Newton on the
+        intensity residual (Poisson-like weights) from the modal state ``z0`` (B, K + M; default zero), the damping
         adapted per sample; with
         ``twin_restart`` a second fit starts from the twin of the first solution and the lower
         cost wins (the twin is a local minimum whenever the diversity is weak); with
@@ -229,9 +230,10 @@ class OpticsDynamics(nn.Module):
         ``benchmarks/state_fit_quality.py``). It is the prior, not a twin restart, that picks the
         even modes' sign then, so ``twin_restart`` must be False.
         """
-        if frames.dim() != 4 or offsets.dim() != 3 or offsets.shape[:2] != frames.shape[:2]:
-            raise ValueError(f"frames (B, J, m, m) and offsets (B, J, K) expected, got "
-                             f"{tuple(frames.shape)} and {tuple(offsets.shape)}")
+        if frames.dim() != 4 or offsets.dim() != 3 or offsets.shape[:2] != frames.shape[:2] \
+                or offsets.shape[-1] not in (self.n_commands, self.n_modal):
+            raise ValueError(f"frames (B, J, m, m) and offsets (B, J, K) or (B, J, K + M) "
+                             f"expected, got {tuple(frames.shape)} and {tuple(offsets.shape)}")
         if prior is not None:
             if not prior_weight > 0 or twin_restart or z0 is not None:
                 raise ValueError("a prior needs prior_weight > 0, twin_restart=False and no z0 "
@@ -261,7 +263,7 @@ class OpticsDynamics(nn.Module):
         mask = (self.amplitude.detach() > 0).to(z.dtype).flatten()
         x = torch.cat([z, torch.zeros(z.shape[0], self.n_pixels, dtype=z.dtype,
                                       device=z.device)], dim=1).requires_grad_(True)
-        off = self.pad(offsets)
+        off = torch.nn.functional.pad(offsets, (0, self.n_latent - offsets.shape[-1]))
         optimizer = torch.optim.LBFGS([x], lr=1.0, max_iter=self.zonal_iterations,
                                       history_size=20, line_search_fn="strong_wolfe")
 
@@ -283,7 +285,7 @@ class OpticsDynamics(nn.Module):
         target = (frames ** 3 + ideal[2]).flatten(2)  # (B, J, m*m)
         # Poisson-like weights: the faint halo, where the high-order modes show, counts too.
         weight = (target.clamp_min(0) + self.floor).rsqrt()
-        off = self.pad(offsets, self.n_modal)
+        off = offsets if offsets.shape[-1] == self.n_modal else self.pad(offsets, self.n_modal)
         b, p = frames.shape[0], self.n_modal
         z = torch.zeros(b, p, dtype=frames.dtype, device=frames.device) if z is None else z.clone()
         damping = torch.full((b,), 1e-3, dtype=frames.dtype, device=frames.device)
