@@ -45,6 +45,13 @@ def shipped_latent_checkpoint(env_id: str) -> Optional[Path]:
     return shipped_checkpoint(env_id, "po4ncpa_latent")
 
 
+def shipped_latent_forecast_checkpoint(env_id: str) -> Optional[Path]:
+    """The latent-state PO4NCPA checkpoint trained with the frozen-flow forecast (beyond the
+    paper, ``po4ncpa train-latent --forecast``) shipped for ``env_id``
+    (``benchmarks/data/po4ncpa_latent_forecast_dynamic_si.pt``, ...), or None."""
+    return shipped_checkpoint(env_id, "po4ncpa_latent_forecast")
+
+
 #: the r0 at which the sweep's "transfer" policy was trained (paper Sect. 5.5: the 20 m policy
 #: evaluated at 15 and 10 m)
 R0_TRANSFER_FROM = 20.0
@@ -75,8 +82,8 @@ def default_agents(env_id: str, po4ncpa: Optional[str] = None, shipped: bool = T
     SI, ``efc`` on PC and VVC), plus ``po4ncpa:PATH`` (given, else the shipped checkpoint of
     ``env_id`` if any and ``shipped``: an experiment that changes the env's physics, such as the
     r0 sweep's kept tip/tilt, passes False, as the shipped policies were trained on the defaults)
-    and, with ``shipped``, ``po4ncpa-latent:PATH``, the latent-state policy shipped for
-    ``env_id`` if any (beyond the paper)."""
+    and, with ``shipped``, ``po4ncpa-latent:PATH`` for the latent-state policies shipped for
+    ``env_id`` (beyond the paper: without, then with the frozen-flow forecast)."""
     specs = list(REFERENCE_SPECS)
     m = re.fullmatch(r"NCPA-(?:Static|Dynamic)(SI|PC|VVC)-v\d+", env_id)
     if m:
@@ -84,9 +91,10 @@ def default_agents(env_id: str, po4ncpa: Optional[str] = None, shipped: bool = T
     ckpt = po4ncpa if po4ncpa else (shipped_checkpoint(env_id) if shipped else None)
     if ckpt:
         specs.append(f"po4ncpa:{_display_path(ckpt)}")
-    latent = shipped_latent_checkpoint(env_id) if shipped else None
-    if latent:
-        specs.append(f"po4ncpa-latent:{_display_path(latent)}")
+    for find in (shipped_latent_checkpoint, shipped_latent_forecast_checkpoint):
+        latent = find(env_id) if shipped else None
+        if latent:
+            specs.append(f"po4ncpa-latent:{_display_path(latent)}")
     return specs
 
 def parse_agent_specs(text: str | Sequence[str]) -> list[str]:

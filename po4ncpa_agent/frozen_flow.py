@@ -15,7 +15,7 @@ shift of the modes' polynomials (no statistics for the entering edge) does worse
 The wind ``s`` is given (:func:`env_wind` reads an ncpa_gym env's configured wind), as a Wiener
 predictor is given its turbulence model. Fitting it to the tracked frames was measured and is
 not offered: on the tracked states the fits read 0.4-1.45 pixel per frame for the true 1.22
-(``docs/reproduction.md``, section 4).
+(``docs/reproduction.md``, section 3).
 """
 
 from __future__ import annotations
@@ -43,8 +43,8 @@ class FrozenFlowForecast:
     def __init__(self, projector: np.ndarray, pixel_size: float, outer_scale: float = 25.0,
                  screens: int = 400, grid: int = 128, seed: int = 0):
         projector = np.asarray(projector, dtype=np.float64)
-        n = int(round(np.sqrt(projector.shape[1])))
-        if projector.ndim != 2 or n * n != projector.shape[1]:
+        n = int(round(np.sqrt(projector.shape[-1]))) if projector.ndim == 2 else 0
+        if n == 0 or n * n != projector.shape[1]:
             raise ValueError(f"projector must be (P, n*n), got {projector.shape}")
         if not (pixel_size > 0 and outer_scale > 0) or screens < 1 or grid < 2 * n:
             raise ValueError("pixel_size and outer_scale must be > 0, screens >= 1 and grid >= "
@@ -81,12 +81,15 @@ class FrozenFlowForecast:
     def transition(self, shift, ridge: float = 1e-6) -> torch.Tensor:
         """(P, P) ``T`` with ``a_{t+1} ~ a_t @ T`` for a wind of ``shift`` = (x, y) pupil pixels
         per frame (ridge relative to the mean variance of the modes)."""
+        shift = np.asarray(shift, dtype=np.float64)
+        if shift.shape != (2,) or not np.isfinite(shift).all():
+            raise ValueError(f"shift must be (x, y) pixels per frame, got {shift!r}")
         if self._solve is None or self._solve[0] != ridge:  # the shift-free half, once
             x = self._windows(None)
             gram = x.T @ x
             lam = ridge * np.trace(gram) / len(gram)
             self._solve = (ridge, np.linalg.solve(gram + lam * np.eye(len(gram)), x.T))
-        t = self._solve[1] @ self._windows(np.asarray(shift, dtype=np.float64))
+        t = self._solve[1] @ self._windows(shift)
         return torch.as_tensor(t, dtype=torch.float32)
 
     def _windows(self, shift: np.ndarray | None) -> np.ndarray:

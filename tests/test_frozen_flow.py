@@ -67,6 +67,8 @@ def test_the_forecast_predicts_the_moving_screen(env, model):
     # no wind: the forecast holds
     np.testing.assert_allclose(forecast.transition((0.0, 0.0)).numpy(), np.eye(len(a[0])),
                                atol=1e-3)
+    with pytest.raises(ValueError, match="shift"):
+        forecast.transition(1.2)
 
 
 def test_the_controller_corrects_the_forecast(env, model):

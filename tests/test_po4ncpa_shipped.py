@@ -65,21 +65,31 @@ def test_shipped_r0_sweep_checkpoint(r0):
 SHIPPED_LATENT = {"NCPA-DynamicSI-v0": "po4ncpa_latent_dynamic_si.pt",
                   "NCPA-StaticPC-v0": "po4ncpa_latent_static_pc.pt",
                   "NCPA-DynamicPC-v0": "po4ncpa_latent_dynamic_pc.pt"}
+#: and those trained with the frozen-flow forecast (``po4ncpa train-latent --forecast``)
+SHIPPED_LATENT_FORECAST = {"NCPA-DynamicSI-v0": "po4ncpa_latent_forecast_dynamic_si.pt",
+                           "NCPA-DynamicPC-v0": "po4ncpa_latent_forecast_dynamic_pc.pt"}
 
 
-@pytest.mark.parametrize("env_id", sorted(SHIPPED_LATENT))
-def test_shipped_latent_checkpoint(env_id):
+@pytest.mark.parametrize("env_id,forecast", [(e, False) for e in sorted(SHIPPED_LATENT)]
+                         + [(e, True) for e in sorted(SHIPPED_LATENT_FORECAST)])
+def test_shipped_latent_checkpoint(env_id, forecast):
     """Small, picked by default, trained on its env (dynamic: flat resets for the first 80 % of
-    the training time, then continuing episodes), and it acts in the env."""
-    from benchmarks.agents import shipped_latent_checkpoint
+    the training time, then continuing episodes), with the forecast at the env's wind where it
+    was trained with one, and it acts in the env."""
+    from benchmarks.agents import shipped_latent_checkpoint, shipped_latent_forecast_checkpoint
     from po4ncpa_agent import LatentPolicyAgent
+    from po4ncpa_agent.frozen_flow import env_wind
 
-    path = DATA_DIR / SHIPPED_LATENT[env_id]
-    assert shipped_latent_checkpoint(env_id) == path and path.stat().st_size < 5e6
-    assert any(spec.startswith("po4ncpa-latent:") and spec.endswith(SHIPPED_LATENT[env_id])
+    name = (SHIPPED_LATENT_FORECAST if forecast else SHIPPED_LATENT)[env_id]
+    path = DATA_DIR / name
+    find = shipped_latent_forecast_checkpoint if forecast else shipped_latent_checkpoint
+    assert find(env_id) == path and path.stat().st_size < 5e6
+    assert any(spec.startswith("po4ncpa-latent:") and spec.endswith(name)
                for spec in default_agents(env_id))
     agent = LatentPolicyAgent.load(path)
     assert agent.env_id == env_id
+    wind = agent.controller.forecast_wind
+    assert wind == (env_wind(gym.make(env_id)) if forecast else None)
     flat = np.array([h["flatten_dm"] for h in agent.history])
     if "Dynamic" in env_id:
         seconds = np.array([h["train_seconds"] for h in agent.history])
