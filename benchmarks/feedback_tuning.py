@@ -148,15 +148,15 @@ def main(argv: list[str] | None = None) -> int:
           f"steps {args.discard}..\n")
     if args.true_state:
         print("The true state in place of the estimate (--true-state).\n")
-    names = list(grid)
-    print("| " + " | ".join(names + [f"{metric} mean (%)", "median (%)", "error even (rad^2)",
-                                     "error odd (rad^2)", "wall (s)"]) + " |")
-    print("|" + "---:|" * (len(names) + 5))
     if args.forecast:
         from po4ncpa_agent.frozen_flow import env_wind
 
         print(f"The frozen-flow forecast at the env's wind, {env_wind(env)[0]:.3f} pixels per "
               "frame (--forecast).\n")
+    names = list(grid)
+    print("| " + " | ".join(names + [f"{metric} mean (%)", "median (%)", "error even (rad^2)",
+                                     "error odd (rad^2)", "wall (s)"]) + " |")
+    print("|" + "---:|" * (len(names) + 5))
     for values in itertools.product(*grid.values()) if grid else [()]:
         settings = dict(zip(names, values))
         if args.forecast:

@@ -106,18 +106,20 @@ def test_learn_follows_the_continuing_schedule_and_round_trips(env, model, tmp_p
 
 
 def test_the_cli_the_spec_and_the_learning_curve(tmp_path):
-    """``po4ncpa train-latent`` on static PC writes a checkpoint that the agent spec loads and
-    ``po4ncpa plot`` draws (its history has PO4NCPA's keys, the coronagraphic light included)."""
+    """``po4ncpa train-latent`` on static PC writes a checkpoint that the agent spec loads (with
+    ``--forecast``'s wind) and ``po4ncpa plot`` draws (its history has PO4NCPA's keys, the
+    coronagraphic light included)."""
     path = tmp_path / "cli.pt"
     assert po4ncpa_main(["train-latent", "--env", "NCPA-StaticPC-v0", "--env-kwargs",
                          '{"max_episode_steps": 8}', "--episodes", "1", "--hidden", "8",
                          "--policy-iterations", "1", "--checkpoint", str(path), "--no-progress",
-                         "--threads", "1"]) == 0
+                         "--threads", "1", "--forecast"]) == 0
     assert parse_agent_specs(f"po4ncpa-latent:{path}") == [f"po4ncpalatent:{path}"]
     agent = make_agent(f"po4ncpalatent:{path}")
     assert isinstance(agent, LatentPolicyAgent) and agent.action_dim == 55
     assert agent.env_id == "NCPA-StaticPC-v0" and agent.image_shape == (33, 33)
     assert agent.figure_key == "coronagraphic_light_last"
+    assert agent.controller.forecast_wind == (0.0, 0.0)  # --forecast: a static env's wind
     assert 0 < agent.history[0]["coronagraphic_light_last"] < 1
     assert po4ncpa_main(["plot", "--checkpoint", str(path), "--out", str(tmp_path / "c.png")]) == 0
     assert (tmp_path / "c.png").stat().st_size > 10_000
