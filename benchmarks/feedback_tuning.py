@@ -33,7 +33,7 @@ from benchmarks.agents import DATA_DIR
 
 SETTINGS = {"gain": float, "dither": float, "prior_weight": float, "frames_per_fit": int,
             "twin_frames": int, "iterations": int, "probe_steps": int, "probe_std": float,
-            "extra_modes": int}
+            "extra_modes": int, "chord": lambda v: bool(int(v))}
 """The settings ``--grid`` takes; ``extra_modes`` (the model's Zernike modes beyond the DM's) only
 with ``--calibration``: a checkpoint's model keeps those it was trained with."""
 

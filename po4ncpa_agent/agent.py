@@ -732,7 +732,7 @@ class PO4NCPA:
             "env_id": self.env_id, "env_kwargs": self.env_kwargs,
             "policy": sd(self.policy),
             "dynamics": sd(self.dynamics) if include_dynamics and self.dynamics is not None else None,
-            "dynamics_meta": ({"coronagraph": self.dynamics.coronagraph}
+            "dynamics_meta": (self.dynamics.meta
                               if isinstance(self.dynamics, OpticsDynamics) else None),
             "counters": {"num_episodes": self.num_episodes, "num_timesteps": self.num_timesteps,
                          "schedule_total": self.schedule_total,
@@ -795,7 +795,7 @@ class PO4NCPA:
             state = fp32(data["dynamics"])
             if agent.optics and agent.dynamics is None:
                 agent.dynamics = OpticsDynamics.from_state_dict(
-                    state, data["dynamics_meta"]["coronagraph"],
+                    state, **data["dynamics_meta"],
                     iterations=cfg.optics_fit_iterations,
                     zonal_iterations=cfg.optics_zonal_iterations).to(agent.device)
                 agent.dynamics_optimizer = torch.optim.Adam(

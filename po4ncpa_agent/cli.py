@@ -147,7 +147,7 @@ def build_parser() -> argparse.ArgumentParser:
     lt = sub.add_parser("train-latent", help="train the latent-state policy (beyond the paper)",
                         description="Train a PO4NCPA policy on the optics model's tracked state "
                                     "(po4ncpa_agent.latent_policy, beyond the paper).")
-    lt.add_argument("--env", required=True, help="env id, an SI or PC env")
+    lt.add_argument("--env", required=True, help="env id: an SI, PC or VVC env")
     lt.add_argument("--env-kwargs", type=_env_kwargs, default=None,
                     help='JSON keywords for gymnasium.make')
     lt.add_argument("--model", default="calibration", metavar="calibration|PATH",

@@ -62,20 +62,31 @@ from .optics_model import OpticsDynamics
 __all__ = ["DEFAULTS", "TrackedStateFeedback", "calibration_model", "forecast_from_calibration",
            "from_calibration"]
 
-DEFAULTS = {"none": {"gain": 1.0, "dither": 0.06, "extra_modes": 100},
-            "perfect": {"gain": 1.0, "dither": 0.08, "extra_modes": 50}}
+DEFAULTS = {
+    "none": {"gain": 1.0, "dither": 0.06, "extra_modes": 100, "iterations": 6, "chord": False},
+    "perfect": {"gain": 1.0, "dither": 0.08, "extra_modes": 50, "iterations": 6, "chord": False},
+    "vortex": {"gain": 1.0, "dither": 0.08, "extra_modes": 20, "iterations": 3, "chord": True},
+}
 """Defaults per coronagraph of the model (``"none"``: standard imaging): the controller's gain
-and dither, and the extra modes of :func:`from_calibration`'s model. Behind the perfect
+and dither, the extra modes of :func:`from_calibration`'s model and the Gauss-Newton iterations
+of a tracked fit (``chord``: the first Jacobian kept). Behind the perfect
 coronagraph (300 steps of dynamic PC, seed 0, mean light over steps 20..): gain 0.7 / 0.9 / 1.0
 at dither 0.1 gave 0.630 / 0.561 / 0.554 %, dither 0.05 / 0.07 / 0.08 at gain 1.0 (0.9 for
 0.05) 0.667 / 0.551 / 0.522 %; 100 extra modes the same light as 50 (0.523 against 0.551 % at
 dither 0.07, 0.631 against 0.630 % at gain 0.7) at 1.6-2 x the time. The true state in place of
 the estimate gives 0.175 % without dither (fitting + delay) and 0.253 % with 0.07: there the
-estimate's error, not the dither, is the larger cost."""
+estimate's error, not the dither, is the larger cost. Behind the vector vortex (the METIS case,
+photon noise on; 300 steps of dynamic VVC, seed 0, with the frozen-flow forecast, 20 extra
+modes): the four sign candidates of the perfect coronagraph are needed (one alone: 4.3-6.4 %,
+open loop 0.91 %), dither 0.04 / 0.08 gave 0.125 / 0.106 % (fitting + delay over those steps
+0.094 %); a full Jacobian per iteration costs 18 x the SI one there, so the fits keep their first
+(chord) for 3 iterations: 0.22 s per step instead of 0.87 s for 6 full ones (0.099 % against
+0.102 % over 60 steps)."""
 
 
 class TrackedStateFeedback:
-    """Integrator on the optics model's tracked state (SB3 ``predict`` protocol, one SI or PC env).
+    """Integrator on the optics model's tracked state (SB3 ``predict`` protocol; one SI, PC or
+    VVC env).
 
     Args:
         model: the (modal) optics model; :meth:`load` takes a PO4NCPA checkpoint's.
@@ -84,7 +95,7 @@ class TrackedStateFeedback:
         prior_weight: weight of the pull towards the previous state (``track_episode``'s).
         frames_per_fit: frames per tracked fit (the newest and its past).
         twin_frames: frames of the twin check (0: none).
-        iterations: Gauss-Newton iterations per tracked fit.
+        iterations: Gauss-Newton iterations per tracked fit (None: ``DEFAULTS``).
         probe_steps: known random probes at an episode's start, before the first fit.
         probe_std: their standard deviation, in action units.
         dither: a known diversity added to every later command, in action units: +-dither on
@@ -98,21 +109,26 @@ class TrackedStateFeedback:
             move the aberration between frames, and the command corrects the forecast of the
             next frame instead of the last frame's estimate. None holds the aberration from
             frame to frame (the design without a forecast).
+        chord: keep each tracked fit's first Jacobian for its later iterations
+            (``OpticsDynamics.infer(chord=True)``; None: ``DEFAULTS``, on only behind the vortex,
+            where a Jacobian is dear).
     """
 
     name = "po4ncpa-feedback"
 
     def __init__(self, model: OpticsDynamics, gain: float | None = None,
                  prior_weight: float = 0.003, frames_per_fit: int = 2, twin_frames: int = 4,
-                 iterations: int = 6, probe_steps: int = 6, probe_std: float = 0.1,
+                 iterations: int | None = None, probe_steps: int = 6, probe_std: float = 0.1,
                  dither: float | None = None, seed: int = 0,
-                 forecast_wind: tuple[float, float] | None = None):
+                 forecast_wind: tuple[float, float] | None = None, chord: bool | None = None):
         if not isinstance(model, OpticsDynamics) or model.zonal_iterations:
             raise ValueError("TrackedStateFeedback needs the modal optics model "
                              "(dynamics_model='optics', no zonal stage)")
         defaults = DEFAULTS[model.coronagraph]
         gain = defaults["gain"] if gain is None else gain
         dither = defaults["dither"] if dither is None else dither
+        iterations = defaults["iterations"] if iterations is None else iterations
+        chord = defaults["chord"] if chord is None else chord
         if not 0 < gain <= 1:
             raise ValueError(f"gain must be in (0, 1], got {gain}")
         if not prior_weight > 0:
@@ -138,13 +154,14 @@ class TrackedStateFeedback:
         self.frames_per_fit, self.twin_frames = int(frames_per_fit), int(twin_frames)
         self.iterations, self.probe_steps, self.probe_std = int(iterations), int(probe_steps), float(probe_std)
         self.dither, self.seed = float(dither), int(seed)
+        self.chord = bool(chord)
         self.action_dim = model.n_commands
         self._twin = model.twin_matrix()
         # the sign candidates of the tracked fit, and the modes the dither moves: on SI the
         # twin -phi(-x) (even modes negated); behind the perfect coronagraph every mode is second
         # order at small phase, so -phi and its twin too, and the dither moves every mode
         eye = torch.eye(model.n_modal)
-        if model.coronagraph == "perfect":
+        if model.coronagraph in ("perfect", "vortex"):
             self._starts = [eye, self._twin, -eye, -self._twin]
             self._dithered = torch.ones(self.action_dim)
         else:
@@ -259,7 +276,8 @@ class TrackedStateFeedback:
         starts = self._starts if self.twin_frames else self._starts[:1]
         fit = [model.infer(frames[None, first:], offsets[None, first:],
                            iterations=self.iterations, twin_restart=False,
-                           prior=(prior @ m.T)[None], prior_weight=self.prior_weight)[0]
+                           prior=(prior @ m.T)[None], prior_weight=self.prior_weight,
+                           chord=self.chord)[0]
                for m in starts]
         if len(fit) == 1:
             self._state = fit[0]
@@ -292,5 +310,5 @@ def calibration_model(env: Any, extra_modes: int | None = None) -> OpticsDynamic
     if core is None:
         raise ValueError("the optics model needs an ncpa_gym env (env.unwrapped.core)")
     if extra_modes is None:
-        extra_modes = DEFAULTS["perfect" if core.optics.focal_type == "PC" else "none"]["extra_modes"]
+        extra_modes = DEFAULTS[OpticsDynamics.FOCAL_PLANES[core.optics.focal_type]]["extra_modes"]
     return OpticsDynamics.from_env(env, extra_modes=extra_modes)

@@ -102,7 +102,7 @@ class LatentPolicyController(TrackedStateFeedback):
 
 
 class LatentPolicyAgent:
-    """Train and run the latent-state PO4NCPA policy on one SI or PC env (beyond the paper).
+    """Train and run the latent-state PO4NCPA policy on one SI, PC or VVC env (beyond the paper).
 
     Args:
         env: the env to train on (None for an agent loaded for prediction only).
@@ -293,7 +293,7 @@ class LatentPolicyAgent:
         path = Path(path)
         path.parent.mkdir(parents=True, exist_ok=True)
         torch.save({"format": FORMAT, "config": dataclasses.asdict(self.config),
-                    "coronagraph": self.model.coronagraph, "model": self.model.state_dict(),
+                    "model_meta": self.model.meta, "model": self.model.state_dict(),
                     "actor": self.actor.state_dict(), "controller_kwargs": self.controller_kwargs,
                     "env_id": self.env_id, "image_shape": self.image_shape,
                     "num_episodes": self.num_episodes, "num_timesteps": self.num_timesteps,
@@ -307,7 +307,9 @@ class LatentPolicyAgent:
             raise ValueError(f"{path} is not a latent-policy checkpoint ({FORMAT})")
         cfg = data["config"]
         cfg["horizon"] = tuple(cfg["horizon"])
-        model = OpticsDynamics.from_state_dict(data["model"], data["coronagraph"])
+        # checkpoints before the vortex model saved the coronagraph alone
+        meta = data.get("model_meta") or {"coronagraph": data["coronagraph"]}
+        model = OpticsDynamics.from_state_dict(data["model"], **meta)
         model.load_state_dict(data["model"])
         agent = cls(env, LatentPolicyConfig(**cfg), model=model,
                     controller_kwargs=data["controller_kwargs"])

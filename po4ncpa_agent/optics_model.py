@@ -2,7 +2,8 @@
 
 The paper's dynamics model is a CNN ensemble (``models.EnsembleDynamics``). This one has the
 structure of the instrument instead: the image is the squared modulus of a Fourier transform of
-the pupil field ``A exp(i phi)`` (through a perfect coronagraph on PC envs), with the residual
+the pupil field ``A exp(i phi)`` (through a perfect coronagraph on PC envs, through the two
+charges of the vector vortex on VVC envs, as the env's own factored operators), with the residual
 phase ``phi = sum_k z_k B_k`` carried by a latent modal state ``z``. A command moves the state
 exactly, ``z_{t+1} = z_t + a_t`` on the commanded modes, so the model is non-linear in the
 command to all orders (EFC's linear field response is its first-order term).
@@ -55,23 +56,34 @@ class OpticsDynamics(nn.Module):
     m1, m2:
         Fourier matrices, focal field ``F = m1 @ E @ m2`` for a pupil field E (n, n).
     coronagraph:
-        ``"none"`` (standard imaging) or ``"perfect"`` (the field's projection on the unaberrated
-        pupil field is removed before imaging).
+        ``"none"`` (standard imaging), ``"perfect"`` (the field's projection on the unaberrated
+        pupil field is removed before imaging) or ``"vortex"`` (the charge-2 vector vortex and
+        its Lyot stop: the mean of the images of the two charges, see ``vortex``).
     iterations:
         Gauss-Newton iterations of :meth:`infer` from a zero state.
     ridge:
         Tikhonov weight on ``z`` in the fit, relative to the mean curvature.
+    vortex_optics:
+        ``"vortex"`` only: the ``ncpa_gym.optics.build_optics`` sampling of the VVC path
+        (``pupil_pixels``, ``pixels_per_lambda_d``, ``field_of_view``), whose factored
+        pupil-to-focal operators (fixed, the bench calibration) the model uses. They are rebuilt from it, not
+        saved in ``state_dict`` (12 MB at 48 pupil pixels), so a checkpoint stays small.
     """
 
-    CORONAGRAPHS = ("none", "perfect")
+    CORONAGRAPHS = ("none", "perfect", "vortex")
+    FOCAL_PLANES = {"SI": "none", "PC": "perfect", "VVC": "vortex"}
+    """The model's ``coronagraph`` for each ``ncpa_gym`` focal plane."""
 
     def __init__(self, aperture: torch.Tensor, command_maps: torch.Tensor,
                  extra_maps: torch.Tensor, m1: torch.Tensor, m2: torch.Tensor,
                  coronagraph: str = "none", iterations: int = 8, ridge: float = 1e-4,
-                 floor: float = 1e-3, zonal_iterations: int = 0):
+                 floor: float = 1e-3, zonal_iterations: int = 0,
+                 vortex_optics: dict | None = None):
         super().__init__()
         if coronagraph not in self.CORONAGRAPHS:
             raise ValueError(f"coronagraph must be one of {self.CORONAGRAPHS}, got {coronagraph!r}")
+        if (coronagraph == "vortex") != (vortex_optics is not None):
+            raise ValueError("vortex_optics is needed by, and only by, coronagraph='vortex'")
         n = aperture.shape[-1]
         if command_maps.shape[1:] != (n, n) or extra_maps.shape[1:] != (n, n):
             raise ValueError("the maps must have the aperture's (n, n) shape")
@@ -91,6 +103,31 @@ class OpticsDynamics(nn.Module):
         self.extra_maps = nn.Parameter(extra_maps.float().clone())
         self.register_buffer("m1", m1.to(torch.complex64).clone())
         self.register_buffer("m2", m2.to(torch.complex64).clone())
+        self.vortex_optics = None if vortex_optics is None else dict(vortex_optics)
+        if vortex_optics is not None:
+            self._register_vortex(n)
+
+    def _register_vortex(self, n: int) -> None:
+        """The env's factored vortex operators (``ncpa_gym.optics.Optics.vortex_left``...) as
+        non-persistent buffers, checked against this model's pupil and focal shapes."""
+        from ncpa_gym.optics import build_optics
+
+        keys = {"pupil_pixels", "pixels_per_lambda_d", "field_of_view"}
+        if set(self.vortex_optics) != keys:
+            raise ValueError(f"vortex_optics must have the keys {sorted(keys)}, got "
+                             f"{sorted(self.vortex_optics)}")
+        optics = build_optics(self.vortex_optics["pupil_pixels"], "VVC",
+                              self.vortex_optics["pixels_per_lambda_d"],
+                              self.vortex_optics["field_of_view"])
+        if optics.aperture.size != n * n or optics.m1.shape != tuple(self.m1.shape):
+            raise ValueError(f"vortex_optics {self.vortex_optics} do not match the model's "
+                             f"{n} x {n} pupil and {tuple(self.m1.shape)} focal transform")
+        basis_v, basis_u = optics.vortex_basis
+        for name, value in (("vortex_pixels", optics.vortex_pixels),
+                            ("vortex_left", optics.vortex_left),
+                            ("vortex_right", optics.vortex_right),
+                            ("vortex_basis_v", basis_v), ("vortex_basis_u", basis_u)):
+            self.register_buffer(name, torch.as_tensor(np.array(value)), persistent=False)
 
     @property
     def n_latent(self) -> int:
@@ -100,7 +137,7 @@ class OpticsDynamics(nn.Module):
     # ------------------------------------------------------------------------------- building
     @classmethod
     def from_env(cls, env, extra_modes: int = 50, **kwargs) -> "OpticsDynamics":
-        """The model started at the calibration of an ``ncpa_gym`` env (SI or PC).
+        """The model started at the calibration of an ``ncpa_gym`` env (SI, PC or VVC).
 
         Reads what a bench has calibrated: the pupil amplitude, the DM mode maps and stroke, the
         focal sampling and the kind of coronagraph; never the aberration.
@@ -109,9 +146,9 @@ class OpticsDynamics(nn.Module):
         if core is None:
             raise ValueError("the optics model needs an ncpa_gym env (env.unwrapped.core)")
         kind = core.optics.focal_type
-        if kind not in ("SI", "PC"):
-            raise ValueError(f"the optics model supports standard imaging and the perfect "
-                             f"coronagraph (SI, PC envs), not {kind}")
+        if kind not in cls.FOCAL_PLANES:
+            raise ValueError(f"the optics model supports the focal planes "
+                             f"{sorted(cls.FOCAL_PLANES)}, not {kind}")
         if extra_modes < 0:
             raise ValueError("extra_modes must be >= 0")
         from ncpa_gym.optics import make_pupil_grid, zernike_modes
@@ -126,30 +163,63 @@ class OpticsDynamics(nn.Module):
         extra = (zernike_modes(make_pupil_grid(n), cfg.first_noll + cfg.num_modes, extra_modes)
                  if extra_modes else np.zeros((0, n * n)))
         extra_maps = torch.as_tensor(0.01 * extra, dtype=torch.float32).reshape(-1, n, n)
+        vortex = ({"pupil_pixels": n, "pixels_per_lambda_d": cfg.pixels_per_lambda_d,
+                   "field_of_view": cfg.field_of_view} if kind == "VVC" else None)
         return cls(aperture, command_maps, extra_maps, torch.as_tensor(core.optics.m1),
-                   torch.as_tensor(core.optics.m2),
-                   coronagraph="none" if kind == "SI" else "perfect", **kwargs)
+                   torch.as_tensor(core.optics.m2), coronagraph=cls.FOCAL_PLANES[kind],
+                   vortex_optics=vortex, **kwargs)
+
+    @property
+    def meta(self) -> dict:
+        """What :meth:`from_state_dict` needs beside the ``state_dict`` (saved with it)."""
+        return {"coronagraph": self.coronagraph, "vortex_optics": self.vortex_optics}
 
     @classmethod
-    def from_state_dict(cls, state: dict[str, torch.Tensor], coronagraph: str, **kwargs
-                        ) -> "OpticsDynamics":
-        """A model with the shapes and values of a saved ``state_dict`` (no env needed)."""
+    def from_state_dict(cls, state: dict[str, torch.Tensor], coronagraph: str,
+                        vortex_optics: dict | None = None, **kwargs) -> "OpticsDynamics":
+        """A model with the shapes and values of a saved ``state_dict`` and its :attr:`meta`
+        (no env needed)."""
         return cls(state["amplitude"], state["command_maps"], state["extra_maps"], state["m1"],
-                   state["m2"], coronagraph=coronagraph, **kwargs)
+                   state["m2"], coronagraph=coronagraph, vortex_optics=vortex_optics, **kwargs)
 
     # ------------------------------------------------------------------------------- imaging
     def _focal(self, field: torch.Tensor) -> torch.Tensor:
         return self.m1 @ field @ self.m2
 
+    def _channels(self, field: torch.Tensor, ideal_focal: torch.Tensor) -> torch.Tensor:
+        """Focal fields (..., C, m, m) after the coronagraph of pupil fields (..., n, n), linear
+        in the field: C = 1 (none, perfect) or the vortex's two charges, whose image is the mean
+        of theirs (unpolarised light)."""
+        if self.coronagraph != "vortex":
+            focal = self._focal(field)
+            if self.coronagraph == "perfect":
+                amp = self.amplitude.to(field.dtype)
+                alpha = (field * amp).sum(dim=(-2, -1)) / (amp.real ** 2).sum()
+                focal = focal - alpha[..., None, None] * ideal_focal
+            return focal.unsqueeze(-3)
+        # the env's factored operators: pupil pixels -> (2 r) -> each charge's kv x ku subspace
+        pupil = field.flatten(-2)[..., self.vortex_pixels] @ self.vortex_left
+        r = self.vortex_right.shape[1]
+        kv, ku = self.vortex_basis_v.shape[1], self.vortex_basis_u.shape[0]
+        sub = torch.stack([pupil[..., :r] @ self.vortex_right[0],
+                           pupil[..., r:] @ self.vortex_right[1]], dim=-2)
+        return self.vortex_basis_v @ sub.unflatten(-1, (kv, ku)) @ self.vortex_basis_u
+
+    def _intensity(self, channels: torch.Tensor, peak: torch.Tensor) -> torch.Tensor:
+        """Image (..., m, m) of focal fields (..., C, m, m), normalised by the ideal SI peak."""
+        return (channels.real ** 2 + channels.imag ** 2).mean(dim=-3) / peak
+
     def _ideal(self) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-        """Unaberrated focal field, its peak intensity and the ideal image of this path."""
+        """Unaberrated SI focal field, its peak intensity and the ideal image of this path."""
         field = self.amplitude.to(torch.complex64)
         focal = self._focal(field)
         peak = (focal.real ** 2 + focal.imag ** 2).max()
         if self.coronagraph == "none":
             ideal_image = (focal.real ** 2 + focal.imag ** 2) / peak
-        else:
+        elif self.coronagraph == "perfect":
             ideal_image = torch.zeros_like(peak).expand(focal.shape)
+        else:  # the vortex leaks the ELT pupil's obstruction and spiders
+            ideal_image = self._intensity(self._channels(field, focal), peak)
         return focal, peak, ideal_image
 
     def phase(self, z: torch.Tensor) -> torch.Tensor:
@@ -164,16 +234,12 @@ class OpticsDynamics(nn.Module):
         return out
 
     def _image_parts(self, phase: torch.Tensor, ideal=None):
-        """(pupil field, focal field after the coronagraph, image / peak, ideal parts)."""
+        """(pupil field, focal fields (..., C, m, m) after the coronagraph, image / peak, ideal
+        parts)."""
         ideal_focal, peak, ideal_image = self._ideal() if ideal is None else ideal
         field = torch.polar(self.amplitude.expand_as(phase), phase)
-        focal = self._focal(field)
-        if self.coronagraph == "perfect":
-            amp = self.amplitude.to(field.dtype)
-            alpha = (field * amp).sum(dim=(-2, -1)) / (amp.real ** 2).sum()
-            focal = focal - alpha[..., None, None] * ideal_focal
-        image = (focal.real ** 2 + focal.imag ** 2) / peak
-        return field, focal, image, (ideal_focal, peak, ideal_image)
+        focal = self._channels(field, ideal_focal)
+        return field, focal, self._intensity(focal, peak), (ideal_focal, peak, ideal_image)
 
     def render(self, z: torch.Tensor) -> torch.Tensor:
         """Observation ``cbrt(image - ideal image)`` (..., m, m) of latent states z."""
@@ -192,12 +258,8 @@ class OpticsDynamics(nn.Module):
         maps = torch.cat([self.command_maps, self.extra_maps], dim=0)  # (P, n, n)
         field, focal, image, (ideal_focal, peak, _) = self._image_parts(self.phase(z), ideal)
         d_field = (1j * field).unsqueeze(2) * maps.to(field.dtype)  # (B, J, P, n, n)
-        d_focal = self._focal(d_field)
-        if self.coronagraph == "perfect":
-            amp = self.amplitude.to(field.dtype)
-            d_alpha = (d_field * amp).sum(dim=(-2, -1)) / (amp.real ** 2).sum()
-            d_focal = d_focal - d_alpha[..., None, None] * ideal_focal
-        jac = 2 * (focal.conj().unsqueeze(2) * d_focal).real / peak  # (B, J, P, m, m)
+        d_focal = self._channels(d_field, ideal_focal)  # (B, J, P, C, m, m)
+        jac = 2 * (focal.conj().unsqueeze(2) * d_focal).real.mean(dim=-3) / peak  # (B, J, P, m, m)
         b, j = z.shape[:2]
         return image.reshape(b, j, -1), jac.reshape(b, j, self.n_modal, -1).transpose(-1, -2)
 
@@ -211,7 +273,8 @@ class OpticsDynamics(nn.Module):
     @torch.no_grad()
     def infer(self, frames: torch.Tensor, offsets: torch.Tensor, z0: torch.Tensor | None = None,
               iterations: int | None = None, twin_restart: bool = True, chunk: int = 16,
-              prior: torch.Tensor | None = None, prior_weight: float = 0.0) -> torch.Tensor:
+              prior: torch.Tensor | None = None, prior_weight: float = 0.0,
+              chord: bool = False) -> torch.Tensor:
         """Latent state z (B, n_latent) whose images best fit observed frames.
 
         ``frames`` (B, J, m, m) are observations; frame j is modelled as the image of
@@ -229,6 +292,13 @@ class OpticsDynamics(nn.Module):
         prior (a Kalman-like update of a state carried from the previous frames;
         ``benchmarks/state_fit_quality.py``). It is the prior, not a twin restart, that picks the
         even modes' sign then, so ``twin_restart`` must be False.
+
+        ``chord=True``: the Jacobian of the first iteration is kept for the later ones (a chord
+        Gauss-Newton: each step's residual is exact, its weighting is the start's Jacobian), for
+        a tracked fit that starts close to its solution; it lands within the Jacobian's change
+        over the fit of the full one (the same state where the frames fit exactly). Behind the
+        vortex a Jacobian costs about 18 x the standard-imaging one (the operators' 1760 x 638
+        and 2 x 319 x 576 products per mode and frame).
         """
         if frames.dim() != 4 or offsets.dim() != 3 or offsets.shape[:2] != frames.shape[:2] \
                 or offsets.shape[-1] not in (self.n_commands, self.n_modal):
@@ -247,7 +317,7 @@ class OpticsDynamics(nn.Module):
             f, o = frames[s: s + chunk], offsets[s: s + chunk]
             p = None if prior is None else prior[s: s + chunk]
             start = p if p is not None else (None if z0 is None else z0[s: s + chunk])
-            z, cost = self._gauss_newton(f, o, start, iterations, p, prior_weight)
+            z, cost = self._gauss_newton(f, o, start, iterations, p, prior_weight, chord)
             if twin is not None:
                 z2, cost2 = self._gauss_newton(f, o, z @ twin.T, iterations)
                 z = torch.where((cost2 < cost)[:, None], z2, z)
@@ -280,7 +350,8 @@ class OpticsDynamics(nn.Module):
         x = x.detach()
         return torch.cat([x[:, :self.n_modal], x[:, self.n_modal:] * mask], dim=1)
 
-    def _gauss_newton(self, frames, offsets, z, iterations, prior=None, prior_weight=0.0):
+    def _gauss_newton(self, frames, offsets, z, iterations, prior=None, prior_weight=0.0,
+                      chord=False):
         ideal = self._ideal()
         target = (frames ** 3 + ideal[2]).flatten(2)  # (B, J, m*m)
         # Poisson-like weights: the faint halo, where the high-order modes show, counts too.
@@ -300,11 +371,16 @@ class OpticsDynamics(nn.Module):
 
         current = cost(z) if prior is None else None
         prior_scale = None
+        jac = None
         for _ in range(iterations):
-            image, jac = self._jacobian(z[:, None] + off, ideal)
+            if jac is None or not chord:
+                image, jac = self._jacobian(z[:, None] + off, ideal)
+                jac = (jac * weight[..., None]).flatten(1, 2)  # (B, J*m*m, P)
+                jtj_fit = jac.transpose(1, 2) @ jac
+            else:
+                image = self._image_parts(self.phase(z[:, None] + off), ideal)[2].flatten(2)
             residual = ((image - target) * weight).flatten(1)  # (B, J*m*m)
-            jac = (jac * weight[..., None]).flatten(1, 2)  # (B, J*m*m, P)
-            jtj = jac.transpose(1, 2) @ jac
+            jtj = jtj_fit
             grad = (jac.transpose(1, 2) @ residual[..., None])[..., 0]
             scale = jtj.diagonal(dim1=1, dim2=2).mean(dim=1).clamp_min(1e-12)
             if prior is not None:

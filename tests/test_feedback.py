@@ -111,6 +111,24 @@ def test_on_a_calibration_alone_behind_the_perfect_coronagraph():
     assert np.median(light[15:]) < 0.5 * 0.0276
 
 
+def test_behind_the_vector_vortex_with_photon_noise_and_the_forecast():
+    """``optics-feedback-forecast`` on the METIS case (ELT pupil, vector vortex, photon and
+    background noise): the model of the env's calibration behind the vortex, the four sign
+    candidates, the dither on every mode and the chord fits of ``DEFAULTS``; after its probes
+    the coronagraphic light is below a fifth of open loop's (about 1 % on this screen)."""
+    env = gym.make("NCPA-DynamicVVC-v0", max_episode_steps=30)
+    controller = make_agent("optics-feedback-forecast", env)
+    assert controller.model.coronagraph == "vortex" and len(controller._starts) == 4
+    assert controller._dithered.sum() == 55 and controller.chord and controller.iterations == 3
+    obs, info = env.reset(seed=0)
+    light = []
+    for _ in range(30):
+        action, _ = controller.predict(obs)
+        obs, _, _, _, info = env.step(action)
+        light.append(info["coronagraphic_light"])
+    assert np.median(light[15:]) < 0.2 * 0.01
+
+
 def test_the_tuning_benchmark_prints_a_row_per_setting(capsys):
     from benchmarks import feedback_tuning
 
@@ -146,7 +164,8 @@ def test_the_true_state_leaves_no_estimate_error_and_does_better(capsys):
 
 def test_defaults_follow_the_focal_plane():
     """``DEFAULTS``: SI gain 1.0, dither 0.06, 100 extra calibration modes; the perfect
-    coronagraph gain 1.0, dither 0.08, 50; a non-NCPA env is refused by name."""
+    coronagraph gain 1.0, dither 0.08, 50; both 6 full Gauss-Newton iterations; the vortex 20
+    extra modes and 3 chord iterations; a non-NCPA env is refused by name."""
     from po4ncpa_agent.feedback import DEFAULTS, from_calibration
 
     si = from_calibration(gym.make("NCPA-DynamicSI-v0"))
@@ -154,6 +173,10 @@ def test_defaults_follow_the_focal_plane():
     assert (si.gain, si.dither, si.model.n_extra) == (1.0, 0.06, 100) and si.state is None
     assert (pc.gain, pc.dither, pc.model.n_extra) == (1.0, 0.08, 50)
     assert DEFAULTS["none"]["gain"] == si.gain and DEFAULTS["perfect"]["dither"] == pc.dither
+    assert (si.iterations, si.chord, pc.iterations, pc.chord) == (6, False, 6, False)
+    vvc = from_calibration(gym.make("NCPA-DynamicVVC-v0"))
+    assert (vvc.gain, vvc.dither, vvc.model.n_extra) == (1.0, 0.08, 20)
+    assert (vvc.iterations, vvc.chord) == (3, True)
     chosen = from_calibration(gym.make("NCPA-DynamicSI-v0"), extra_modes=7, gain=0.5)
     assert (chosen.gain, chosen.model.n_extra) == (0.5, 7)
     with pytest.raises(ValueError, match="ncpa_gym env"):

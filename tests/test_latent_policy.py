@@ -105,6 +105,25 @@ def test_learn_follows_the_continuing_schedule_and_round_trips(env, model, tmp_p
         obs, *_ = env.step(a)
 
 
+def test_behind_the_vortex_the_checkpoint_stays_small_and_round_trips(tmp_path):
+    """On a VVC env the model's vortex operators are not saved (rebuilt from the sampling in
+    the checkpoint's model meta): a small file that loads without the env and acts the same."""
+    env = gym.make("NCPA-StaticVVC-v0", max_episode_steps=8)
+    model = OpticsDynamics.from_env(env, extra_modes=2)
+    agent = LatentPolicyAgent(env, LatentPolicyConfig(hidden=8, batch_size=4, policy_iterations=1),
+                              model=model)
+    agent.learn(1, progress_bar=False, checkpoint_path=tmp_path / "v.pt")
+    assert agent.figure_key == "coronagraphic_light_last"
+    assert (tmp_path / "v.pt").stat().st_size < 1_500_000
+    loaded = LatentPolicyAgent.load(tmp_path / "v.pt")
+    assert loaded.model.coronagraph == "vortex"
+    obs, _ = env.reset(seed=3)
+    for _ in range(8):  # the same to float32 rounding (the products' blocking may differ)
+        a, _ = agent.predict(obs)
+        np.testing.assert_allclose(a, loaded.predict(obs)[0], rtol=0, atol=1e-6)
+        obs, *_ = env.step(a)
+
+
 def test_the_cli_the_spec_and_the_learning_curve(tmp_path):
     """``po4ncpa train-latent`` on static PC writes a checkpoint that the agent spec loads (with
     ``--forecast``'s wind) and ``po4ncpa plot`` draws (its history has PO4NCPA's keys, the

@@ -27,9 +27,9 @@ def _true_latent(model: OpticsDynamics, env, zonal: bool) -> torch.Tensor:
     return z
 
 
-@pytest.mark.parametrize("env_id", ["NCPA-StaticSI-v0", "NCPA-StaticPC-v0"])
+@pytest.mark.parametrize("env_id", ["NCPA-StaticSI-v0", "NCPA-StaticPC-v0", "NCPA-StaticVVC-v0"])
 def test_images_match_the_env(env_id):
-    env = gym.make(env_id)
+    env = gym.make(env_id, noise=False)
     model = OpticsDynamics.from_env(env, zonal_iterations=1)
     obs, _ = env.reset(seed=4)
     action = np.random.default_rng(0).normal(0, 0.1, env.action_space.shape).astype(np.float32)
@@ -92,8 +92,9 @@ def test_odd_modes_come_from_a_single_frame():
 
 
 def test_bad_envs_and_inputs_are_refused():
-    with pytest.raises(ValueError, match="SI, PC"):
-        OpticsDynamics.from_env(gym.make("NCPA-StaticVVC-v0", noise=False))
+    with pytest.raises(ValueError, match="only by, coronagraph='vortex'"):
+        OpticsDynamics.from_state_dict(OpticsDynamics.from_env(gym.make("NCPA-StaticSI-v0"))
+                                       .state_dict(), "vortex")
     with pytest.raises(ValueError, match="optics_fit_window"):  # one state per episode
         PO4NCPA("NCPA-DynamicSI-v0", PRESETS["optics-si-2h"], verbose=0)
     for bad in ({"optics_fit_window": 0}, {"optics_zonal_iterations": 5}):  # tracking needs both
@@ -300,3 +301,49 @@ def test_clip_leak_passes_gradient_through_a_saturated_mode_only():
     assert (grads[0.0][:, 0] == 0).all()
     assert (grads[0.5][:, 0] != 0).all()
     torch.testing.assert_close(grads[0.0][:, 1:], grads[0.5][:, 1:])
+
+
+def test_the_vortex_model_is_saved_without_its_operators_and_rebuilt_from_its_sampling():
+    """Behind the vector vortex the model uses the env's factored operators (12 MB at 48 pixels):
+    they are buffers left out of ``state_dict``; ``meta`` names the sampling that rebuilds them,
+    and the rebuilt model renders the same images. The ideal image is the vortex's leak."""
+    env = gym.make("NCPA-StaticVVC-v0", noise=False)
+    model = OpticsDynamics.from_env(env, extra_modes=5)
+    state = model.state_dict()
+    assert not any(k.startswith("vortex") for k in state)
+    assert sum(v.numel() * v.element_size() for v in state.values()) < 3e6
+    assert model.meta == {"coronagraph": "vortex", "vortex_optics": {
+        "pupil_pixels": 48, "pixels_per_lambda_d": 3.0, "field_of_view": 5.5}}
+    rebuilt = OpticsDynamics.from_state_dict(state, **model.meta)
+    rebuilt.load_state_dict(state)
+    z = 0.1 * torch.randn(3, model.n_latent, generator=torch.Generator().manual_seed(0))
+    with torch.no_grad():
+        assert torch.equal(rebuilt.render(z), model.render(z))
+        ideal = model._ideal()[2].numpy()
+    np.testing.assert_allclose(ideal, env.unwrapped.core.ideal_image, rtol=1e-4, atol=1e-9)
+    with pytest.raises(ValueError, match="keys"):
+        OpticsDynamics.from_state_dict(state, "vortex", vortex_optics={"pupil_pixels": 48})
+    with pytest.raises(ValueError, match="do not match"):
+        OpticsDynamics.from_state_dict(state, "vortex", vortex_optics={
+            "pupil_pixels": 32, "pixels_per_lambda_d": 3.0, "field_of_view": 5.5})
+
+
+@pytest.mark.parametrize("env_id", ["NCPA-StaticSI-v0", "NCPA-StaticVVC-v0"])
+def test_the_chord_fit_reaches_the_same_state(env_id):
+    """``infer(chord=True)`` keeps the first Jacobian: started from a prior near the truth (a
+    tracked fit), it lands within a few 1e-3 of where the full Gauss-Newton does, both near the
+    truth (what is left is the prior's pull and the highest modes, whose light falls partly
+    beyond the field)."""
+    model = OpticsDynamics.from_env(gym.make(env_id, noise=False), extra_modes=0, iterations=10)
+    gen = torch.Generator().manual_seed(1)
+    truth = 0.1 * torch.randn(1, model.n_latent, generator=gen)
+    offsets = 0.05 * torch.randn(1, 2, model.n_commands, generator=gen)
+    offsets[:, 0] = 0.0
+    with torch.no_grad():
+        frames = model.render(truth[:, None] + model.pad(offsets))
+    prior = truth + 0.02 * torch.randn(truth.shape, generator=gen)
+    fits = [model.infer(frames, offsets, twin_restart=False, prior=prior, prior_weight=1e-4,
+                        chord=chord) for chord in (False, True)]
+    assert (fits[1] - fits[0]).abs().max() < 6e-3
+    for z in fits:
+        assert (z - truth).norm() < 0.25 * (prior - truth).norm()
