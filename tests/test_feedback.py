@@ -101,14 +101,18 @@ def test_on_a_calibration_alone_behind_the_perfect_coronagraph():
     controller = make_agent("optics-feedback", env)
     assert isinstance(controller, TrackedStateFeedback) and len(controller._starts) == 4
     assert controller._dithered.sum() == 55
-    obs, info = env.reset(seed=0)
+    assert np.median(_closed_loop_light(controller, env, 40)[15:]) < 0.5 * 0.0276
+
+
+def _closed_loop_light(controller, env, steps: int) -> np.ndarray:
+    """The coronagraphic light of ``steps`` closed-loop frames from ``reset(seed=0)``."""
+    obs, _ = env.reset(seed=0)
     light = []
-    for _ in range(40):
+    for _ in range(steps):
         action, _ = controller.predict(obs)
         obs, _, _, _, info = env.step(action)
         light.append(info["coronagraphic_light"])
-    light = np.array(light)
-    assert np.median(light[15:]) < 0.5 * 0.0276
+    return np.array(light)
 
 
 def test_behind_the_vector_vortex_with_photon_noise_and_the_forecast():
@@ -120,13 +124,7 @@ def test_behind_the_vector_vortex_with_photon_noise_and_the_forecast():
     controller = make_agent("optics-feedback-forecast", env)
     assert controller.model.coronagraph == "vortex" and len(controller._starts) == 4
     assert controller._dithered.sum() == 55 and controller.chord and controller.iterations == 3
-    obs, info = env.reset(seed=0)
-    light = []
-    for _ in range(30):
-        action, _ = controller.predict(obs)
-        obs, _, _, _, info = env.step(action)
-        light.append(info["coronagraphic_light"])
-    assert np.median(light[15:]) < 0.2 * 0.01
+    assert np.median(_closed_loop_light(controller, env, 30)[15:]) < 0.2 * 0.01
 
 
 def test_the_tuning_benchmark_prints_a_row_per_setting(capsys):
