@@ -159,7 +159,7 @@ REFERENCES: dict[str, Callable[[Any], Any]] = {
 CLASSICAL: dict[str, str] = {
     "fast-and-furious": "baselines.fast_and_furious:FastAndFurious",
     "efc": "baselines.efc:EFC",
-    # beyond the paper: the optics model of the env's calibration with state feedback (SI, PC)
+    # beyond the paper: the optics model of the env's calibration with state feedback (SI, PC, VVC)
     "optics-feedback": "po4ncpa_agent.feedback:from_calibration",
     # beyond the paper: the same, with the frozen-flow forecast at the env's configured wind
     "optics-feedback-forecast": "po4ncpa_agent.feedback:forecast_from_calibration",

@@ -120,7 +120,8 @@ class PO4NCPAConfig:
     # ------------------------------------------------------------------ networks
     dynamics_model: str = "ensemble"
     """"ensemble": the paper's CNN ensemble (the fields ``dyn_*``, ``ensemble_size``).
-    "optics" (beyond the paper; SI and PC envs, dynamic ones with ``optics_fit_window``):
+    "optics" (beyond the paper; SI, PC and VVC envs, VVC not trained here; dynamic ones with
+    ``optics_fit_window``):
     ``optics_model.OpticsDynamics``, images from a latent modal phase through Fourier optics
     started at the bench calibration, the state of every stored episode fitted to its frames
     (sequential phase diversity), the calibration refined by ``dynamics_iterations`` Adam steps
