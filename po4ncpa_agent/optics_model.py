@@ -58,7 +58,7 @@ class OpticsDynamics(nn.Module):
     coronagraph:
         ``"none"`` (standard imaging), ``"perfect"`` (the field's projection on the unaberrated
         pupil field is removed before imaging) or ``"vortex"`` (the charge-2 vector vortex and
-        its Lyot stop: the mean of the images of the two charges, see ``vortex``).
+        its Lyot stop: the mean of the images of the two charges, see ``vortex_optics``).
     iterations:
         Gauss-Newton iterations of :meth:`infer` from a zero state.
     ridge:
@@ -66,8 +66,9 @@ class OpticsDynamics(nn.Module):
     vortex_optics:
         ``"vortex"`` only: the ``ncpa_gym.optics.build_optics`` sampling of the VVC path
         (``pupil_pixels``, ``pixels_per_lambda_d``, ``field_of_view``), whose factored
-        pupil-to-focal operators (fixed, the bench calibration) the model uses. They are rebuilt from it, not
-        saved in ``state_dict`` (12 MB at 48 pupil pixels), so a checkpoint stays small.
+        pupil-to-focal operators (fixed, the bench calibration) the model uses. They are rebuilt
+        from it, not saved in ``state_dict`` (12 MB at 48 pupil pixels), so a checkpoint stays
+        small.
     """
 
     CORONAGRAPHS = ("none", "perfect", "vortex")

@@ -13,7 +13,8 @@ from benchmarks.agents import DATA_DIR, default_agents, shipped_checkpoint, ship
 from po4ncpa_agent import PO4NCPA
 
 torch.set_num_threads(1)
-SHIPPED = {"NCPA-DynamicSI-v0": "po4ncpa_dynamic_si.pt", "NCPA-DynamicPC-v0": "po4ncpa_dynamic_pc.pt",
+SHIPPED = {"NCPA-DynamicSI-v0": "po4ncpa_dynamic_si.pt",
+           "NCPA-DynamicPC-v0": "po4ncpa_dynamic_pc.pt",
            "NCPA-DynamicVVC-v0": "po4ncpa_dynamic_vvc.pt"}
 #: the r0 sweep's (dynamic SI, tip/tilt kept): r0 -> file
 SHIPPED_R0 = {95.0: "po4ncpa_r0_sweep_95m.pt", 30.0: "po4ncpa_r0_sweep_30m.pt",
