@@ -364,13 +364,14 @@ class OpticsDynamics(nn.Module):
         eye = torch.eye(p, dtype=frames.dtype, device=frames.device)
 
         def cost(z, prior_scale=None):
+            """(cost, images (B, J, m*m)) of states z."""
             image = self._image_parts(self.phase(z[:, None] + off), ideal)[2].flatten(2)
             out = (((image - target) * weight) ** 2).sum(dim=(1, 2))
             if prior_scale is not None:
                 out = out + prior_weight * prior_scale * ((z - prior) ** 2).sum(dim=1)
-            return out
+            return out, image
 
-        current = cost(z) if prior is None else None
+        current = cost(z)[0] if prior is None else None
         prior_scale = None
         jac = None
         for _ in range(iterations):
@@ -378,8 +379,7 @@ class OpticsDynamics(nn.Module):
                 image, jac = self._jacobian(z[:, None] + off, ideal)
                 jac = (jac * weight[..., None]).flatten(1, 2)  # (B, J*m*m, P)
                 jtj_fit = jac.transpose(1, 2) @ jac
-            else:
-                image = self._image_parts(self.phase(z[:, None] + off), ideal)[2].flatten(2)
+            # chord: ``image`` is z's, kept from the last iteration's trial
             residual = ((image - target) * weight).flatten(1)  # (B, J*m*m)
             jtj = jtj_fit
             grad = (jac.transpose(1, 2) @ residual[..., None])[..., 0]
@@ -387,14 +387,16 @@ class OpticsDynamics(nn.Module):
             if prior is not None:
                 if prior_scale is None:  # the prior term's weight: the curvature at the start, kept
                     prior_scale = scale
-                    current = cost(z, prior_scale)
+                    current = cost(z, prior_scale)[0]
                 grad = grad + prior_weight * prior_scale[:, None] * (z - prior)
                 jtj = jtj + (prior_weight * prior_scale)[:, None, None] * eye
             lhs = jtj + (damping * scale)[:, None, None] * eye + (self.ridge * scale)[:, None, None] * eye
             step = torch.linalg.solve(lhs, -(grad + self.ridge * scale[:, None] * z))
             trial = z + step
-            new = cost(trial, prior_scale)
+            new, trial_image = cost(trial, prior_scale)
             better = new <= current
+            if chord:
+                image = torch.where(better[:, None, None], trial_image, image)
             z = torch.where(better[:, None], trial, z)
             current = torch.where(better, new, current)
             damping = torch.where(better, damping / 3, damping * 10).clamp(1e-6, 1e6)
