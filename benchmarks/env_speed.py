@@ -127,6 +127,9 @@ def main(argv=None) -> None:
                         help="pupil samplings of the second table (single env vs HCIPy loop); none: skip it")
     parser.add_argument("--adapters", action="store_true",
                         help="also time the vector envs of SB3 / Tianshou / Gymnasium (batched adapters vs fallbacks)")
+    parser.add_argument("--workers", type=int, nargs="*", default=[],
+                        help="also time the vector env of dynamic SI over that many worker processes "
+                             "(num_workers; per wall second), e.g. --workers 2")
     parser.add_argument("--baseline", metavar="DIR",
                         help="only compare: time DIR/ncpa_gym (another version) against this one, in turn")
     parser.add_argument("--ids", nargs="*", default=None, help="env ids of --baseline (default: all six)")
@@ -144,6 +147,10 @@ def main(argv=None) -> None:
     if args.ratio_pixels:
         print(flush=True)
         for row in ratio_table(args.ratio_pixels, scale, blocks):
+            print(row, flush=True)
+    if args.workers:
+        print(flush=True)
+        for row in workers_table(args.workers, num_envs=args.num_envs, scale=scale, blocks=blocks):
             print(row, flush=True)
     if args.adapters:
         print(flush=True)
@@ -253,8 +260,8 @@ def _single_block(env_id: str, steps: int, **env_kwargs):
     return block
 
 
-def _vector_block(env_id: str, num_envs: int, steps: int):
-    envs = gym.make_vec(env_id, num_envs=num_envs)
+def _vector_block(env_id: str, num_envs: int, steps: int, **vector_kwargs):
+    envs = gym.make_vec(env_id, num_envs=num_envs, **vector_kwargs)
     envs.reset(seed=0)
     actions = np.zeros(envs.action_space.shape, np.float32)
 
@@ -308,6 +315,37 @@ def baseline_table(directory: str, env_ids, num_envs: int = 64, scale: float = 1
                 ratio = rates["after"] / rates["before"]
                 cells += [f"{np.median(rates['before']):,.0f}", f"{np.median(rates['after']):,.0f}",
                           f"x{np.median(ratio):.2f} ({ratio.min():.2f}-{ratio.max():.2f})"]
+            yield f"| {env_id} | " + " | ".join(cells) + " |"
+
+
+def workers_table(workers=(2,), env_ids=("NCPA-DynamicSI-v0",), num_envs: int = 64, scale: float = 1.0,
+                  blocks: int = 5):
+    """Yields markdown rows: the ``num_envs`` vector env in this process and over worker processes
+    (``num_workers``), timed in turn, per wall second (the workers' CPU time is not this
+    process's), and the blockwise ratio."""
+    yield (f"The vector env over worker processes (``num_workers``): {os.cpu_count()} CPUs, load average "
+           f"{os.getloadavg()[0]:.1f}, one BLAS thread per process, medians of {blocks} blocks per wall second; "
+           "ratio: median of the blockwise workers / one process (range)")
+    yield ""
+    yield f"| env | vector x{num_envs}, one process | " + " | ".join(
+        f"{w} workers | ratio" for w in workers) + " |"
+    yield "|---|---:|" + "---:|---:|" * len(workers)
+    with threadpool_limits(1):
+        for env_id in env_ids:
+            steps = int((10 if "VVC" in env_id else 60) * scale) + 5
+            versions = {0: _vector_block(env_id, num_envs, steps)}
+            versions.update({w: _vector_block(env_id, num_envs, steps, num_workers=w) for w in workers})
+            for block in versions.values():
+                block()
+            rates = {w: [] for w in versions}
+            for _ in range(blocks):
+                for w, block in versions.items():
+                    rates[w].append(median_rate(block, steps * num_envs, 1)[1])
+            one = np.array(rates[0])
+            cells = [f"{np.median(one):,.0f}"]
+            for w in workers:
+                ratio = np.array(rates[w]) / one
+                cells += [f"{np.median(rates[w]):,.0f}", f"x{np.median(ratio):.2f} ({ratio.min():.2f}-{ratio.max():.2f})"]
             yield f"| {env_id} | " + " | ".join(cells) + " |"
 
 

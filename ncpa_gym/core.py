@@ -14,6 +14,7 @@ Per step, for every env of the batch (``a`` in [-1, 1]^K, ``c`` the DM command i
 
 from __future__ import annotations
 
+import dataclasses
 import functools
 
 import numpy as np
@@ -65,10 +66,45 @@ def _power(field: np.ndarray, norm: float) -> np.ndarray:
     return power
 
 
+@dataclasses.dataclass(frozen=True)
+class BatchState:
+    """What a batch of envs shows the outside, one row per env: the DM command (nm), the last
+    action, the last two observations and the truth of the last observed frame (``info``)."""
+
+    dm: np.ndarray
+    prev_action: np.ndarray
+    images: np.ndarray
+    metrics: dict[str, np.ndarray]
+
+    @classmethod
+    def allocate(cls, config: NCPAConfig, focal_shape: tuple[int, int], b: int) -> "BatchState":
+        k = config.num_modes
+        metrics = {
+            "strehl": np.zeros(b), "residual_rms_nm": np.zeros(b), "residual_rms_control_nm": np.zeros(b),
+            "ncpa_coeffs": np.zeros((b, k)), "dm_coeffs": np.zeros((b, k)),
+            "image": np.zeros((b, *focal_shape), dtype=np.float32),
+            "psf": np.zeros((b, *focal_shape), dtype=np.float32),
+        }
+        if config.focal_plane == "SI":
+            metrics["image"] = metrics["psf"]  # no coronagraph: the image is the PSF
+        else:
+            metrics["coronagraphic_light"] = np.zeros(b)
+        return cls(np.zeros((b, k)), np.zeros((b, k), dtype=np.float32),
+                   np.zeros((b, 2, *focal_shape), dtype=np.float32), metrics)
+
+    def rows(self, lo: int, hi: int) -> "BatchState":
+        """Views of rows ``lo:hi`` (writes go to this state; the SI image stays the PSF)."""
+        views = {id(v): v[lo:hi] for v in self.metrics.values()}
+        return BatchState(self.dm[lo:hi], self.prev_action[lo:hi], self.images[lo:hi],
+                          {key: views[id(v)] for key, v in self.metrics.items()})
+
+
 class PhysicsCore:
     """B NCPA envs sharing one configuration; all state arrays have a leading batch axis."""
 
-    def __init__(self, config: NCPAConfig, batch_size: int):
+    def __init__(self, config: NCPAConfig, batch_size: int, state: "BatchState | None" = None):
+        """``state``: arrays to keep the batch's state in (rows of a shared block, for
+        :class:`~ncpa_gym.sharded.ShardedCore`); new ones when None."""
         if batch_size < 1:
             raise ValueError(f"batch_size must be >= 1, got {batch_size}")
         self.config = config
@@ -125,20 +161,12 @@ class PhysicsCore:
 
         b = batch_size
         k = cfg.num_modes
-        self.dm = np.zeros((b, k))
-        self.prev_action = np.zeros((b, k), dtype=np.float32)
-        self.images = np.zeros((b, 2, *self.focal_shape), dtype=np.float32)
-        shape = self.focal_shape
-        # Truth of each env's last observed frame (what ``info`` reports).
-        self.metrics: dict[str, np.ndarray] = {
-            "strehl": np.zeros(b), "residual_rms_nm": np.zeros(b), "residual_rms_control_nm": np.zeros(b),
-            "ncpa_coeffs": np.zeros((b, k)), "dm_coeffs": np.zeros((b, k)),
-            "image": np.zeros((b, *shape), dtype=np.float32), "psf": np.zeros((b, *shape), dtype=np.float32),
-        }
-        if cfg.focal_plane == "SI":
-            self.metrics["image"] = self.metrics["psf"]  # no coronagraph: the image is the PSF
-        else:
-            self.metrics["coronagraphic_light"] = np.zeros(b)
+        if state is None:
+            state = BatchState.allocate(cfg, self.focal_shape, b)
+        elif state.dm.shape[0] != b:
+            raise ValueError(f"state holds {state.dm.shape[0]} envs, the batch {b}")
+        self.dm, self.prev_action, self.images, self.metrics = (state.dm, state.prev_action,
+                                                               state.images, state.metrics)
         self._next_phase = np.zeros((b, n * n), dtype=np.float32)
         self._next_coeffs = np.zeros((b, k))
         self._next_fitting_var = np.zeros(b)

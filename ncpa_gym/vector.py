@@ -15,6 +15,7 @@ from .core import PhysicsCore
 from .env import PhysicsFacts, make_config, make_spaces, parse_reset_options, validate_actions
 from .render import render_frame
 from .reward import reward_fn as _reward_fn
+from .sharded import ShardedCore
 
 
 def parse_autoreset_mode(mode) -> AutoresetMode:
@@ -50,6 +51,12 @@ class NCPAVectorEnv(PhysicsFacts, VectorEnv):
     - ``DISABLED``: nothing is reset by itself; reset ended sub-envs with
       ``reset(options={"reset_mask": mask})`` before stepping them again (stepping one raises).
 
+    ``num_workers`` (as PyTorch's ``DataLoader``): 0 (default) steps the whole batch in this
+    process; N > 0 splits it over N worker processes that step their shares at once, each on one
+    BLAS thread, with the state in shared memory (:class:`~ncpa_gym.sharded.ShardedCore`; the
+    same results up to the rounding of products over fewer rows). For a multi-core machine;
+    ``close()`` stops them.
+
     Infos are dicts of arrays with ``_key`` masks.
     """
 
@@ -62,7 +69,7 @@ class NCPAVectorEnv(PhysicsFacts, VectorEnv):
 
     def __init__(self, num_envs: int = 1, preset: str = "StaticSI", max_episode_steps: int | None = 20,
                  render_mode: str | None = None, autoreset_mode: AutoresetMode | str = AutoresetMode.NEXT_STEP,
-                 **overrides):
+                 num_workers: int = 0, **overrides):
         if isinstance(num_envs, bool) or not isinstance(num_envs, (int, np.integer)) or num_envs < 1:
             raise ValueError(f"num_envs must be a positive integer, got {num_envs!r}")
         if max_episode_steps is not None and (isinstance(max_episode_steps, bool)
@@ -79,7 +86,12 @@ class NCPAVectorEnv(PhysicsFacts, VectorEnv):
         self.render_mode = render_mode
         self.metadata = {**self.metadata, "autoreset_mode": self.autoreset_mode,
                          "render_fps": self.config.frame_rate}
-        self.core = PhysicsCore(self.config, batch_size=self.num_envs)
+        if (isinstance(num_workers, bool) or not isinstance(num_workers, (int, np.integer))
+                or not 0 <= num_workers <= self.num_envs):
+            raise ValueError(f"num_workers must be an integer in [0, num_envs={self.num_envs}], got {num_workers!r}")
+        self.num_workers = int(num_workers)
+        self.core = (PhysicsCore(self.config, batch_size=self.num_envs) if self.num_workers == 0
+                     else ShardedCore(self.config, self.num_envs, self.num_workers))
         self.single_observation_space, self.single_action_space = make_spaces(self.config, self.core.focal_shape)
         self.observation_space = batch_space(self.single_observation_space, self.num_envs)
         self.action_space = batch_space(self.single_action_space, self.num_envs)
@@ -216,6 +228,10 @@ class NCPAVectorEnv(PhysicsFacts, VectorEnv):
         obs = {"images": self.core.images[env_ids], "prev_action": self.core.prev_action[env_ids]}
         metrics = {key: value[env_ids] for key, value in self.core.metrics.items()}
         return obs, rewards, terminated, truncated, metrics
+
+    def close_extras(self, **kwargs) -> None:
+        if isinstance(self.core, ShardedCore):
+            self.core.close()
 
     def render(self):
         if self.render_mode != "rgb_array":

@@ -232,6 +232,56 @@ def test_vector_env_is_native_and_matches_single_envs():
             assert infos["_strehl"][i]
 
 
+@pytest.mark.parametrize("env_id, kwargs", [("NCPA-DynamicSI-v0", {}), ("NCPA-DynamicPC-v0", {"noise": True}),
+                                             ("NCPA-StaticVVC-v0", {})])
+def test_worker_processes_match_one_batch(env_id, kwargs):
+    n = 37  # workers of 12, 12 and 13 envs
+    one = gym.make_vec(env_id, num_envs=n, max_episode_steps=5, **kwargs)
+    sharded = gym.make_vec(env_id, num_envs=n, num_workers=3, max_episode_steps=5, **kwargs)
+    assert isinstance(sharded.unwrapped.core, ncpa_gym.sharded.ShardedCore)
+    pairs = [one.reset(seed=3), sharded.reset(seed=3)]
+    rng = np.random.default_rng(0)
+    for step in range(12):
+        actions = rng.uniform(-0.3, 0.3, (n, 55)).astype(np.float32)
+        if step == 7:  # some sub-envs re-seeded and reset, then a subset stepped
+            mask = np.isin(np.arange(n), [0, 5, 20, 36])
+            pairs = [env.reset(seed=list(range(50, 50 + n)), options={"reset_mask": mask}) for env in (one, sharded)]
+            pairs = [env.unwrapped.step_envs(actions[[2, 20, 30]], [2, 20, 30]) for env in (one, sharded)]
+        else:
+            pairs = [env.step(actions) for env in (one, sharded)]
+        (obs, *rest, infos), (obs_s, *rest_s, infos_s) = pairs
+        # the cube of o = cbrt(I - I_ideal): BLAS products of another row count round differently
+        np.testing.assert_allclose(obs_s["images"].astype(np.float64) ** 3, obs["images"].astype(np.float64) ** 3,
+                                   atol=2e-6)
+        np.testing.assert_allclose(rest_s[0], rest[0], rtol=1e-4)
+        for mine, theirs in zip(rest_s[1:], rest[1:]):
+            np.testing.assert_array_equal(mine, theirs)
+        for key in infos:
+            np.testing.assert_allclose(infos_s[key], infos[key], rtol=1e-4, atol=1e-4, err_msg=key)
+    core, core_s = one.unwrapped.core, sharded.unwrapped.core
+    np.testing.assert_allclose(core_s.peek_next_ncpa_coeffs(), core.peek_next_ncpa_coeffs(), rtol=1e-5, atol=1e-3)
+    np.testing.assert_allclose(core_s.residual_phase_nm(30), core.residual_phase_nm(30), atol=1e-2)
+    np.testing.assert_allclose(core_s.screen_rad, core.screen_rad, atol=1e-5)
+    sharded.close()
+    with pytest.raises(RuntimeError, match="closed"):
+        sharded.unwrapped.core.step(actions, None)
+
+
+def test_worker_processes_bad_input():
+    for bad in (-1, 9, 2.0, True):
+        with pytest.raises(ValueError, match="num_workers"):
+            ncpa_gym.NCPAVectorEnv(8, num_workers=bad)
+    envs = ncpa_gym.NCPAVectorEnv(4, preset="DynamicSI", num_workers=2)
+    envs.reset(seed=0)
+    with pytest.raises(TypeError, match="num_workers=0"):
+        pickle.dumps(envs)
+    with pytest.raises(ValueError, match="shape"):  # checked before any worker sees it
+        envs.step(np.zeros((3, 55), np.float32))
+    before = envs.step(np.zeros((4, 55), np.float32))[0]["images"]
+    assert np.isfinite(before).all()
+    envs.close()
+
+
 @pytest.mark.parametrize("mode", ["sync", "async"])
 def test_sync_and_async_vector_envs(mode):
     envs = gym.make_vec("NCPA-DynamicSI-v0", num_envs=2, vectorization_mode=mode)
