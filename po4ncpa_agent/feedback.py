@@ -65,7 +65,7 @@ __all__ = ["DEFAULTS", "TrackedStateFeedback", "calibration_model", "forecast_fr
 DEFAULTS = {
     "none": {"gain": 1.0, "dither": 0.06, "extra_modes": 100, "iterations": 6, "chord": False},
     "perfect": {"gain": 1.0, "dither": 0.08, "extra_modes": 50, "iterations": 6, "chord": False},
-    "vortex": {"gain": 1.0, "dither": 0.05, "extra_modes": 20, "iterations": 3, "chord": True},
+    "vortex": {"gain": 1.0, "dither": 0.05, "extra_modes": 50, "iterations": 3, "chord": True},
 }
 """Defaults per coronagraph of the model (``"none"``: standard imaging): the controller's gain
 and dither, the extra modes of :func:`from_calibration`'s model and the Gauss-Newton iterations
@@ -81,7 +81,9 @@ modes): the four sign candidates of the perfect coronagraph are needed (one alon
 open loop 0.91 %), dither 0.04 / 0.08 gave 0.125 / 0.106 % (fitting + delay over those steps
 0.094 %); over 600 steps, the raw contrast gain at 1.5 / over 1.6-3 lambda/D that the METIS case
 is judged by: dither 0.05 / 0.08 / 0.11 x29.6 / x18.9 / x14.9 and x15.0 / x14.0 / x11.7 (fitting +
-delay x22.8 / x16.4), 50 extra modes at 0.08 x27.0 / x18.1 at 1.6 x the time. A full Jacobian
+delay x22.8 / x16.4), 50 extra modes at 0.08 x27.0 / x18.1 at 1.6 x the time; the state
+feedback itself at dither 0.05 with 20 / 50 extra modes x22.8 / x32.1 and x14.1 / x17.3 (1.13 x
+the time), at 0.03 with 50 x23.7 / x12.6: hence 50. A full Jacobian
 per iteration costs 18 x the SI one there, so the fits keep their first (chord) for 3
 iterations: 0.22 s per step instead of 0.87 s for 6 full ones (0.099 % against 0.102 % over 60
 steps)."""

@@ -162,7 +162,7 @@ def test_the_true_state_leaves_no_estimate_error_and_does_better(capsys):
 
 def test_defaults_follow_the_focal_plane():
     """``DEFAULTS``: SI gain 1.0, dither 0.06, 100 extra calibration modes; the perfect
-    coronagraph gain 1.0, dither 0.08, 50; both 6 full Gauss-Newton iterations; the vortex 20
+    coronagraph gain 1.0, dither 0.08, 50; both 6 full Gauss-Newton iterations; the vortex 50
     extra modes, dither 0.05 and 3 chord iterations; a non-NCPA env is refused by name."""
     from po4ncpa_agent.feedback import DEFAULTS, from_calibration
 
@@ -173,7 +173,7 @@ def test_defaults_follow_the_focal_plane():
     assert DEFAULTS["none"]["gain"] == si.gain and DEFAULTS["perfect"]["dither"] == pc.dither
     assert (si.iterations, si.chord, pc.iterations, pc.chord) == (6, False, 6, False)
     vvc = from_calibration(gym.make("NCPA-DynamicVVC-v0"))
-    assert (vvc.gain, vvc.dither, vvc.model.n_extra) == (1.0, 0.05, 20)
+    assert (vvc.gain, vvc.dither, vvc.model.n_extra) == (1.0, 0.05, 50)
     assert (vvc.iterations, vvc.chord) == (3, True)
     chosen = from_calibration(gym.make("NCPA-DynamicSI-v0"), extra_modes=7, gain=0.5)
     assert (chosen.gain, chosen.model.n_extra) == (0.5, 7)
