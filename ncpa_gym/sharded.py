@@ -66,8 +66,12 @@ def _new_block(size: int) -> tuple[str, mmap.mmap]:
 
 
 def _views(buffer, layout) -> dict[str, np.ndarray]:
-    return {key: np.ndarray(shape, dtype=np.dtype(dtype), buffer=buffer, offset=offset)
-            for key, dtype, shape, offset in layout}
+    """The arrays of ``layout`` on ``buffer``: one array per place (the SI image is the PSF)."""
+    places: dict[int, np.ndarray] = {}
+    for _, dtype, shape, offset in layout:
+        if offset not in places:
+            places[offset] = np.ndarray(shape, dtype=np.dtype(dtype), buffer=buffer, offset=offset)
+    return {key: places[offset] for key, _, _, offset in layout}
 
 
 def _state(views: dict[str, np.ndarray]) -> BatchState:
@@ -88,7 +92,10 @@ def _worker(conn, config: NCPAConfig, lo: int, hi: int, path: str, layout) -> No
         conn.send(("error", traceback.format_exc()))
         return
     while True:
-        command, *args = conn.recv()
+        try:
+            command, *args = conn.recv()
+        except EOFError:  # the env's process is gone
+            break
         if command == "close":
             break
         try:
