@@ -7,8 +7,9 @@ behind, and the arrays live as long as anything views them).
 Each worker keeps a :class:`~ncpa_gym.core.PhysicsCore` on its contiguous rows of that block,
 and it keeps the random generators of its envs. A step therefore costs one short pipe message
 to each worker and one back, and nothing is copied. Threads in one process would share the GIL
-between NumPy's many short calls: two of them stepped 64 envs at 1.16x the rate of one, against
-about 2x for two processes.
+between NumPy's many short calls: two of them stepped 64 envs at 1.16x the rate of one, two
+worker processes at 1.25x, on a 2-core machine whose cores share its memory bandwidth
+(``python -m benchmarks.env_speed --workers 2``).
 """
 
 from __future__ import annotations
