@@ -80,10 +80,11 @@ photon noise on; 300 steps of dynamic VVC, seed 0, with the frozen-flow forecast
 modes): the four sign candidates of the perfect coronagraph are needed (one alone: 4.3-6.4 %,
 open loop 0.91 %), dither 0.04 / 0.08 gave 0.125 / 0.106 % (fitting + delay over those steps
 0.094 %); over 600 steps, the raw contrast gain at 1.5 / over 1.6-3 lambda/D that the METIS case
-is judged by: dither 0.05 / 0.08 / 0.11 x29.6 / x18.9 / x14.9 and x15.0 / x14.0 / x11.7 (fitting +
-delay x22.8 / x16.4), 50 extra modes at 0.08 x27.0 / x18.1 at 1.6 x the time; the state
-feedback itself at dither 0.05 with 20 / 50 extra modes x22.8 / x32.1 and x14.1 / x17.3 (1.13 x
-the time), at 0.03 with 50 x23.7 / x12.6: hence 50. A full Jacobian
+is judged by: the first latent-state policy (20 extra modes) at dither 0.05 / 0.08 / 0.11 x29.6 /
+x18.9 / x14.9 and x15.0 / x14.0 / x11.7 (fitting + delay x22.8 / x16.4); this controller at
+dither 0.08 with 50 extra modes x27.0 / x18.1, at 0.05 with 20 / 50 x22.8 / x32.1 and x14.1 /
+x17.3 (1.13 x the time), at 0.03 with 50 x23.7 / x12.6: hence 50 at 0.05 (the policy retrained
+there: x40.5 / x45.2 over 5000 steps of seeds 0 / 1). A full Jacobian
 per iteration costs 18 x the SI one there, so the fits keep their first (chord) for 3
 iterations: 0.22 s per step instead of 0.87 s for 6 full ones (0.099 % against 0.102 % over 60
 steps)."""
