@@ -140,15 +140,14 @@ class ShardedCore:
     """``batch_size`` envs as ``workers`` processes, each with a :class:`PhysicsCore` on
     contiguous rows. It has the same methods and state arrays (``dm``, ``prev_action``,
     ``images``, ``metrics``, in shared memory) as one core. The results are those of one core on
-    the whole batch, up to the rounding of BLAS products over fewer rows (bit-identical on whole-batch
-    steps where measured). The random generators passed to :meth:`reset` are sent to the workers
-    when they are new objects (a re-seeded env) and advance there.
-
-    ``context``: the multiprocessing start method (default ``"forkserver"`` where there is one,
-    else ``"spawn"``; a fork of a process with threads running is unsafe).
+    the whole batch, up to the rounding of BLAS products over fewer rows and threads (not
+    bit-identical: the tests compare as between the single and the vector env). The random generators passed to :meth:`reset` are sent to the workers
+    when they are new objects (a re-seeded env) and advance there. The workers start with
+    ``forkserver`` where there is one, else ``spawn`` (a fork of a process with threads running
+    is unsafe).
     """
 
-    def __init__(self, config: NCPAConfig, batch_size: int, workers: int, context: str | None = None):
+    def __init__(self, config: NCPAConfig, batch_size: int, workers: int):
         if not 1 <= workers <= batch_size:
             raise ValueError(f"workers must be in [1, batch_size={batch_size}], got {workers}")
         self.config, self.batch_size = config, batch_size
@@ -171,9 +170,8 @@ class ShardedCore:
         self.metrics = self.state.metrics
         self._actions, self._rewards = views["actions"], views["rewards"]
 
-        if context is None:
-            context = "forkserver" if "forkserver" in multiprocessing.get_all_start_methods() else "spawn"
-        ctx = multiprocessing.get_context(context)
+        methods = multiprocessing.get_all_start_methods()
+        ctx = multiprocessing.get_context("forkserver" if "forkserver" in methods else "spawn")
         self.bounds = np.linspace(0, batch_size, workers + 1).astype(int)
         self._conns, self._processes = [], []
         for lo, hi in zip(self.bounds[:-1], self.bounds[1:]):
