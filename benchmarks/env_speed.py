@@ -272,16 +272,17 @@ def _vector_block(env_id: str, num_envs: int, steps: int, **vector_kwargs):
     return block
 
 
-def _in_turn(blocks_by_version: dict, items: int, blocks: int) -> dict:
-    """Per CPU second rates of each version's block, run in turn ``blocks`` times after a warm-up."""
+def _in_turn(blocks_by_version: dict, items: int, blocks: int, clock=time.process_time) -> dict:
+    """Rates of each version's block per second of ``clock`` (default: this process's CPU time),
+    run in turn ``blocks`` times after a warm-up."""
     for block in blocks_by_version.values():
         block()
     rates = {version: [] for version in blocks_by_version}
     for _ in range(blocks):
         for version, block in blocks_by_version.items():
-            start = time.process_time()
+            start = clock()
             block()
-            rates[version].append(items / max(time.process_time() - start, 1e-9))
+            rates[version].append(items / max(clock() - start, 1e-9))
     return {version: np.array(r) for version, r in rates.items()}
 
 
@@ -335,16 +336,11 @@ def workers_table(workers=(2,), env_ids=("NCPA-DynamicSI-v0",), num_envs: int = 
             steps = int((10 if "VVC" in env_id else 60) * scale) + 5
             versions = {0: _vector_block(env_id, num_envs, steps)}
             versions.update({w: _vector_block(env_id, num_envs, steps, num_workers=w) for w in workers})
-            for block in versions.values():
-                block()
-            rates = {w: [] for w in versions}
-            for _ in range(blocks):
-                for w, block in versions.items():
-                    rates[w].append(median_rate(block, steps * num_envs, 1)[1])
-            one = np.array(rates[0])
+            rates = _in_turn(versions, steps * num_envs, blocks, clock=time.perf_counter)
+            one = rates[0]
             cells = [f"{np.median(one):,.0f}"]
             for w in workers:
-                ratio = np.array(rates[w]) / one
+                ratio = rates[w] / one
                 cells += [f"{np.median(rates[w]):,.0f}", f"x{np.median(ratio):.2f} ({ratio.min():.2f}-{ratio.max():.2f})"]
             yield f"| {env_id} | " + " | ".join(cells) + " |"
 
