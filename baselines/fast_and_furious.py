@@ -193,6 +193,19 @@ class FastAndFurious(BenchController):
         self._last_change[:] = 0.0
         self._probe_sign = -1.0
 
+    def take_over(self, dm: np.ndarray, last_change: np.ndarray) -> None:
+        """Continue an episode from the DM that another controller left: its command ``dm`` and
+        the change ``last_change`` it made before the newest frame (nm; the diversity of the
+        next even-sign estimate). Used by a hybrid that hands the loop back to F&F mid-episode."""
+        k = self.calibration.num_modes
+        dm, last_change = np.asarray(dm, dtype=np.float64), np.asarray(last_change, dtype=np.float64)
+        if dm.shape != (k,) or last_change.shape != (k,):
+            raise ValueError(f"take_over needs dm and last_change of shape ({k},), got {dm.shape} "
+                             f"and {last_change.shape}")
+        self._dm = np.clip(dm, -self.calibration.z_max, self.calibration.z_max)
+        self._last_change = last_change.copy()
+        self._started = True
+
     def predict(self, observation: Mapping[str, Any], state=None, episode_start=None, deterministic=True):
         self._begin(observation, episode_start)
         frames = frames_from_observation(self.calibration, observation)

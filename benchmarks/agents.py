@@ -24,7 +24,7 @@ REFERENCE_SPECS = ("open-loop", "fitting", "fitting-delay")
 #: the agent specs listed in the ``--agents`` help of compare / paper
 #: the classical (non-oracle) controller of each focal-plane type, in the default agent lists
 CLASSICAL_BY_FOCAL = {"SI": "fast-and-furious", "PC": "efc", "VVC": "efc"}
-AGENT_SPECS_HELP = ", ".join(REFERENCE_SPECS) + ", fast-and-furious, efc, optics-feedback, optics-feedback-forecast, po4ncpa:PATH, po4ncpa-feedback:PATH, po4ncpa-latent:PATH, ppo:PATH, sac:PATH, td3:PATH, a2c:PATH, ddpg:PATH"
+AGENT_SPECS_HELP = ", ".join(REFERENCE_SPECS) + ", fast-and-furious, efc, optics-feedback, optics-feedback-forecast, optics-feedback-acquired, po4ncpa:PATH, po4ncpa-feedback:PATH, po4ncpa-latent:PATH, ppo:PATH, sac:PATH, td3:PATH, a2c:PATH, ddpg:PATH"
 
 
 def shipped_checkpoint(env_id: str, prefix: str = "po4ncpa") -> Optional[Path]:

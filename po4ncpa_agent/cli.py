@@ -156,6 +156,9 @@ def build_parser() -> argparse.ArgumentParser:
     lt.add_argument("--forecast", action="store_true",
                     help="track and correct with the frozen-flow forecast at the env's "
                          "configured wind (po4ncpa_agent.frozen_flow; beyond the paper)")
+    lt.add_argument("--acquisition", choices=["fast-and-furious"], default=None,
+                    help="hand the start of each episode and a lost lock to this classical "
+                         "controller (SI; large aberrations; beyond the paper)")
     lt.add_argument("--episodes", type=int, default=1_000_000, help="training episodes")
     lt.add_argument("--time-limit", type=float, default=None, metavar="MINUTES",
                     help="stop after this much training time (schedule and lr decay follow it)")
@@ -309,6 +312,9 @@ def cmd_train_latent(args: argparse.Namespace) -> int:
     if args.forecast:
         from .frozen_flow import env_wind
         controller_kwargs["forecast_wind"] = env_wind(env)
+    if args.acquisition:
+        from .feedback import ACQUIRE_STEPS
+        controller_kwargs.update(acquisition=args.acquisition, probe_steps=ACQUIRE_STEPS)
     try:
         agent = LatentPolicyAgent(env, cfg, model=model, controller_kwargs=controller_kwargs,
                                   tensorboard_log=args.logdir)

@@ -59,8 +59,16 @@ import torch
 from .frozen_flow import FrozenFlowForecast, env_wind
 from .optics_model import OpticsDynamics
 
-__all__ = ["DEFAULTS", "TrackedStateFeedback", "calibration_model", "forecast_from_calibration",
-           "from_calibration"]
+ACQUISITIONS = ("fast-and-furious",)
+"""Controllers that :class:`TrackedStateFeedback` can hand the start (and a lost lock) to."""
+
+ACQUIRE_STEPS = 20
+"""``probe_steps`` of the factories with an acquisition: F&F's steps before the tracking starts
+(chosen on 600 steps of seed 0 at r0 = 30 and 20 m, tip/tilt kept; ``docs/reproduction.md``,
+section 6)."""
+
+__all__ = ["ACQUIRE_STEPS", "ACQUISITIONS", "DEFAULTS", "TrackedStateFeedback", "acquired_from_calibration",
+           "calibration_model", "forecast_from_calibration", "from_calibration", "with_calibration"]
 
 DEFAULTS = {
     "none": {"gain": 1.0, "dither": 0.06, "extra_modes": 100, "iterations": 6, "chord": False},
@@ -118,6 +126,19 @@ class TrackedStateFeedback:
         chord: keep each tracked fit's first Jacobian for its later iterations
             (``OpticsDynamics.infer(chord=True)``; None: ``DEFAULTS``, on only behind the vortex,
             where a Jacobian is dear).
+        acquisition: beyond the paper: None, or ``"fast-and-furious"``, a classical controller
+            (:class:`~baselines.fast_and_furious.FastAndFurious`, SI only, on ``calibration``)
+            that commands the first ``probe_steps`` steps in place of the random probes, for
+            large aberrations: there the first fit from a flat DM misses the state (r0 <= 30 m
+            with tip/tilt kept, ``docs/reproduction.md`` section 6), while F&F closes the loop
+            from open loop. The tracking then starts from a zero state (the residual F&F leaves
+            is small) instead of a free fit, and F&F takes the loop back for ``probe_steps``
+            steps whenever it loses lock (see ``relock``).
+        calibration: the :class:`~baselines.calibration.BenchCalibration` of the env, for the
+            acquisition (``BenchCalibration.from_env(env)``).
+        relock: with an acquisition, the lock counts as lost when the median of the last 3
+            frames' ``sum(o^2)`` (minus the env's reward) exceeds ``relock`` times its median
+            over the acquisition's last 10 frames.
     """
 
     name = "po4ncpa-feedback"
@@ -126,7 +147,8 @@ class TrackedStateFeedback:
                  prior_weight: float = 0.003, frames_per_fit: int = 2, twin_frames: int = 4,
                  iterations: int | None = None, probe_steps: int = 6, probe_std: float = 0.1,
                  dither: float | None = None, seed: int = 0,
-                 forecast_wind: tuple[float, float] | None = None, chord: bool | None = None):
+                 forecast_wind: tuple[float, float] | None = None, chord: bool | None = None,
+                 acquisition: str | None = None, calibration: Any = None, relock: float = 2.0):
         if not isinstance(model, OpticsDynamics) or model.zonal_iterations:
             raise ValueError("TrackedStateFeedback needs the modal optics model "
                              "(dynamics_model='optics', no zonal stage)")
@@ -155,6 +177,22 @@ class TrackedStateFeedback:
                 raise ValueError(f"forecast_wind must be None or (x, y) pixels per frame, got "
                                  f"{forecast_wind!r}")
             forecast_wind = (float(wind[0]), float(wind[1]))
+        self._acquirer = None
+        if acquisition is not None:
+            if acquisition not in ACQUISITIONS:
+                raise ValueError(f"acquisition must be None or one of {ACQUISITIONS}, got {acquisition!r}")
+            if calibration is None:
+                raise ValueError("an acquisition needs the env's calibration "
+                                 "(calibration=BenchCalibration.from_env(env))")
+            if not relock > 1:
+                raise ValueError(f"relock must be > 1, got {relock}")
+            from baselines.fast_and_furious import FastAndFurious
+
+            self._acquirer = FastAndFurious(calibration)
+            if self._acquirer.calibration.num_modes != model.n_commands:
+                raise ValueError(f"the calibration has {self._acquirer.calibration.num_modes} DM "
+                                 f"modes, the model {model.n_commands}")
+        self.acquisition, self.calibration, self.relock = acquisition, calibration, float(relock)
         self.model = model.eval()
         self.gain, self.prior_weight = float(gain), float(prior_weight)
         self.frames_per_fit, self.twin_frames = int(frames_per_fit), int(twin_frames)
@@ -187,6 +225,7 @@ class TrackedStateFeedback:
         from .agent import PO4NCPA
 
         agent = PO4NCPA.load(path, verbose=0)
+        kwargs = with_calibration(kwargs, env)
         out = cls(agent.dynamics, **kwargs)
         out.env_id, out.image_shape = agent.env_id, getattr(agent, "image_shape", None)
         return out
@@ -199,6 +238,11 @@ class TrackedStateFeedback:
         self._state = None
         self._probes = torch.Generator().manual_seed(self.seed)
         self._step = 0
+        self._acquire_until = self.probe_steps  # the first fit (tracking) starts at this step
+        self._quality: list[float] = []  # sum(o^2) of the last frames, for the relock test
+        self._reference = np.inf
+        if self._acquirer is not None:
+            self._acquirer.reset()
 
     @property
     def state(self) -> torch.Tensor | None:
@@ -222,10 +266,14 @@ class TrackedStateFeedback:
         if not self._started or fresh or (episode_start is not None and np.any(episode_start)):
             self.reset()
             self._started = True
+        if self._acquirer is not None:
+            self._check_lock(images[0], prev)
         self._frames = (self._frames + [torch.from_numpy(images[0])])[-self._keep:]
         self._positions = (self._positions + [self._position.clone()])[-self._keep:]
         self._update_state()
-        if self._state is None:
+        if self._state is None and self._acquirer is not None:
+            action = torch.from_numpy(self._acquirer.predict(observation)[0])
+        elif self._state is None:
             action = self.probe_std * torch.randn(self.action_dim, generator=self._probes)
         else:
             sign = 1.0 if self._step % 2 else -1.0
@@ -235,6 +283,19 @@ class TrackedStateFeedback:
         self._position = (self._position + action).clamp(-1.0, 1.0)  # the env's DM clip
         self._step += 1
         return action.numpy().astype(np.float32), state
+
+    def _check_lock(self, image: np.ndarray, prev: np.ndarray) -> None:
+        """With an acquisition: while it commands, its frames set the reference quality; while
+        tracking, a lost lock (``relock``) drops the state and hands the loop back to it."""
+        self._quality = (self._quality + [float(np.square(image, dtype=np.float64).sum())])[-10:]
+        if self._state is None:
+            self._reference = float(np.median(self._quality))
+        elif np.median(self._quality[-3:]) > self.relock * self._reference:
+            self._state = None
+            self._acquire_until = self._step + self.probe_steps
+            self._quality = self._quality[-1:]
+            z_max = self._acquirer.calibration.z_max
+            self._acquirer.take_over(self._position.numpy() * z_max, prev * z_max)
 
     @property
     def command_state(self) -> torch.Tensor | None:
@@ -268,9 +329,13 @@ class TrackedStateFeedback:
         model = self.model
         frames, positions = torch.stack(self._frames), torch.stack(self._positions)
         rel = positions - positions[-1]
-        if self._step < self.probe_steps:
+        if self._step < self._acquire_until:
             return
-        if self._state is None:  # the first fit: every frame since the episode's start
+        if self._state is None and self._acquirer is not None:
+            # the acquisition left a small residual: track it from zero (a free fit, with the
+            # weak diversity of F&F's converged commands, often lands on the twin)
+            self._state = torch.zeros(model.n_modal)
+        elif self._state is None:  # the first fit: every frame since the episode's start
             self._state = model.infer(frames[None], rel[None])[0]
             return
         drift = self._drift(positions[-2])
@@ -300,13 +365,33 @@ def from_calibration(env: Any, extra_modes: int | None = None, **kwargs: Any
     pupil, DM mode maps and stroke, focal sampling, ``extra_modes`` Zernike modes beyond the DM's;
     nothing learnt, never the aberration), for an env no PO4NCPA checkpoint was trained on: agent
     spec ``optics-feedback``. ``extra_modes`` None: ``DEFAULTS`` of the env's focal plane."""
-    return TrackedStateFeedback(calibration_model(env, extra_modes), **kwargs)
+    return TrackedStateFeedback(calibration_model(env, extra_modes), **with_calibration(kwargs, env))
 
 
 def forecast_from_calibration(env: Any, **kwargs: Any) -> TrackedStateFeedback:
     """:func:`from_calibration` with the frozen-flow forecast at the env's configured wind
     (:func:`~.frozen_flow.env_wind`; beyond the paper): agent spec ``optics-feedback-forecast``."""
     return from_calibration(env, forecast_wind=env_wind(env), **kwargs)
+
+
+def acquired_from_calibration(env: Any, **kwargs: Any) -> TrackedStateFeedback:
+    """:func:`forecast_from_calibration` with the Fast & Furious acquisition (``ACQUIRE_STEPS``
+    steps at the start and after a lost lock; beyond the paper), for large aberrations on SI:
+    agent spec ``optics-feedback-acquired``."""
+    kwargs = {"acquisition": "fast-and-furious", "probe_steps": ACQUIRE_STEPS, **kwargs}
+    return forecast_from_calibration(env, **kwargs)
+
+
+def with_calibration(kwargs: dict, env: Any) -> dict:
+    """``kwargs`` of :class:`TrackedStateFeedback`, with the env's ``calibration`` added when an
+    acquisition asks for one and none is given."""
+    if kwargs.get("acquisition") is None or kwargs.get("calibration") is not None:
+        return kwargs
+    if env is None:
+        raise ValueError("an acquisition needs the env's calibration: pass the env")
+    from baselines.calibration import BenchCalibration
+
+    return {**kwargs, "calibration": BenchCalibration.from_env(env)}
 
 
 def calibration_model(env: Any, extra_modes: int | None = None) -> OpticsDynamics:

@@ -33,7 +33,7 @@ import torch
 from torch import nn
 
 from .config import LatentPolicyConfig
-from .feedback import TrackedStateFeedback, calibration_model
+from .feedback import TrackedStateFeedback, calibration_model, with_calibration
 from .optics_model import OpticsDynamics
 
 __all__ = ["LatentActor", "LatentPolicyConfig", "LatentPolicyController", "LatentPolicyAgent",
@@ -131,7 +131,7 @@ class LatentPolicyAgent:
         torch.manual_seed(self.config.seed)
         self.actor = LatentActor(model.n_modal, model.n_commands, self.config.hidden,
                                  self.config.actor_inputs)
-        self.controller_kwargs = dict(controller_kwargs or {})
+        self.controller_kwargs = with_calibration(dict(controller_kwargs or {}), env)
         self.controller = LatentPolicyController(self.model, self.actor, **self.controller_kwargs)
         self.action_dim = model.n_commands
         self.optimizer = torch.optim.Adam(self.actor.parameters(), lr=self.config.lr)
@@ -294,7 +294,7 @@ class LatentPolicyAgent:
         path.parent.mkdir(parents=True, exist_ok=True)
         torch.save({"format": FORMAT, "config": dataclasses.asdict(self.config),
                     "model_meta": self.model.meta, "model": self.model.state_dict(),
-                    "actor": self.actor.state_dict(), "controller_kwargs": self.controller_kwargs,
+                    "actor": self.actor.state_dict(), "controller_kwargs": _plain_kwargs(self.controller_kwargs),
                     "env_id": self.env_id, "image_shape": self.image_shape,
                     "num_episodes": self.num_episodes, "num_timesteps": self.num_timesteps,
                     "train_seconds": self.train_seconds, "history": self.history}, path)
@@ -311,8 +311,12 @@ class LatentPolicyAgent:
         meta = data.get("model_meta") or {"coronagraph": data["coronagraph"]}
         model = OpticsDynamics.from_state_dict(data["model"], **meta)
         model.load_state_dict(data["model"])
-        agent = cls(env, LatentPolicyConfig(**cfg), model=model,
-                    controller_kwargs=data["controller_kwargs"])
+        kwargs = dict(data["controller_kwargs"])
+        if isinstance(kwargs.get("calibration"), dict):  # an acquisition's, saved as arrays
+            from baselines.calibration import BenchCalibration
+
+            kwargs["calibration"] = BenchCalibration(**kwargs["calibration"])
+        agent = cls(env, LatentPolicyConfig(**cfg), model=model, controller_kwargs=kwargs)
         agent.actor.load_state_dict(data["actor"])
         agent.actor.eval()
         agent.env_id = data["env_id"] if env is None else agent.env_id
@@ -320,3 +324,12 @@ class LatentPolicyAgent:
         for key in ("num_episodes", "num_timesteps", "train_seconds", "history"):
             setattr(agent, key, data[key])
         return agent
+
+
+def _plain_kwargs(kwargs: dict) -> dict:
+    """Controller options as plain data for a checkpoint: an acquisition's calibration as a
+    dict of arrays (rebuilt by :meth:`LatentPolicyAgent.load`)."""
+    calibration = kwargs.get("calibration")
+    if calibration is None or isinstance(calibration, dict):
+        return dict(kwargs)
+    return {**kwargs, "calibration": dataclasses.asdict(calibration)}

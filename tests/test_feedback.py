@@ -179,3 +179,81 @@ def test_defaults_follow_the_focal_plane():
     assert (chosen.gain, chosen.model.n_extra) == (0.5, 7)
     with pytest.raises(ValueError, match="ncpa_gym env"):
         from_calibration(gym.make("CartPole-v1"))
+
+
+def large_aberration_env(steps):
+    """The r0 sweep's 20 m case: dynamic SI with tip/tilt kept, 1777 nm open-loop median RMS."""
+    return gym.make("NCPA-DynamicSI-v0", remove_tip_tilt=False, r0=20.0, max_episode_steps=steps)
+
+
+def test_the_acquisition_commands_fast_and_furious_then_tracks():
+    """``optics-feedback-acquired`` at r0 = 20 m: its first ``ACQUIRE_STEPS`` commands are those of
+    a Fast & Furious fed the same frames, then it tracks from a zero state; over steps 25-45 of
+    seed 0 its Strehl is far above open loop's (about 65 %) and above F&F alone's."""
+    from baselines.fast_and_furious import FastAndFurious
+    from po4ncpa_agent.feedback import ACQUIRE_STEPS
+
+    env = large_aberration_env(45)
+    hybrid = make_agent("optics-feedback-acquired", env)
+    alone = FastAndFurious(env)
+    assert hybrid.acquisition == "fast-and-furious" and hybrid.probe_steps == ACQUIRE_STEPS
+    obs, _ = env.reset(seed=0)
+    strehl = []
+    for step in range(45):
+        action, _ = hybrid.predict(obs)
+        reference, _ = alone.predict(obs)
+        if step < ACQUIRE_STEPS:
+            np.testing.assert_array_equal(action, reference)
+            assert hybrid.state is None
+        else:
+            assert hybrid.state is not None
+        obs, _, _, _, info = env.step(action)
+        strehl.append(info["strehl"])
+    assert np.mean(strehl[25:]) > 0.92
+
+    ff_env = large_aberration_env(45)
+    obs, _ = ff_env.reset(seed=0)
+    ff = FastAndFurious(ff_env)
+    ff_strehl = []
+    for _ in range(45):
+        obs, _, _, _, info = ff_env.step(ff.predict(obs)[0])
+        ff_strehl.append(info["strehl"])
+    assert np.mean(strehl[25:]) > np.mean(ff_strehl[25:])
+
+
+def test_a_lost_lock_hands_the_loop_back_to_the_acquisition():
+    """A tracked state made wrong on purpose spoils the next frames; once their sum(o^2) exceeds
+    ``relock`` times the acquisition's, F&F (taking over from the DM as it is) commands again
+    for ``probe_steps`` steps and the tracking restarts."""
+    env = large_aberration_env(80)
+    hybrid = make_agent("optics-feedback-acquired", env)
+    obs, _ = env.reset(seed=0)
+    for _ in range(30):
+        obs, _, _, _, _ = env.step(hybrid.predict(obs)[0])
+    assert hybrid.state is not None and hybrid._acquire_until == hybrid.probe_steps
+    hybrid._state = hybrid._state + 0.3 * torch.randn(hybrid.model.n_modal, generator=torch.Generator().manual_seed(0))
+    dropped = None
+    for step in range(30, 80):
+        obs, _, _, _, info = env.step(hybrid.predict(obs)[0])
+        if hybrid.state is None and dropped is None:
+            dropped = step
+    assert dropped is not None and hybrid._acquire_until == dropped + hybrid.probe_steps
+    assert hybrid.state is not None and info["strehl"] > 0.9
+
+
+def test_the_acquisitions_bad_input_is_refused():
+    from baselines.calibration import BenchCalibration
+    from baselines.fast_and_furious import FastAndFurious
+    from po4ncpa_agent.feedback import from_calibration
+
+    env = large_aberration_env(20)
+    with pytest.raises(ValueError, match="acquisition must be None or one of"):
+        from_calibration(env, acquisition="efc")
+    with pytest.raises(ValueError, match="relock must be > 1"):
+        from_calibration(env, acquisition="fast-and-furious", relock=1.0)
+    with pytest.raises(ValueError, match="needs the env's calibration"):
+        TrackedStateFeedback(from_calibration(env).model, acquisition="fast-and-furious")
+    with pytest.raises(ValueError, match="fast-and-furious works on standard imaging"):
+        from_calibration(gym.make("NCPA-DynamicPC-v0"), acquisition="fast-and-furious")
+    with pytest.raises(ValueError, match="take_over needs dm and last_change of shape"):
+        FastAndFurious(BenchCalibration.from_env(env)).take_over(np.zeros(3), np.zeros(3))

@@ -159,3 +159,25 @@ def test_bad_input_is_refused(env, model, tmp_path):
     with pytest.raises(SystemExit, match="no such file"):
         po4ncpa_main(["train-latent", "--env", "NCPA-StaticSI-v0", "--model", str(tmp_path / "no.pt"),
                       "--checkpoint", str(tmp_path / "y.pt")])
+
+
+def test_with_an_acquisition_the_checkpoint_keeps_its_calibration(tmp_path):
+    """``--acquisition fast-and-furious``: the controller's calibration is saved as arrays and
+    rebuilt at load, without the env; the loaded agent hands the start to F&F and then acts as
+    the trained one, command for command (r0 = 30 m, tip/tilt kept)."""
+    env = gym.make("NCPA-DynamicSI-v0", remove_tip_tilt=False, r0=30.0, max_episode_steps=24)
+    model = OpticsDynamics.from_env(env, extra_modes=4)
+    agent = LatentPolicyAgent(env, LatentPolicyConfig(hidden=8, batch_size=4, policy_iterations=1),
+                              model=model, controller_kwargs={"acquisition": "fast-and-furious",
+                                                              "probe_steps": 20})
+    agent.learn(1, progress_bar=False, checkpoint_path=tmp_path / "acq.pt")
+    assert len(agent._states) == 4  # the tracked steps after the 20 of the acquisition
+    saved = torch.load(tmp_path / "acq.pt", weights_only=False)["controller_kwargs"]
+    assert isinstance(saved["calibration"], dict) and saved["acquisition"] == "fast-and-furious"
+    loaded = LatentPolicyAgent.load(tmp_path / "acq.pt")
+    np.testing.assert_array_equal(loaded.controller.calibration.z_max, agent.controller.calibration.z_max)
+    obs, _ = env.reset(seed=3)
+    for _ in range(23):
+        a, _ = agent.predict(obs)
+        np.testing.assert_array_equal(a, loaded.predict(obs)[0])
+        obs, *_ = env.step(a)
