@@ -57,23 +57,30 @@ def shipped_latent_forecast_checkpoint(env_id: str) -> Optional[Path]:
 R0_TRANSFER_FROM = 20.0
 
 
-def shipped_r0_checkpoint(r0: float) -> Optional[Path]:
-    """The PO4NCPA checkpoint shipped for the r0 sweep at ``r0`` m
-    (``benchmarks/data/po4ncpa_r0_sweep_95m.pt``: dynamic SI, tip/tilt kept), or None."""
-    path = DATA_DIR / f"po4ncpa_r0_sweep_{float(r0):g}m.pt"
+#: file-name prefixes of the r0-sweep policies shipped per r0, by agent kind: the paper's PO4NCPA
+#: (optics model) and the latent-state policy with the F&F acquisition (beyond the paper)
+R0_SWEEP_PREFIXES = {"po4ncpa": "po4ncpa_r0_sweep", "po4ncpa-latent": "po4ncpa_latent_acquired_r0_sweep"}
+
+
+def shipped_r0_checkpoint(r0: float, kind: str = "po4ncpa") -> Optional[Path]:
+    """The checkpoint of agent ``kind`` (``R0_SWEEP_PREFIXES``) shipped for the r0 sweep at ``r0``
+    m (``benchmarks/data/po4ncpa_r0_sweep_95m.pt``: dynamic SI, tip/tilt kept), or None."""
+    path = DATA_DIR / f"{R0_SWEEP_PREFIXES[kind]}_{float(r0):g}m.pt"
     return path if path.is_file() else None
 
 
 def r0_sweep_agents(r0: float) -> dict[str, str]:
-    """Label -> spec of the shipped r0-sweep policies to run at ``r0``: the one trained at this
-    r0, and below ``R0_TRANSFER_FROM`` the policy trained there (the paper's transfer run)."""
+    """Label -> spec of the shipped r0-sweep policies to run at ``r0``, of each kind: the one
+    trained at this r0, and below ``R0_TRANSFER_FROM`` the one trained there (the paper's
+    transfer run)."""
     out = {}
-    own = shipped_r0_checkpoint(r0)
-    if own is not None:
-        out["po4ncpa (trained at this r0)"] = f"po4ncpa:{_display_path(own)}"
-    source = shipped_r0_checkpoint(R0_TRANSFER_FROM)
-    if source is not None and r0 < R0_TRANSFER_FROM:
-        out[f"po4ncpa (r0 = {R0_TRANSFER_FROM:g} m policy)"] = f"po4ncpa:{_display_path(source)}"
+    for kind in R0_SWEEP_PREFIXES:
+        own = shipped_r0_checkpoint(r0, kind)
+        if own is not None:
+            out[f"{kind} (trained at this r0)"] = f"{kind}:{_display_path(own)}"
+        source = shipped_r0_checkpoint(R0_TRANSFER_FROM, kind)
+        if source is not None and r0 < R0_TRANSFER_FROM:
+            out[f"{kind} (r0 = {R0_TRANSFER_FROM:g} m policy)"] = f"{kind}:{_display_path(source)}"
     return out
 
 

@@ -46,6 +46,18 @@ frame to frame was the estimate's bias above: with the forecast at the env's win
 odd errors fall to 0.0002 / 0.0001 rad^2 (300 steps of dynamic SI, seed 0) and the mean Strehl
 over 5000 steps rises from 99.28 to 99.45 / 99.47 % (seeds 0 / 1; fitting + delay 99.53 %), the
 median to fitting + delay's (``docs/reproduction.md``, section 3).
+
+For large aberrations (the r0 sweep's 30 and 20 m, tip/tilt kept) ``acquisition`` hands the
+start to Fast & Furious: there the first fit from a flat DM misses the state and the tracking
+never locks, while F&F closes the loop from open loop within a few frames. A free first fit on
+F&F's frames still lands on the twin (their diversity is weak once F&F has converged; at 20 m,
+seed 0, its error is 901 nm against a 408 nm residual), so the tracking starts from a zero state
+instead; and as the tracked loop at those r0 loses its lock now and then (the frame's
+``sum(o^2)`` doubles within ~10 frames), F&F takes the loop back for ``probe_steps`` steps when
+it does (``relock``). Measured on 600 steps of seed 0 (fitting + delay over its 5000: 96.78 /
+94.14 %; open loop 78.1 / 64.9 %): 96.6 % at 30 m, 91.4 % at 20 m with one relock (the tracked
+blocks 93-95 %); without the relock the same start collapsed within 300 steps (71.6 % at 30 m,
+a fall from 94 to 13 % at 20 m), and a free first fit after 40 F&F steps failed at 20 m at once.
 """
 
 from __future__ import annotations
@@ -63,9 +75,9 @@ ACQUISITIONS = ("fast-and-furious",)
 """Controllers that :class:`TrackedStateFeedback` can hand the start (and a lost lock) to."""
 
 ACQUIRE_STEPS = 20
-"""``probe_steps`` of the factories with an acquisition: F&F's steps before the tracking starts
-(chosen on 600 steps of seed 0 at r0 = 30 and 20 m, tip/tilt kept; ``docs/reproduction.md``,
-section 6)."""
+"""``probe_steps`` of the factories with an acquisition: F&F's steps before the tracking starts.
+At r0 = 20 m (seed 0, tip/tilt kept) F&F's frames reach their level within ~5 steps; 20 is a
+margin, not a tuned value."""
 
 __all__ = ["ACQUIRE_STEPS", "ACQUISITIONS", "DEFAULTS", "TrackedStateFeedback", "acquired_from_calibration",
            "calibration_model", "forecast_from_calibration", "from_calibration", "with_calibration"]
