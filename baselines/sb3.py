@@ -198,6 +198,9 @@ class TrainConfig:
     """torch.set_num_threads (None: leave as is)"""
     subproc: bool = False
     """run the vector envs in subprocesses (SubprocVecEnv) instead of DummyVecEnv"""
+    num_workers: int = 0
+    """the batched adapter's physics split over this many worker processes
+    (``NCPAVectorEnv(num_workers=N)``; 0: in this process); not with ``subproc``"""
     progress_bar: bool = True
     """tqdm progress bar"""
     max_minutes: Optional[float] = None
@@ -209,19 +212,26 @@ class TrainConfig:
 
 
 def make_vec_env(env_id: str, n_envs: int = 1, seed: Optional[int] = 0, env_kwargs: Optional[dict] = None,
-                 subproc: bool = False):
+                 subproc: bool = False, num_workers: int = 0):
     """SB3 ``VecEnv`` of ``n_envs`` sub-envs of ``env_id`` (with episode statistics).
 
     By default the batched adapter :class:`ncpa_gym.integrations.sb3.NCPASB3VecEnv`: every
     sub-env in one physics batch, in ``VecMonitor``. ``subproc=True`` (and ``n_envs > 1``) runs one
     single env per ``SubprocVecEnv`` worker instead (SB3's ``make_vec_env``, ``Monitor`` per env).
+    ``num_workers``: the batched adapter's physics over that many worker processes.
     """
     import ncpa_gym  # noqa: F401  (registers the ids)
 
+    if subproc and num_workers:
+        raise ValueError("subproc and num_workers both ask for processes: subproc runs one single "
+                         "env per process, num_workers splits the batched adapter; choose one")
     if not subproc or n_envs == 1:
         from ncpa_gym.integrations.sb3 import make_sb3_vec_env
 
-        return make_sb3_vec_env(env_id, n_envs=n_envs, seed=seed, **dict(env_kwargs or {}))
+        kwargs = dict(env_kwargs or {})
+        if num_workers:
+            kwargs["num_workers"] = num_workers
+        return make_sb3_vec_env(env_id, n_envs=n_envs, seed=seed, **kwargs)
     from stable_baselines3.common.env_util import make_vec_env as _sb3_make_vec_env
     from stable_baselines3.common.vec_env import SubprocVecEnv
 
@@ -376,7 +386,7 @@ def train(config: TrainConfig):
     os.makedirs(config.logdir, exist_ok=True)
 
     env = make_vec_env(config.env_id, n_envs=n_envs, seed=config.seed, env_kwargs=config.env_kwargs,
-                       subproc=config.subproc)
+                       subproc=config.subproc, num_workers=config.num_workers)
     overrides = dict(config.hyperparams)
     if algo in OFF_POLICY:
         overrides.setdefault("learning_starts", min(HYPERPARAMS[algo]["learning_starts"], max(config.timesteps // 10, 1)))

@@ -51,6 +51,8 @@ def _parser() -> argparse.ArgumentParser:
     t.add_argument("--seed", type=int, default=0)
     t.add_argument("--n-envs", type=int, default=None, help="parallel envs (default 4 for ppo/a2c, 1 otherwise)")
     t.add_argument("--subproc", action="store_true", help="vector envs in subprocesses")
+    t.add_argument("--num-workers", type=int, default=0,
+                   help="split the batched physics over N worker processes (not with --subproc)")
     t.add_argument("--checkpoint-freq", type=int, default=10_000, help="env steps between checkpoints (0: none)")
     t.add_argument("--threads", type=int, default=None, help="torch.set_num_threads")
     t.add_argument("--device", default="cpu")
@@ -109,7 +111,7 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
             env_id=args.env, algo=args.algo, timesteps=args.timesteps, logdir=args.logdir, seed=args.seed,
             n_envs=args.n_envs, checkpoint_freq=args.checkpoint_freq, env_kwargs=env_kwargs,
             hyperparams=_key_values(args.hp, "--hp"), device=args.device, torch_threads=args.threads,
-            subproc=args.subproc, progress_bar=not args.no_progress, verbose=args.verbose,
+            subproc=args.subproc, num_workers=args.num_workers, progress_bar=not args.no_progress, verbose=args.verbose,
             max_minutes=args.max_minutes, max_cpu_minutes=args.max_cpu_minutes,
         )
         train(config)

@@ -97,9 +97,11 @@ def test_cli_train_and_evaluate(tmp_path):
     env = {**os.environ, "OMP_NUM_THREADS": "1"}
     cmd = [sys.executable, "-m", "baselines.sb3_cli"]
     subprocess.run(cmd + ["train", "--env", "NCPA-StaticSI-v0", "--algo", "ppo", "--timesteps", "64",
-                          "--logdir", logdir, "--n-envs", "2", "--threads", "1", "--no-progress",
-                          "--hp", "n_steps=32", "batch_size=32", "n_epochs=1"],
+                          "--logdir", logdir, "--n-envs", "2", "--num-workers", "2", "--threads", "1",
+                          "--no-progress", "--hp", "n_steps=32", "batch_size=32", "n_epochs=1"],
                    check=True, env=env, capture_output=True, timeout=300)
+    with open(f"{logdir}/config.json") as f:  # the batched physics ran over two worker processes
+        assert json.load(f)["config"]["num_workers"] == 2
     out_json = str(tmp_path / "eval.json")
     proc = subprocess.run(cmd + ["evaluate", "--algo", "ppo", "--checkpoint", f"{logdir}/final_model.zip",
                                  "--env", "NCPA-StaticSI-v0", "--episodes", "2", "--steps", "4",
@@ -111,3 +113,8 @@ def test_cli_train_and_evaluate(tmp_path):
     bad = subprocess.run(cmd + ["train", "--env", "NCPA-StaticSI-v0", "--algo", "dqn", "--timesteps", "1",
                                 "--logdir", logdir], env=env, capture_output=True, timeout=300)
     assert bad.returncode != 0
+
+
+def test_subproc_and_workers_are_exclusive():
+    with pytest.raises(ValueError, match="choose one"):
+        make_vec_env("NCPA-StaticSI-v0", n_envs=2, subproc=True, num_workers=2)
