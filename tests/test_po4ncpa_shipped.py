@@ -107,3 +107,37 @@ def test_shipped_latent_checkpoint(env_id, forecast):
         action, _ = agent.predict(obs)
         assert env.action_space.contains(action)
         obs, *_ = env.step(action)
+
+
+#: the latent-state policies with the F&F acquisition shipped for the r0 sweep (beyond the paper)
+SHIPPED_LATENT_R0 = {30.0: "po4ncpa_latent_acquired_r0_sweep_30m.pt"}
+
+
+@pytest.mark.parametrize("r0", sorted(SHIPPED_LATENT_R0))
+def test_shipped_latent_r0_sweep_checkpoint(r0):
+    """Run by the r0 sweep at its r0; small; trained with the F&F acquisition and the forecast
+    on the env of its r0 (the calibration it keeps has that env's stroke) with the continuing
+    schedule; it loads without the env and hands the start to F&F."""
+    from benchmarks.agents import r0_sweep_agents
+    from po4ncpa_agent import LatentPolicyAgent
+    from po4ncpa_agent.feedback import ACQUIRE_STEPS
+
+    path = DATA_DIR / SHIPPED_LATENT_R0[r0]
+    assert shipped_r0_checkpoint(r0, "po4ncpa-latent") == path and path.stat().st_size < 5e6
+    assert r0_sweep_agents(r0)["po4ncpa-latent (trained at this r0)"].endswith(path.name)
+    agent = LatentPolicyAgent.load(path)
+    env = gym.make("NCPA-DynamicSI-v0", remove_tip_tilt=False, r0=r0)
+    controller = agent.controller
+    assert controller.acquisition == "fast-and-furious" and controller.probe_steps == ACQUIRE_STEPS
+    np.testing.assert_allclose(controller.calibration.z_max, env.unwrapped.core.z_max, rtol=1e-6)
+    flat = np.array([h["flatten_dm"] for h in agent.history])
+    seconds = np.array([h["train_seconds"] for h in agent.history])
+    switch = int(np.argmax(flat == 0))
+    assert flat[0] == 1 and switch > 0 and not flat[switch:].any()
+    assert abs(seconds[switch - 1] - 0.8 * seconds[-1]) < 60.0
+    obs, _ = env.reset(seed=0)
+    for _ in range(ACQUIRE_STEPS + 3):  # F&F's commands, then the actor's
+        action, _ = agent.predict(obs)
+        assert env.action_space.contains(action)
+        obs, *_ = env.step(action)
+    assert controller.state is not None
