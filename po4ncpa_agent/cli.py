@@ -23,7 +23,7 @@ import time
 from pathlib import Path
 from typing import Any, Sequence
 
-from .config import LATENT_FIELD_DOCS, PRESETS, LatentPolicyConfig, PO4NCPAConfig
+from .config import ACQUISITIONS, LATENT_FIELD_DOCS, PRESETS, LatentPolicyConfig, PO4NCPAConfig
 
 
 def _bool(text: str) -> bool:
@@ -156,7 +156,7 @@ def build_parser() -> argparse.ArgumentParser:
     lt.add_argument("--forecast", action="store_true",
                     help="track and correct with the frozen-flow forecast at the env's "
                          "configured wind (po4ncpa_agent.frozen_flow; beyond the paper)")
-    lt.add_argument("--acquisition", choices=["fast-and-furious"], default=None,
+    lt.add_argument("--acquisition", choices=ACQUISITIONS, default=None,
                     help="hand the start of each episode and a lost lock to this classical "
                          "controller (SI; large aberrations; beyond the paper)")
     lt.add_argument("--episodes", type=int, default=1_000_000, help="training episodes")

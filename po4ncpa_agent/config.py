@@ -448,3 +448,8 @@ def _parse_field_docs(cls: type | None = None) -> dict[str, str]:
 _FIELD_DOCS = _parse_field_docs()
 LATENT_FIELD_DOCS = _parse_field_docs(LatentPolicyConfig)
 """Field name -> docstring of :class:`LatentPolicyConfig` (the ``po4ncpa train-latent`` help)."""
+
+
+ACQUISITIONS = ("fast-and-furious",)
+"""Controllers that :class:`~po4ncpa_agent.feedback.TrackedStateFeedback` can hand an episode's
+start (and a lost lock) to (its ``acquisition``; kept here, free of torch, for the CLI)."""

@@ -68,11 +68,9 @@ from typing import Any, Mapping
 import numpy as np
 import torch
 
+from .config import ACQUISITIONS
 from .frozen_flow import FrozenFlowForecast, env_wind
 from .optics_model import OpticsDynamics
-
-ACQUISITIONS = ("fast-and-furious",)
-"""Controllers that :class:`TrackedStateFeedback` can hand the start (and a lost lock) to."""
 
 ACQUIRE_STEPS = 20
 """``probe_steps`` of the factories with an acquisition: F&F's steps before the tracking starts.
