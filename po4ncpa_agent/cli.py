@@ -23,7 +23,7 @@ import time
 from pathlib import Path
 from typing import Any, Sequence
 
-from .config import ACQUISITIONS, LATENT_FIELD_DOCS, PRESETS, LatentPolicyConfig, PO4NCPAConfig
+from .config import ACQUISITIONS, LATENT_FIELD_DOCS, RELOCK_FROM, PRESETS, LatentPolicyConfig, PO4NCPAConfig
 
 
 def _bool(text: str) -> bool:
@@ -159,6 +159,12 @@ def build_parser() -> argparse.ArgumentParser:
     lt.add_argument("--acquisition", choices=ACQUISITIONS, default=None,
                     help="hand the start of each episode and a lost lock to this classical "
                          "controller (SI; large aberrations; beyond the paper)")
+    lt.add_argument("--relock-from", choices=RELOCK_FROM, default="dm",
+                    help="with --acquisition: take a lost lock back from the DM the tracker "
+                         "left (dm, the first design) or from a flattened DM (flat)")
+    lt.add_argument("--relock", type=float, default=2.0, metavar="RATIO",
+                    help="with --acquisition: the lock counts as lost when the frames' sum(o^2) "
+                         "exceeds RATIO times the acquisition's")
     lt.add_argument("--episodes", type=int, default=1_000_000, help="training episodes")
     lt.add_argument("--time-limit", type=float, default=None, metavar="MINUTES",
                     help="stop after this much training time (schedule and lr decay follow it)")
@@ -314,7 +320,8 @@ def cmd_train_latent(args: argparse.Namespace) -> int:
         controller_kwargs["forecast_wind"] = env_wind(env)
     if args.acquisition:
         from .feedback import ACQUIRE_STEPS
-        controller_kwargs.update(acquisition=args.acquisition, probe_steps=ACQUIRE_STEPS)
+        controller_kwargs.update(acquisition=args.acquisition, probe_steps=ACQUIRE_STEPS,
+                                 relock_from=args.relock_from, relock=args.relock)
     try:
         agent = LatentPolicyAgent(env, cfg, model=model, controller_kwargs=controller_kwargs,
                                   tensorboard_log=args.logdir)

@@ -453,3 +453,7 @@ LATENT_FIELD_DOCS = _parse_field_docs(LatentPolicyConfig)
 ACQUISITIONS = ("fast-and-furious",)
 """Controllers that :class:`~po4ncpa_agent.feedback.TrackedStateFeedback` can hand an episode's
 start (and a lost lock) to (its ``acquisition``; kept here, free of torch, for the CLI)."""
+
+RELOCK_FROM = ("dm", "flat")
+"""What the acquisition takes a lost lock back from (``TrackedStateFeedback``'s ``relock_from``):
+the DM the tracker left, or a flattened DM."""

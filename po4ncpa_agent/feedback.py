@@ -68,7 +68,7 @@ from typing import Any, Mapping
 import numpy as np
 import torch
 
-from .config import ACQUISITIONS
+from .config import ACQUISITIONS, RELOCK_FROM
 from .frozen_flow import FrozenFlowForecast, env_wind
 from .optics_model import OpticsDynamics
 
@@ -147,8 +147,12 @@ class TrackedStateFeedback:
         calibration: the :class:`~baselines.calibration.BenchCalibration` of the env, for the
             acquisition (``BenchCalibration.from_env(env)``).
         relock: with an acquisition, the lock counts as lost when the median of the last 3
-            frames' ``sum(o^2)`` (minus the env's reward) exceeds ``relock`` times its median
-            over the acquisition's last 10 frames.
+            frames' ``sum(o^2)`` (minus the env's reward) exceeds ``relock`` times the
+            reference: its median over the acquisition's last 10 frames.
+        relock_from: what F&F takes the loop back from: ``"dm"`` (the first design), the DM the
+            tracker left, the reference being the last acquisition's; ``"flat"``, a flattened
+            DM (one step commands it flat, then F&F starts as from open loop), the reference
+            being the best acquisition's so far, so that a poor one does not raise it.
     """
 
     name = "po4ncpa-feedback"
@@ -158,7 +162,8 @@ class TrackedStateFeedback:
                  iterations: int | None = None, probe_steps: int = 6, probe_std: float = 0.1,
                  dither: float | None = None, seed: int = 0,
                  forecast_wind: tuple[float, float] | None = None, chord: bool | None = None,
-                 acquisition: str | None = None, calibration: Any = None, relock: float = 2.0):
+                 acquisition: str | None = None, calibration: Any = None, relock: float = 2.0,
+                 relock_from: str = "dm"):
         if not isinstance(model, OpticsDynamics) or model.zonal_iterations:
             raise ValueError("TrackedStateFeedback needs the modal optics model "
                              "(dynamics_model='optics', no zonal stage)")
@@ -196,6 +201,8 @@ class TrackedStateFeedback:
                                  "(calibration=BenchCalibration.from_env(env))")
             if not relock > 1:
                 raise ValueError(f"relock must be > 1, got {relock}")
+            if relock_from not in RELOCK_FROM:
+                raise ValueError(f"relock_from must be one of {RELOCK_FROM}, got {relock_from!r}")
             from baselines.fast_and_furious import FastAndFurious
 
             self._acquirer = FastAndFurious(calibration)
@@ -203,6 +210,7 @@ class TrackedStateFeedback:
                 raise ValueError(f"the calibration has {self._acquirer.calibration.num_modes} DM "
                                  f"modes, the model {model.n_commands}")
         self.acquisition, self.calibration, self.relock = acquisition, calibration, float(relock)
+        self.relock_from = relock_from
         self.model = model.eval()
         self.gain, self.prior_weight = float(gain), float(prior_weight)
         self.frames_per_fit, self.twin_frames = int(frames_per_fit), int(twin_frames)
@@ -251,6 +259,8 @@ class TrackedStateFeedback:
         self._acquire_until = self.probe_steps  # the first fit (tracking) starts at this step
         self._quality: list[float] = []  # sum(o^2) of the last frames, for the relock test
         self._reference = np.inf
+        self._best_reference = np.inf  # relock_from="flat": the best acquisition's so far
+        self._flatten = False  # relock_from="flat": the command being chosen flattens the DM
         if self._acquirer is not None:
             self._acquirer.reset()
 
@@ -281,7 +291,12 @@ class TrackedStateFeedback:
         self._frames = (self._frames + [torch.from_numpy(images[0])])[-self._keep:]
         self._positions = (self._positions + [self._position.clone()])[-self._keep:]
         self._update_state()
-        if self._state is None and self._acquirer is not None:
+        if self._flatten:
+            action = -self._position
+            self._flatten = False
+            k = self.action_dim
+            self._acquirer.take_over(np.zeros(k), np.zeros(k))  # F&F from a flat DM next
+        elif self._state is None and self._acquirer is not None:
             action = torch.from_numpy(self._acquirer.predict(observation)[0])
         elif self._state is None:
             action = self.probe_std * torch.randn(self.action_dim, generator=self._probes)
@@ -299,13 +314,18 @@ class TrackedStateFeedback:
         tracking, a lost lock (``relock``) drops the state and hands the loop back to it."""
         self._quality = (self._quality + [float(np.square(image, dtype=np.float64).sum())])[-10:]
         if self._state is None:
-            self._reference = float(np.median(self._quality))
+            self._reference = min(float(np.median(self._quality)), self._best_reference)
         elif np.median(self._quality[-3:]) > self.relock * self._reference:
             self._state = None
-            self._acquire_until = self._step + self.probe_steps
-            self._quality = self._quality[-1:]
-            z_max = self._acquirer.calibration.z_max
-            self._acquirer.take_over(self._position.numpy() * z_max, prev * z_max)
+            if self.relock_from == "flat":  # this step's command flattens the DM, then F&F
+                self._best_reference, self._flatten = self._reference, True
+                self._acquire_until = self._step + 1 + self.probe_steps
+                self._quality = []
+            else:
+                self._acquire_until = self._step + self.probe_steps
+                self._quality = self._quality[-1:]
+                z_max = self._acquirer.calibration.z_max
+                self._acquirer.take_over(self._position.numpy() * z_max, prev * z_max)
 
     @property
     def command_state(self) -> torch.Tensor | None:

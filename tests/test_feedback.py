@@ -221,12 +221,14 @@ def test_the_acquisition_commands_fast_and_furious_then_tracks():
     assert np.mean(strehl[25:]) > np.mean(ff_strehl[25:])
 
 
-def test_a_lost_lock_hands_the_loop_back_to_the_acquisition():
+@pytest.mark.parametrize("relock_from", ["dm", "flat"])
+def test_a_lost_lock_hands_the_loop_back_to_the_acquisition(relock_from):
     """A tracked state made wrong on purpose spoils the next frames; once their sum(o^2) exceeds
-    ``relock`` times the acquisition's, F&F (taking over from the DM as it is) commands again
-    for ``probe_steps`` steps and the tracking restarts."""
+    ``relock`` times the acquisition's, F&F commands again for ``probe_steps`` steps (taking over
+    from the DM as it is, or after one step that flattens it) and the tracking restarts."""
     env = large_aberration_env(80)
     hybrid = make_agent("optics-feedback-acquired", env)
+    hybrid.relock_from = relock_from
     obs, _ = env.reset(seed=0)
     for _ in range(30):
         obs, _, _, _, _ = env.step(hybrid.predict(obs)[0])
@@ -236,8 +238,10 @@ def test_a_lost_lock_hands_the_loop_back_to_the_acquisition():
     for step in range(30, 80):
         obs, _, _, _, info = env.step(hybrid.predict(obs)[0])
         if hybrid.state is None and dropped is None:
-            dropped = step
-    assert dropped is not None and hybrid._acquire_until == dropped + hybrid.probe_steps
+            dropped = step  # the DM after this step's command: flat, or as the tracker left it
+            assert np.allclose(info["dm_coeffs"], 0.0, atol=1e-3) == (relock_from == "flat")
+    assert dropped is not None
+    assert hybrid._acquire_until == dropped + hybrid.probe_steps + (relock_from == "flat")
     assert hybrid.state is not None and info["strehl"] > 0.9
 
 
@@ -251,6 +255,8 @@ def test_the_acquisitions_bad_input_is_refused():
         from_calibration(env, acquisition="efc")
     with pytest.raises(ValueError, match="relock must be > 1"):
         from_calibration(env, acquisition="fast-and-furious", relock=1.0)
+    with pytest.raises(ValueError, match="relock_from must be one of"):
+        from_calibration(env, acquisition="fast-and-furious", relock_from="open-loop")
     with pytest.raises(ValueError, match="needs the env's calibration"):
         TrackedStateFeedback(from_calibration(env).model, acquisition="fast-and-furious")
     with pytest.raises(ValueError, match="fast-and-furious works on standard imaging"):
