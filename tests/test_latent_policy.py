@@ -144,6 +144,21 @@ def test_the_cli_the_spec_and_the_learning_curve(tmp_path):
     assert (tmp_path / "c.png").stat().st_size > 10_000
 
 
+def test_the_cli_sets_the_acquisition_and_its_relock(tmp_path):
+    """``--acquisition fast-and-furious --relock-from flat --relock 1.4`` reach the saved
+    controller, which the loaded agent rebuilds."""
+    path = tmp_path / "acq_cli.pt"
+    assert po4ncpa_main(["train-latent", "--env", "NCPA-DynamicSI-v0", "--env-kwargs",
+                         '{"remove_tip_tilt": false, "r0": 30, "max_episode_steps": 22}',
+                         "--episodes", "1", "--hidden", "8", "--policy-iterations", "1",
+                         "--acquisition", "fast-and-furious", "--relock-from", "flat",
+                         "--relock", "1.4", "--checkpoint", str(path), "--no-progress",
+                         "--threads", "1"]) == 0
+    controller = LatentPolicyAgent.load(path).controller
+    assert controller.acquisition == "fast-and-furious"
+    assert controller.relock_from == "flat" and controller.relock == 1.4
+
+
 def test_bad_input_is_refused(env, model, tmp_path):
     with pytest.raises(ValueError, match="horizon"):
         LatentPolicyConfig(horizon=(3, 2))
