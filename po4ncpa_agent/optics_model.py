@@ -266,10 +266,13 @@ class OpticsDynamics(nn.Module):
 
     def twin_matrix(self) -> torch.Tensor:
         """(P, P) map of a latent state to its twin's, the phase ``-phi(-x)`` (even part negated):
-        the state a single frame of a symmetric pupil cannot tell from it."""
+        the state a single frame of a symmetric pupil cannot tell from it. Solved in float64: in
+        float32 the solution differed by ~5e-6 from process to process (memory alignment), enough
+        to make a tracked closed loop differ from run to run."""
         maps = torch.cat([self.command_maps, self.extra_maps], dim=0).detach()
-        twin = -maps.flip(-1, -2)
-        return torch.linalg.lstsq(maps.flatten(1).T, twin.flatten(1).T).solution.T
+        wide = maps.double()
+        twin = -wide.flip(-1, -2)
+        return torch.linalg.lstsq(wide.flatten(1).T, twin.flatten(1).T).solution.T.to(maps.dtype)
 
     @torch.no_grad()
     def infer(self, frames: torch.Tensor, offsets: torch.Tensor, z0: torch.Tensor | None = None,
