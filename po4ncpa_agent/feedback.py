@@ -58,6 +58,15 @@ it does (``relock``). Measured on 600 steps of seed 0 (fitting + delay over its 
 94.14 %; open loop 78.1 / 64.9 %): 96.6 % at 30 m, 91.4 % at 20 m with one relock (the tracked
 blocks 93-95 %); without the relock the same start collapsed within 300 steps (71.6 % at 30 m,
 a fall from 94 to 13 % at 20 m), and a free first fit after 40 F&F steps failed at 20 m at once.
+
+A lost lock is a runaway of the high even modes (Noll 22-44, radial orders 6 and 8): their error
+grows x1.6-2 per frame over ~15 frames while the odd modes stay right and the twin is no nearer
+(20 m, seed 0). At 15 m and below F&F, taken over from the DM that runaway leaves, does not
+recover, and its poor level then becomes the reference; ``relock_from="flat"`` flattens the DM
+first and keeps the best reference. Measured on 1000 steps of seed 0 (mean Strehl; relock ratio;
+``docs/reproduction.md`` section 6): "dm" at 2 / "flat" at 1.4: 96.34 / 95.71 % at 30 m, 89.59 /
+91.58 % at 20 m, 21.17 / 81.83 % at 15 m, 8.05 / 38.84 % at 10 m. The class default stays "dm"
+at 2, the design the shipped 30 m policy was trained with.
 """
 
 from __future__ import annotations
