@@ -63,10 +63,12 @@ A lost lock is a runaway of the high even modes (Noll 22-44, radial orders 6 and
 grows x1.6-2 per frame over ~15 frames while the odd modes stay right and the twin is no nearer
 (20 m, seed 0). At 15 m and below F&F, taken over from the DM that runaway leaves, does not
 recover, and its poor level then becomes the reference; ``relock_from="flat"`` flattens the DM
-first and keeps the best reference. Measured on 1000 steps of seed 0 (mean Strehl; relock ratio;
-``docs/reproduction.md`` section 6): "dm" at 2 / "flat" at 1.4: 96.34 / 95.71 % at 30 m, 89.59 /
-91.58 % at 20 m, 21.17 / 81.83 % at 15 m, 8.05 / 38.84 % at 10 m. The class default stays "dm"
-at 2, the design the shipped 30 m policy was trained with.
+first and caps the reference at ``relock`` times the best acquisition's (the best alone is too
+low in a worse stretch of screen: 103 relocks in 5000 steps at 20 m). Measured on 1000 steps of
+seed 0 (mean Strehl; ``docs/reproduction.md`` section 6), "dm" at 2 / "flat" at 1.4: 96.34 /
+96.10 % at 30 m, 89.59 / 91.31 % at 20 m, 21.17 / 83.79 % at 15 m, 8.05 / 38.74 % at 10 m (F&F
+alone 41.38 %). The class default stays "dm" at 2, the design the shipped 30 and 95 m policies
+were trained with.
 """
 
 from __future__ import annotations
@@ -160,8 +162,9 @@ class TrackedStateFeedback:
             reference: its median over the acquisition's last 10 frames.
         relock_from: what F&F takes the loop back from: ``"dm"`` (the first design), the DM the
             tracker left, the reference being the last acquisition's; ``"flat"``, a flattened
-            DM (one step commands it flat, then F&F starts as from open loop), the reference
-            being the best acquisition's so far, so that a poor one does not raise it.
+            DM (one step commands it flat, then F&F acquires as from open loop), the reference
+            being the last acquisition's but at most ``relock`` times the best one's so far: a
+            poor acquisition cannot raise it out of reach, a good one cannot set it too low.
     """
 
     name = "po4ncpa-feedback"
@@ -323,11 +326,12 @@ class TrackedStateFeedback:
         tracking, a lost lock (``relock``) drops the state and hands the loop back to it."""
         self._quality = (self._quality + [float(np.square(image, dtype=np.float64).sum())])[-10:]
         if self._state is None:
-            self._reference = min(float(np.median(self._quality)), self._best_reference)
+            self._reference = min(float(np.median(self._quality)), self.relock * self._best_reference)
         elif np.median(self._quality[-3:]) > self.relock * self._reference:
             self._state = None
             if self.relock_from == "flat":  # this step's command flattens the DM, then F&F
-                self._best_reference, self._flatten = self._reference, True
+                self._best_reference = min(self._best_reference, self._reference)
+                self._flatten = True
                 self._acquire_until = self._step + 1 + self.probe_steps
                 self._quality = []
             else:

@@ -243,6 +243,11 @@ def test_a_lost_lock_hands_the_loop_back_to_the_acquisition(relock_from):
     assert dropped is not None
     assert hybrid._acquire_until == dropped + hybrid.probe_steps + (relock_from == "flat")
     assert hybrid.state is not None and info["strehl"] > 0.9
+    if relock_from == "flat":  # an acquisition's reference is at most relock x the best so far
+        assert hybrid._best_reference < np.inf
+        hybrid._state, hybrid._best_reference = None, 1e-6
+        hybrid._check_lock(obs["images"][0], obs["prev_action"])
+        assert hybrid._reference == pytest.approx(hybrid.relock * 1e-6)
 
 
 def test_the_acquisitions_bad_input_is_refused():
