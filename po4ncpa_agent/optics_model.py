@@ -266,9 +266,9 @@ class OpticsDynamics(nn.Module):
 
     def twin_matrix(self) -> torch.Tensor:
         """(P, P) map of a latent state to its twin's, the phase ``-phi(-x)`` (even part negated):
-        the state a single frame of a symmetric pupil cannot tell from it. Solved in float64: in
-        float32 the solution differed by ~5e-6 from process to process (memory alignment), enough
-        to make a tracked closed loop differ from run to run."""
+        the state a single frame of a symmetric pupil cannot tell from it. Solved in float64: the
+        float32 solution differed by ~5e-6 from process to process (1e-14 now), one reason the
+        tracked closed loops parted from run to run (``docs/reproduction.md``, section 6)."""
         maps = torch.cat([self.command_maps, self.extra_maps], dim=0).detach()
         wide = maps.double()
         twin = -wide.flip(-1, -2)
