@@ -284,21 +284,24 @@ def test_r0_sweep_loads_no_shipped_policy_of_the_registered_physics():
 
 
 def test_r0_sweep_runs_the_policy_shipped_for_each_r0(runs):
-    """Where a policy trained at an r0 is shipped (benchmarks/data/po4ncpa_r0_sweep_R0m.pt), the
+    """Where a policy trained at an r0 is shipped (benchmarks/data/po4ncpa_r0_sweep_R0m.pt, and
+    the latent-state one with the acquisition, po4ncpa_latent_acquired_r0_sweep_R0m.pt), the
     sweep runs it at that r0; below 20 m it runs the 20 m one (the paper's transfer run); where
     neither applies, no PO4NCPA row."""
     from benchmarks.agents import r0_sweep_agents, shipped_r0_checkpoint
 
     assert shipped_r0_checkpoint(95) is not None and shipped_r0_checkpoint(15) is None
-    assert list(r0_sweep_agents(95)) == ["po4ncpa (trained at this r0)"]
+    assert list(r0_sweep_agents(95)) == ["po4ncpa (trained at this r0)", "po4ncpa-latent (trained at this r0)"]
     assert list(r0_sweep_agents(15)) == ["po4ncpa (r0 = 20 m policy)"]
     rc, out, err = runs["r0"]
     assert rc == 0, err[-3000:]
     rows = [line for line in out.splitlines() if line.startswith("| ") and "po4ncpa" in line]
-    assert len(rows) == 2 and rows[0].startswith("| 95 | po4ncpa (trained at this r0) |")
-    assert rows[1].startswith("| 15 | po4ncpa (r0 = 20 m policy) |")
+    assert len(rows) == 3 and rows[0].startswith("| 95 | po4ncpa (trained at this r0) |")
+    assert rows[1].startswith("| 95 | po4ncpa-latent (trained at this r0) |")
+    assert rows[2].startswith("| 15 | po4ncpa (r0 = 20 m policy) |")
     data = json.loads((runs.tmp / "r0" / "results.json").read_text())
     refs = ["open-loop", "fitting", "fitting-delay", "fast-and-furious"]
     assert [sorted(run["agents"]) for run in data["runs"]] == [
-        sorted(refs + ["po4ncpa (trained at this r0)"]), sorted(refs + ["po4ncpa (r0 = 20 m policy)"])]
+        sorted(refs + ["po4ncpa (trained at this r0)", "po4ncpa-latent (trained at this r0)"]),
+        sorted(refs + ["po4ncpa (r0 = 20 m policy)"])]
     _check_png(runs.tmp / "r0" / "strehl_vs_r0.png")
