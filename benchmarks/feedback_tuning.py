@@ -4,10 +4,14 @@
     python -m benchmarks.feedback_tuning --calibration --env NCPA-DynamicPC-v0 --steps 300 \\
         --grid dither=0.05,0.1
     python -m benchmarks.feedback_tuning --calibration --forecast --steps 300 --grid dither=0.04,0.06
+    python -m benchmarks.feedback_tuning --calibration --forecast --acquisition fast-and-furious \
+        --env-kwargs '{"remove_tip_tilt": false, "r0": 20}' --grid relock_from=flat \
+        --grid relock=1.4 --grid high_even_gain=0.5,1
 
 One episode per setting on the same screen (``--seed``), from a flat DM; prints the mean and
 median of the env's figure over steps ``--discard``.. (Strehl on SI, coronagraphic light on PC),
-the error budget of the state estimate and the wall time. The controller's defaults were chosen
+the error budget of the state estimate, the lost locks (with ``--acquisition``) and the wall
+time. The controller's defaults were chosen
 this way on seed 0 (the first 1000 steps of SI, 300 of PC); evaluate a choice on other seeds
 with ``ncpa-bench paper``.
 
@@ -22,6 +26,7 @@ from __future__ import annotations
 
 import argparse
 import itertools
+import json
 import time
 
 import gymnasium as gym
@@ -33,9 +38,11 @@ from benchmarks.agents import DATA_DIR
 
 SETTINGS = {"gain": float, "dither": float, "prior_weight": float, "frames_per_fit": int,
             "twin_frames": int, "iterations": int, "probe_steps": int, "probe_std": float,
-            "extra_modes": int, "chord": lambda v: bool(int(v))}
+            "extra_modes": int, "chord": lambda v: bool(int(v)), "relock": float,
+            "relock_from": str, "high_even_gain": float, "twin_of": str}
 """The settings ``--grid`` takes; ``extra_modes`` (the model's Zernike modes beyond the DM's) only
-with ``--calibration``: a checkpoint's model keeps those it was trained with."""
+with ``--calibration``: a checkpoint's model keeps those it was trained with; ``relock`` and
+``relock_from`` only with ``--acquisition``."""
 
 
 def parse_grid(items: list[str]) -> dict[str, list]:
@@ -52,18 +59,21 @@ def parse_grid(items: list[str]) -> dict[str, list]:
 
 
 def run(controller, env, steps: int, seed: int, metric: str, truth=None
-        ) -> np.ndarray | tuple[np.ndarray, np.ndarray]:
-    """The env's ``metric`` per step; with a :class:`StateTruth`, also the estimate's error
-    variances (even, odd) per step (NaN before the first fit)."""
+        ) -> tuple[np.ndarray, np.ndarray, int]:
+    """The env's ``metric`` per step, the estimate's error variances (even, odd) per step against
+    a :class:`StateTruth` (NaN before the first fit; (0, 2) without one) and the lost locks (a
+    tracked state dropped by the acquisition's relock test)."""
     obs, _ = env.reset(seed=seed)
-    out, errors = [], []
+    out, errors, relocks = [], [], 0
     for _ in range(steps):
+        tracked = controller.state is not None
         action, _ = controller.predict(obs)
+        relocks += tracked and controller.state is None
         if truth is not None:
             errors.append(truth.error_variances(controller.state))
         obs, _, _, _, info = env.step(action)
         out.append(info[metric])
-    return np.array(out) if truth is None else (np.array(out), np.array(errors))
+    return np.array(out), np.array(errors).reshape(-1, 2), relocks
 
 
 class StateTruth:
@@ -115,6 +125,12 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--forecast", action="store_true",
                         help="the frozen-flow forecast at the env's configured wind (beyond the "
                              "paper; po4ncpa_agent.frozen_flow)")
+    parser.add_argument("--acquisition", default=None, metavar="NAME",
+                        help="hand the start and a lost lock to this classical controller "
+                             "(fast-and-furious; SI, large aberrations; beyond the paper)")
+    parser.add_argument("--env-kwargs", default=None, metavar="JSON",
+                        help='keywords for gymnasium.make over the checkpoint\'s, e.g. '
+                             '\'{"remove_tip_tilt": false, "r0": 20}\'')
     parser.add_argument("--threads", type=int, default=1)
     args = parser.parse_args(argv)
     if not 0 <= args.discard < args.steps:
@@ -125,6 +141,14 @@ def main(argv: list[str] | None = None) -> int:
         parser.error(str(exc))
     if "extra_modes" in grid and not args.calibration:
         parser.error("--grid extra_modes=... needs --calibration (a checkpoint's model keeps its modes)")
+    if {"relock", "relock_from"} & set(grid) and args.acquisition is None:
+        parser.error("--grid relock=... and relock_from=... need --acquisition")
+    try:
+        env_kwargs = json.loads(args.env_kwargs) if args.env_kwargs is not None else {}
+    except json.JSONDecodeError as exc:
+        parser.error(f"--env-kwargs must be a JSON object: {exc}")
+    if not isinstance(env_kwargs, dict):
+        parser.error("--env-kwargs must be a JSON object")
     torch.set_num_threads(args.threads)
     from po4ncpa_agent.feedback import TrackedStateFeedback, from_calibration
     from po4ncpa_agent.optics_model import OpticsDynamics
@@ -141,7 +165,11 @@ def main(argv: list[str] | None = None) -> int:
             parser.error("the checkpoint's dynamics model must be the optics model")
         env_id, model = args.env or agent.env_id, agent.dynamics
         kwargs = {k: v for k, v in agent.env_kwargs.items() if k != "max_episode_steps"}
-    env = gym.make(env_id, max_episode_steps=args.steps, **kwargs)
+    kwargs = {**kwargs, **{k: v for k, v in env_kwargs.items() if k != "max_episode_steps"}}
+    try:
+        env = gym.make(env_id, max_episode_steps=args.steps, **kwargs)
+    except (TypeError, ValueError, gym.error.Error) as exc:
+        parser.error(f"{env_id} {kwargs}: {exc}")
     metric = "strehl" if env.unwrapped.core.optics.focal_type == "SI" else "coronagraphic_light"
     source = "the env's calibration" if args.calibration else args.checkpoint
     print(f"{env_id} {kwargs or ''}, {source}: {args.steps} steps, seed {args.seed}, {metric} over "
@@ -154,25 +182,36 @@ def main(argv: list[str] | None = None) -> int:
         print(f"The frozen-flow forecast at the env's wind, {env_wind(env)[0]:.3f} pixels per "
               "frame (--forecast).\n")
     names = list(grid)
+    if args.acquisition is not None:
+        from po4ncpa_agent.feedback import ACQUIRE_STEPS, with_calibration
+
+        print(f"The acquisition {args.acquisition}, {ACQUIRE_STEPS} steps at the start and after "
+              "each lost lock (--acquisition).\n")
     print("| " + " | ".join(names + [f"{metric} mean (%)", "median (%)", "error even (rad^2)",
-                                     "error odd (rad^2)", "wall (s)"]) + " |")
-    print("|" + "---:|" * (len(names) + 5))
+                                     "error odd (rad^2)", "lost locks", "wall (s)"]) + " |")
+    print("|" + "---:|" * (len(names) + 6))
     for values in itertools.product(*grid.values()) if grid else [()]:
         settings = dict(zip(names, values))
         if args.forecast:
             settings["forecast_wind"] = env_wind(env)
-        controller = (from_calibration(env, **settings) if model is None
-                      else TrackedStateFeedback(model, **settings))
+        if args.acquisition is not None:
+            settings = with_calibration({"acquisition": args.acquisition,
+                                         "probe_steps": ACQUIRE_STEPS, **settings}, env)
+        try:
+            controller = (from_calibration(env, **settings) if model is None
+                          else TrackedStateFeedback(model, **settings))
+        except ValueError as exc:
+            parser.error(str(exc))
         truth = StateTruth(controller.model, env)
         if args.true_state:
             controller = _with_true_state(controller, truth)
         start = time.perf_counter()
-        trace, errors = run(controller, env, args.steps, args.seed, metric, truth)
+        trace, errors, relocks = run(controller, env, args.steps, args.seed, metric, truth)
         trace, errors = trace[args.discard:] * 100.0, errors[args.discard:]
-        cells = [f"{v:g}" for v in values] + [
+        cells = [v if isinstance(v, str) else f"{v:g}" for v in values] + [
             f"{trace.mean():.3f}", f"{np.median(trace):.3f}",
             *(f"{np.nanmean(e):.5f}" if np.isfinite(e).any() else "-" for e in errors.T),
-            f"{time.perf_counter() - start:.0f}"]
+            str(relocks), f"{time.perf_counter() - start:.0f}"]
         print("| " + " | ".join(cells) + " |", flush=True)
     return 0
 

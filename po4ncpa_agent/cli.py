@@ -23,7 +23,7 @@ import time
 from pathlib import Path
 from typing import Any, Sequence
 
-from .config import ACQUISITIONS, LATENT_FIELD_DOCS, RELOCK_FROM, PRESETS, LatentPolicyConfig, PO4NCPAConfig
+from .config import ACQUISITIONS, LATENT_FIELD_DOCS, RELOCK_FROM, PRESETS, TWIN_OF, LatentPolicyConfig, PO4NCPAConfig
 
 
 def _bool(text: str) -> bool:
@@ -165,6 +165,12 @@ def build_parser() -> argparse.ArgumentParser:
     lt.add_argument("--relock", type=float, default=2.0, metavar="RATIO",
                     help="with --acquisition: the lock counts as lost when the frames' sum(o^2) "
                          "exceeds RATIO times the acquisition's")
+    lt.add_argument("--high-even-gain", type=float, default=1.0, metavar="GAIN",
+                    help="a modal gain in [0, 1] on the command of the even modes of radial "
+                         "order >= 6 (1: none, the first design; beyond the paper)")
+    lt.add_argument("--twin-of", choices=TWIN_OF, default="prior",
+                    help="what the twin check negates: the prior (the first design) or the last "
+                         "state, then moved by the DM's known change (beyond the paper)")
     lt.add_argument("--episodes", type=int, default=1_000_000, help="training episodes")
     lt.add_argument("--time-limit", type=float, default=None, metavar="MINUTES",
                     help="stop after this much training time (schedule and lr decay follow it)")
@@ -314,7 +320,9 @@ def cmd_train_latent(args: argparse.Namespace) -> int:
             raise SystemExit(f"po4ncpa train-latent: --model {args.model}: no such file")
         from .agent import PO4NCPA
         model = PO4NCPA.load(args.model, verbose=0).dynamics
-    controller_kwargs = {}
+    controller_kwargs = {} if args.high_even_gain == 1.0 else {"high_even_gain": args.high_even_gain}
+    if args.twin_of != "prior":
+        controller_kwargs["twin_of"] = args.twin_of
     if args.forecast:
         from .frozen_flow import env_wind
         controller_kwargs["forecast_wind"] = env_wind(env)

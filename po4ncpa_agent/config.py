@@ -457,3 +457,7 @@ start (and a lost lock) to (its ``acquisition``; kept here, free of torch, for t
 RELOCK_FROM = ("dm", "flat")
 """What the acquisition takes a lost lock back from (``TrackedStateFeedback``'s ``relock_from``):
 the DM the tracker left, or a flattened DM."""
+
+TWIN_OF = ("prior", "state")
+"""What the twin check negates (``TrackedStateFeedback``'s ``twin_of``): the prior (the last
+state moved by the DM's change, the first design) or the last state, then moved by that change."""

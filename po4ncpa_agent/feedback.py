@@ -79,7 +79,7 @@ from typing import Any, Mapping
 import numpy as np
 import torch
 
-from .config import ACQUISITIONS, RELOCK_FROM
+from .config import ACQUISITIONS, RELOCK_FROM, TWIN_OF
 from .frozen_flow import FrozenFlowForecast, env_wind
 from .optics_model import OpticsDynamics
 
@@ -88,7 +88,12 @@ ACQUIRE_STEPS = 20
 At r0 = 20 m (seed 0, tip/tilt kept) F&F's frames reach their level within ~5 steps; 20 is a
 margin, not a tuned value."""
 
-__all__ = ["ACQUIRE_STEPS", "ACQUISITIONS", "DEFAULTS", "TrackedStateFeedback", "acquired_from_calibration",
+HIGH_EVEN_ORDER = 6
+"""The lowest Zernike radial order of the modes ``high_even_gain`` scales: the lost locks at
+r0 = 20 m were runaways of the even modes of radial orders 6 and 8 (seed 0, against the true
+residual)."""
+
+__all__ = ["ACQUIRE_STEPS", "HIGH_EVEN_ORDER", "ACQUISITIONS", "DEFAULTS", "TrackedStateFeedback", "acquired_from_calibration",
            "calibration_model", "forecast_from_calibration", "from_calibration", "with_calibration"]
 
 DEFAULTS = {
@@ -165,6 +170,17 @@ class TrackedStateFeedback:
             DM (one step commands it flat, then F&F acquires as from open loop), the reference
             being the last acquisition's but at most ``relock`` times the best one's so far: a
             poor acquisition cannot raise it out of reach, a good one cannot set it too low.
+        high_even_gain: beyond the paper: a modal gain in [0, 1] on the command of the even
+            modes of radial order >= ``HIGH_EVEN_ORDER`` (the others keep 1), applied to what
+            :meth:`_command` returns, the integrator's or a policy's. A lower gain slows the
+            runaway of those modes that a lost lock is, at the cost of their correction's lag.
+            Needs the model's ``first_noll`` (:meth:`OpticsDynamics.radial_orders`) unless 1.
+        twin_of: what the twin check's second fit starts from: ``"prior"`` (the first design),
+            the twin of the prior, i.e. of the last state moved by the DM's known change; or
+            beyond it, ``"state"``, the twin of the last state, then moved by that change. The
+            DM's change is known, sign included: only the estimate can be the twin. At gain 1
+            the prior's DM modes are the last state plus minus itself, about zero, and so is
+            their twin: the first design's check then compares two fits from the same start.
     """
 
     name = "po4ncpa-feedback"
@@ -175,7 +191,7 @@ class TrackedStateFeedback:
                  dither: float | None = None, seed: int = 0,
                  forecast_wind: tuple[float, float] | None = None, chord: bool | None = None,
                  acquisition: str | None = None, calibration: Any = None, relock: float = 2.0,
-                 relock_from: str = "dm"):
+                 relock_from: str = "dm", high_even_gain: float = 1.0, twin_of: str = "prior"):
         if not isinstance(model, OpticsDynamics) or model.zonal_iterations:
             raise ValueError("TrackedStateFeedback needs the modal optics model "
                              "(dynamics_model='optics', no zonal stage)")
@@ -195,6 +211,11 @@ class TrackedStateFeedback:
                              "diversity)")
         if not 0 <= dither < 1:
             raise ValueError(f"dither must be in [0, 1), got {dither}")
+        if not 0 <= high_even_gain <= 1:
+            raise ValueError(f"high_even_gain must be in [0, 1], got {high_even_gain}")
+        if twin_of not in TWIN_OF:
+            raise ValueError(f"twin_of must be one of {TWIN_OF}, got {twin_of!r}")
+        self.twin_of = twin_of
         if forecast_wind is not None:
             try:
                 wind = np.asarray(forecast_wind, dtype=np.float64)
@@ -241,6 +262,12 @@ class TrackedStateFeedback:
         else:
             self._starts = [eye, self._twin]
             self._dithered = (torch.diagonal(self._twin)[: self.action_dim] < 0).float()
+        self.high_even_gain = float(high_even_gain)
+        self._modal_gain = torch.ones(self.action_dim)
+        if self.high_even_gain != 1.0:
+            even = torch.diagonal(self._twin)[: self.action_dim] < 0
+            high = model.radial_orders()[: self.action_dim] >= HIGH_EVEN_ORDER
+            self._modal_gain[even & high] = self.high_even_gain
         self._keep = max(self.frames_per_fit, self.twin_frames, self.probe_steps + 1)
         self.forecast_wind = forecast_wind
         self._transition = (None if forecast_wind is None
@@ -314,7 +341,7 @@ class TrackedStateFeedback:
             action = self.probe_std * torch.randn(self.action_dim, generator=self._probes)
         else:
             sign = 1.0 if self._step % 2 else -1.0
-            action = self._command(self.command_state, self._position)
+            action = self._modal_gain * self._command(self.command_state, self._position)
             action = action + sign * self.dither * self._dithered
         action = action.clamp(-1.0, 1.0)
         self._position = (self._position + action).clamp(-1.0, 1.0)  # the env's DM clip
@@ -360,12 +387,13 @@ class TrackedStateFeedback:
         DM-mode part."""
         return -self.gain * state[: self.action_dim]
 
-    def _drift(self, position: torch.Tensor) -> torch.Tensor:
-        """The forecast change of the tracked state's aberration over one frame (zero without a
-        forecast), the DM at ``position``."""
+    def _drift(self, position: torch.Tensor, state: torch.Tensor | None = None) -> torch.Tensor:
+        """The forecast change over one frame of the aberration of ``state`` (default: the
+        tracked one) with the DM at ``position`` (zero without a forecast)."""
         if self._transition is None:
             return torch.zeros(self.model.n_modal)
-        aberration = self._state - self.model.pad(position, self.model.n_modal)
+        state = self._state if state is None else state
+        aberration = state - self.model.pad(position, self.model.n_modal)
         return aberration @ self._transition - aberration
 
     def _update_state(self) -> None:
@@ -382,17 +410,22 @@ class TrackedStateFeedback:
             self._state = model.infer(frames[None], rel[None])[0]
             return
         drift = self._drift(positions[-2])
-        prior = self._state + model.pad(positions[-1] - positions[-2], model.n_modal) + drift
+        moved = model.pad(positions[-1] - positions[-2], model.n_modal)
         # frame j sits at the known DM offset, less the aberration's forecast drift since then
         age = torch.arange(len(frames) - 1, -1, -1, dtype=rel.dtype)[:, None]
         offsets = model.pad(rel, model.n_modal) - age * drift
         first = len(frames) - min(self.frames_per_fit, len(frames))
         starts = self._starts if self.twin_frames else self._starts[:1]
+        if self.twin_of == "prior":
+            priors = [(self._state + moved + drift) @ m.T for m in starts]
+        else:  # the sign candidates of the last estimate, each moved by the known DM change
+            priors = [s + moved + self._drift(positions[-2], s)
+                      for s in (self._state @ m.T for m in starts)]
         fit = [model.infer(frames[None, first:], offsets[None, first:],
                            iterations=self.iterations, twin_restart=False,
-                           prior=(prior @ m.T)[None], prior_weight=self.prior_weight,
+                           prior=prior[None], prior_weight=self.prior_weight,
                            chord=self.chord)[0]
-               for m in starts]
+               for prior in priors]
         if len(fit) == 1:
             self._state = fit[0]
         else:

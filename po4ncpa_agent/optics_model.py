@@ -69,6 +69,10 @@ class OpticsDynamics(nn.Module):
         pupil-to-focal operators (fixed, the bench calibration) the model uses. They are rebuilt
         from it, not saved in ``state_dict`` (12 MB at 48 pupil pixels), so a checkpoint stays
         small.
+    first_noll:
+        Noll index of the first DM mode (the extra modes follow the DM's), as the env's
+        ``first_noll``; None when unknown (checkpoints saved before it was kept). Only
+        :meth:`radial_orders` needs it.
     """
 
     CORONAGRAPHS = ("none", "perfect", "vortex")
@@ -79,7 +83,7 @@ class OpticsDynamics(nn.Module):
                  extra_maps: torch.Tensor, m1: torch.Tensor, m2: torch.Tensor,
                  coronagraph: str = "none", iterations: int = 8, ridge: float = 1e-4,
                  floor: float = 1e-3, zonal_iterations: int = 0,
-                 vortex_optics: dict | None = None):
+                 vortex_optics: dict | None = None, first_noll: int | None = None):
         super().__init__()
         if coronagraph not in self.CORONAGRAPHS:
             raise ValueError(f"coronagraph must be one of {self.CORONAGRAPHS}, got {coronagraph!r}")
@@ -90,7 +94,10 @@ class OpticsDynamics(nn.Module):
             raise ValueError("the maps must have the aperture's (n, n) shape")
         if iterations < 1:
             raise ValueError("iterations must be >= 1")
+        if first_noll is not None and first_noll < 1:
+            raise ValueError(f"first_noll must be None or >= 1, got {first_noll}")
         self.coronagraph = coronagraph
+        self.first_noll = None if first_noll is None else int(first_noll)
         self.iterations = int(iterations)
         self.ridge = float(ridge)
         self.floor = float(floor)
@@ -168,20 +175,34 @@ class OpticsDynamics(nn.Module):
                    "field_of_view": cfg.field_of_view} if kind == "VVC" else None)
         return cls(aperture, command_maps, extra_maps, torch.as_tensor(core.optics.m1),
                    torch.as_tensor(core.optics.m2), coronagraph=cls.FOCAL_PLANES[kind],
-                   vortex_optics=vortex, **kwargs)
+                   vortex_optics=vortex, first_noll=cfg.first_noll, **kwargs)
 
     @property
     def meta(self) -> dict:
         """What :meth:`from_state_dict` needs beside the ``state_dict`` (saved with it)."""
-        return {"coronagraph": self.coronagraph, "vortex_optics": self.vortex_optics}
+        return {"coronagraph": self.coronagraph, "vortex_optics": self.vortex_optics,
+                "first_noll": self.first_noll}
+
+    def radial_orders(self) -> torch.Tensor:
+        """(P,) Zernike radial orders of the modal state's coefficients (the DM modes from Noll
+        ``first_noll`` on, then the extra modes after them, as :meth:`from_env` builds them)."""
+        if self.first_noll is None:
+            raise ValueError("this model does not record its modes' Noll indices (first_noll; "
+                             "a checkpoint saved before it was kept): pass first_noll")
+        import hcipy
+
+        return torch.tensor([hcipy.noll_to_zernike(j)[0]
+                             for j in range(self.first_noll, self.first_noll + self.n_modal)])
 
     @classmethod
     def from_state_dict(cls, state: dict[str, torch.Tensor], coronagraph: str,
-                        vortex_optics: dict | None = None, **kwargs) -> "OpticsDynamics":
+                        vortex_optics: dict | None = None, first_noll: int | None = None,
+                        **kwargs) -> "OpticsDynamics":
         """A model with the shapes and values of a saved ``state_dict`` and its :attr:`meta`
-        (no env needed)."""
+        (no env needed; metas saved before ``first_noll`` was kept leave it None)."""
         return cls(state["amplitude"], state["command_maps"], state["extra_maps"], state["m1"],
-                   state["m2"], coronagraph=coronagraph, vortex_optics=vortex_optics, **kwargs)
+                   state["m2"], coronagraph=coronagraph, vortex_optics=vortex_optics,
+                   first_noll=first_noll, **kwargs)
 
     # ------------------------------------------------------------------------------- imaging
     def _focal(self, field: torch.Tensor) -> torch.Tensor:

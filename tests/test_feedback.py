@@ -72,6 +72,42 @@ def test_the_dither_alternates_on_the_even_modes(controller):
     np.testing.assert_allclose(diff[~even], 0.0, atol=1e-4)
 
 
+def test_the_high_even_gain_scales_the_command_of_the_high_even_modes_only():
+    """``high_even_gain``: fed the same frames, the first fitted command (no dither) is scaled by
+    the gain on the modes of even radial order >= 6 (hcipy's Noll-to-Zernike orders, tip/tilt kept
+    and removed) and equal elsewhere. A model that does not know its Noll indices is refused."""
+    import hcipy
+
+    from po4ncpa_agent.feedback import HIGH_EVEN_ORDER, from_calibration
+
+    for remove_tip_tilt in (True, False):
+        env = gym.make("NCPA-DynamicSI-v0", remove_tip_tilt=remove_tip_tilt)
+        plain = from_calibration(env, extra_modes=5, dither=0.0)
+        damped = TrackedStateFeedback(plain.model, dither=0.0, high_even_gain=0.5)
+        first = env.unwrapped.core.config.first_noll
+        orders = np.array([hcipy.noll_to_zernike(j)[0] for j in range(first, first + 55)])
+        high = (orders % 2 == 0) & (orders >= HIGH_EVEN_ORDER)
+        assert high.sum() == (19 if remove_tip_tilt else 17)  # orders 6 and 8, and some of 10
+        obs, _ = env.reset(seed=2)
+        for step in range(7):
+            a_plain, _ = plain.predict(obs)
+            a_damped, _ = damped.predict(obs)
+            if step == 6:
+                break
+            obs, _, _, _, _ = env.step(a_plain)
+        free = np.abs(a_plain) < 0.99  # not cut by the clip at +-1
+        assert free[high].sum() >= 10
+        np.testing.assert_allclose(a_damped[high & free], 0.5 * a_plain[high & free], atol=1e-5)
+        np.testing.assert_allclose(a_damped[~high], a_plain[~high], atol=1e-5)
+    with pytest.raises(ValueError, match="high_even_gain must be in"):
+        TrackedStateFeedback(plain.model, high_even_gain=1.5)
+    unknown = OpticsDynamics.from_state_dict(plain.model.state_dict(), "none")
+    assert unknown.first_noll is None
+    TrackedStateFeedback(unknown)  # the first design needs no Noll index
+    with pytest.raises(ValueError, match="Noll indices"):
+        TrackedStateFeedback(unknown, high_even_gain=0.5)
+
+
 def test_a_new_episode_replays_the_same_probes(controller):
     _, first = run(controller, 8, seed=1)
     _, again = run(controller, 8, seed=1)
@@ -142,6 +178,28 @@ def test_the_tuning_benchmark_prints_a_row_per_setting(capsys):
         feedback_tuning.main(["--grid", "gains=0.5"])
     with pytest.raises(SystemExit):  # a checkpoint's model keeps its modes
         feedback_tuning.main(["--grid", "extra_modes=100"])
+
+
+def test_the_tuning_benchmark_takes_env_keywords_and_the_acquisition(capsys):
+    """``--env-kwargs`` reach the env (the r0 sweep's 20 m case) and ``--acquisition`` hands the
+    start to F&F: a row per relock rule and modal gain, its lost locks counted; bad input is
+    refused before any run."""
+    from benchmarks import feedback_tuning
+
+    assert feedback_tuning.main([
+        "--calibration", "--forecast", "--acquisition", "fast-and-furious", "--steps", "24",
+        "--discard", "21", "--env-kwargs", '{"remove_tip_tilt": false, "r0": 20}',
+        "--grid", "relock_from=flat", "--grid", "high_even_gain=0.5,1"]) == 0
+    out = capsys.readouterr().out
+    assert "'remove_tip_tilt': False, 'r0': 20" in out and "fast-and-furious" in out
+    assert "| relock_from | high_even_gain | strehl mean (%) |" in out and "lost locks" in out
+    rows = [line.split("|")[1:-1] for line in out.splitlines() if line.startswith("| flat |")]
+    assert [float(r[1]) for r in rows] == [0.5, 1.0]
+    assert all(float(r[2]) > 80 and int(r[6]) == 0 for r in rows)  # tracked after 20 F&F steps
+    for bad in (["--grid", "relock=1.4"], ["--env-kwargs", "[1]"], ["--env-kwargs", "{"],
+                ["--calibration", "--env-kwargs", '{"r0": -1}']):
+        with pytest.raises(SystemExit):
+            feedback_tuning.main(bad)
 
 
 def test_the_true_state_leaves_no_estimate_error_and_does_better(capsys):
@@ -250,6 +308,34 @@ def test_a_lost_lock_hands_the_loop_back_to_the_acquisition(relock_from):
         assert hybrid._reference == pytest.approx(hybrid.relock * 1e-6)
 
 
+def test_the_twin_check_of_the_last_state_undoes_a_flipped_sign_at_once():
+    """A tracked state flipped to its twin on purpose (even modes negated) at r0 = 20 m: the next
+    frame's estimate has the even modes' sign back with ``twin_of="state"`` (cosine with the true
+    residual's even modes > 0.5), not with the first design, whose twin candidate negates the
+    prior: at gain 1 the prior's DM modes are about zero, and so is their twin."""
+    from benchmarks.feedback_tuning import StateTruth
+    from po4ncpa_agent.feedback import acquired_from_calibration
+
+    after = {}
+    for twin_of in ("prior", "state"):
+        env = large_aberration_env(40)
+        ctl = acquired_from_calibration(env, extra_modes=20, twin_of=twin_of, relock_from="flat",
+                                        relock=1.4)
+        truth = StateTruth(ctl.model, env)
+        even = torch.diagonal(ctl._twin)[:55] < 0
+        obs, _ = env.reset(seed=0)
+        for step in range(35):
+            action, _ = ctl.predict(obs)
+            if step == 34:
+                assert ctl.state is not None
+                ctl._state = ctl._state @ ctl._twin.T
+            obs, _, _, _, _ = env.step(action)
+        ctl.predict(obs)  # the state of the frame in obs, the one truth() reads
+        estimate, true = ctl.state[:55][even].double(), truth()[:55][even]
+        after[twin_of] = float(estimate @ true / (estimate.norm() * true.norm()))
+    assert after["state"] > 0.5 and after["prior"] < 0.0, after
+
+
 def test_the_acquisitions_bad_input_is_refused():
     from baselines.calibration import BenchCalibration
     from baselines.fast_and_furious import FastAndFurious
@@ -262,6 +348,8 @@ def test_the_acquisitions_bad_input_is_refused():
         from_calibration(env, acquisition="fast-and-furious", relock=1.0)
     with pytest.raises(ValueError, match="relock_from must be one of"):
         from_calibration(env, acquisition="fast-and-furious", relock_from="open-loop")
+    with pytest.raises(ValueError, match="twin_of must be one of"):
+        from_calibration(env, twin_of="twin")
     with pytest.raises(ValueError, match="needs the env's calibration"):
         TrackedStateFeedback(from_calibration(env).model, acquisition="fast-and-furious")
     with pytest.raises(ValueError, match="fast-and-furious works on standard imaging"):

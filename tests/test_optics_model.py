@@ -313,7 +313,7 @@ def test_the_vortex_model_is_saved_without_its_operators_and_rebuilt_from_its_sa
     assert not any(k.startswith("vortex") for k in state)
     assert sum(v.numel() * v.element_size() for v in state.values()) < 3e6
     assert model.meta == {"coronagraph": "vortex", "vortex_optics": {
-        "pupil_pixels": 48, "pixels_per_lambda_d": 3.0, "field_of_view": 5.5}}
+        "pupil_pixels": 48, "pixels_per_lambda_d": 3.0, "field_of_view": 5.5}, "first_noll": 4}
     rebuilt = OpticsDynamics.from_state_dict(state, **model.meta)
     rebuilt.load_state_dict(state)
     z = 0.1 * torch.randn(3, model.n_latent, generator=torch.Generator().manual_seed(0))
