@@ -59,10 +59,24 @@ it does (``relock``). Measured on 600 steps of seed 0 (fitting + delay over its 
 blocks 93-95 %); without the relock the same start collapsed within 300 steps (71.6 % at 30 m,
 a fall from 94 to 13 % at 20 m), and a free first fit after 40 F&F steps failed at 20 m at once.
 
-A lost lock is a runaway of the high even modes (Noll 22-44, radial orders 6 and 8): their error
-grows x1.6-2 per frame over ~15 frames while the odd modes stay right and the twin is no nearer
-(20 m, seed 0). At 15 m and below F&F, taken over from the DM that runaway leaves, does not
-recover, and its poor level then becomes the reference; ``relock_from="flat"`` flattens the DM
+A lost lock is a flip of the even modes' sign (20 m, seed 0, against the true residual): over
+the ~5 frames before a relock the estimate's even part has a cosine of -0.5 to -0.96 with the
+truth's, at radial orders 2-4 as at 6-8, while the odd part does not flip; each command then
+doubles the even residual (x1.6-2 per frame). The first design's twin check cannot see it: its
+second candidate is the twin of the prior, and at gain 1 the prior's DM modes are the last state
+plus the command that corrected it, about zero, and so is their twin. ``twin_of="state"`` takes
+the twin of the last state and moves it by the DM's known change (the change has no sign
+ambiguity, only the estimate has), which undoes a flip at the next frame: at 20 m, 1000 steps of
+seed 0 (flat relock at 1.4), 94.21 % and no relock against 91.31 % and 8; on dynamic SI (1000
+steps, seed 0, forecast, over steps 20..) 99.495 % against 99.467 %, the even modes' error
+halved (0.00045 against 0.00087 rad^2). The default stays "prior", the design the shipped
+policies were trained and measured with. A modal gain of 0.5 on the even modes of radial order
+>= 6 (``high_even_gain``) slows the runaway under the first design's check (93.36 % and 2
+relocks over those 1000 steps at 20 m; 91.73 % and 29 relocks against 57 over 5000) but costs
+with ``twin_of="state"`` (92.76 %, 6 relocks).
+
+At 15 m and below F&F, taken over from the DM a lost lock leaves, does not recover, and its poor
+level then becomes the reference; ``relock_from="flat"`` flattens the DM
 first and caps the reference at ``relock`` times the best acquisition's (the best alone is too
 low in a worse stretch of screen: 103 relocks in 5000 steps at 20 m). Measured on 1000 steps of
 seed 0 (mean Strehl; ``docs/reproduction.md`` section 6), "dm" at 2 / "flat" at 1.4: 96.34 /
@@ -89,12 +103,13 @@ At r0 = 20 m (seed 0, tip/tilt kept) F&F's frames reach their level within ~5 st
 margin, not a tuned value."""
 
 HIGH_EVEN_ORDER = 6
-"""The lowest Zernike radial order of the modes ``high_even_gain`` scales: the lost locks at
-r0 = 20 m were runaways of the even modes of radial orders 6 and 8 (seed 0, against the true
-residual)."""
+"""The lowest Zernike radial order of the modes ``high_even_gain`` scales: in the lost locks at
+r0 = 20 m the error of the even modes of radial orders 6 and 8 grew largest (seed 0, against the
+true residual)."""
 
-__all__ = ["ACQUIRE_STEPS", "HIGH_EVEN_ORDER", "ACQUISITIONS", "DEFAULTS", "TrackedStateFeedback", "acquired_from_calibration",
-           "calibration_model", "forecast_from_calibration", "from_calibration", "with_calibration"]
+__all__ = ["ACQUIRE_STEPS", "ACQUISITIONS", "DEFAULTS", "HIGH_EVEN_ORDER", "TrackedStateFeedback",
+           "acquired_from_calibration", "calibration_model", "forecast_from_calibration",
+           "from_calibration", "with_calibration"]
 
 DEFAULTS = {
     "none": {"gain": 1.0, "dither": 0.06, "extra_modes": 100, "iterations": 6, "chord": False},
