@@ -292,16 +292,17 @@ def test_r0_sweep_runs_the_policy_shipped_for_each_r0(runs):
 
     assert shipped_r0_checkpoint(95) is not None and shipped_r0_checkpoint(15) is None
     assert list(r0_sweep_agents(95)) == ["po4ncpa (trained at this r0)", "po4ncpa-latent (trained at this r0)"]
-    assert list(r0_sweep_agents(15)) == ["po4ncpa (r0 = 20 m policy)"]
+    assert list(r0_sweep_agents(15)) == ["po4ncpa (r0 = 20 m policy)", "po4ncpa-latent (r0 = 20 m policy)"]
     rc, out, err = runs["r0"]
     assert rc == 0, err[-3000:]
     rows = [line for line in out.splitlines() if line.startswith("| ") and "po4ncpa" in line]
-    assert len(rows) == 3 and rows[0].startswith("| 95 | po4ncpa (trained at this r0) |")
+    assert len(rows) == 4 and rows[0].startswith("| 95 | po4ncpa (trained at this r0) |")
     assert rows[1].startswith("| 95 | po4ncpa-latent (trained at this r0) |")
     assert rows[2].startswith("| 15 | po4ncpa (r0 = 20 m policy) |")
+    assert rows[3].startswith("| 15 | po4ncpa-latent (r0 = 20 m policy) |")
     data = json.loads((runs.tmp / "r0" / "results.json").read_text())
     refs = ["open-loop", "fitting", "fitting-delay", "fast-and-furious"]
     assert [sorted(run["agents"]) for run in data["runs"]] == [
         sorted(refs + ["po4ncpa (trained at this r0)", "po4ncpa-latent (trained at this r0)"]),
-        sorted(refs + ["po4ncpa (r0 = 20 m policy)"])]
+        sorted(refs + ["po4ncpa (r0 = 20 m policy)", "po4ncpa-latent (r0 = 20 m policy)"])]
     _check_png(runs.tmp / "r0" / "strehl_vs_r0.png")

@@ -110,7 +110,8 @@ def test_shipped_latent_checkpoint(env_id, forecast):
 
 
 #: the latent-state policies with the F&F acquisition shipped for the r0 sweep (beyond the paper)
-SHIPPED_LATENT_R0 = {95.0: "po4ncpa_latent_acquired_r0_sweep_95m.pt", 30.0: "po4ncpa_latent_acquired_r0_sweep_30m.pt"}
+SHIPPED_LATENT_R0 = {95.0: "po4ncpa_latent_acquired_r0_sweep_95m.pt", 30.0: "po4ncpa_latent_acquired_r0_sweep_30m.pt",
+                     20.0: "po4ncpa_latent_acquired_r0_sweep_20m.pt"}
 
 
 @pytest.mark.parametrize("r0", sorted(SHIPPED_LATENT_R0))
