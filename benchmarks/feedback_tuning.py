@@ -8,12 +8,11 @@
         --env-kwargs '{"remove_tip_tilt": false, "r0": 20}' --grid relock_from=flat \
         --grid relock=1.4 --grid high_even_gain=0.5,1
 
-One episode per setting on the same screen (``--seed``), from a flat DM; prints the mean and
-median of the env's figure over steps ``--discard``.. (Strehl on SI, coronagraphic light on PC),
-the error budget of the state estimate, the lost locks (with ``--acquisition``) and the wall
-time. The controller's defaults were chosen
-this way on seed 0 (the first 1000 steps of SI, 300 of PC); evaluate a choice on other seeds
-with ``ncpa-bench paper``.
+One episode per setting on the same screen (``--seed``), from a flat DM; prints the mean and median
+of the env's figure over steps ``--discard``.. (Strehl on SI, coronagraphic light on PC), the error
+budget of the state estimate, the lost locks (with ``--acquisition``) and the wall time. The
+controller's defaults were chosen this way on seed 0 (the first 1000 steps of SI, 300 of PC);
+evaluate a choice on other seeds with ``ncpa-bench paper``.
 
 The error budget: each step, the estimated state's DM-mode part against the true residual's
 coefficients in the model's modes (a least-squares fit of the env's residual phase over the

@@ -76,13 +76,13 @@ relocks over those 1000 steps at 20 m; 91.73 % and 29 relocks against 57 over 50
 with ``twin_of="state"`` (92.76 %, 6 relocks).
 
 At 15 m and below F&F, taken over from the DM a lost lock leaves, does not recover, and its poor
-level then becomes the reference; ``relock_from="flat"`` flattens the DM
-first and caps the reference at ``relock`` times the best acquisition's (the best alone is too
-low in a worse stretch of screen: 103 relocks in 5000 steps at 20 m). Measured on 1000 steps of
-seed 0 (mean Strehl; ``docs/reproduction.md`` section 6), "dm" at 2 / "flat" at 1.4: 96.34 /
-96.10 % at 30 m, 89.59 / 91.31 % at 20 m, 21.17 / 83.79 % at 15 m, 8.05 / 38.74 % at 10 m (F&F
-alone 41.38 %). The class default stays "dm" at 2, the design the shipped 30 and 95 m policies
-were trained with.
+level then becomes the reference; ``relock_from="flat"`` flattens the DM first and caps the
+reference at ``relock`` times the best acquisition's (the best alone is too low in a worse
+stretch of screen: 103 relocks in 5000 steps at 20 m). Measured on 1000 steps of seed 0 (mean
+Strehl; ``docs/reproduction.md`` section 6), "dm" at 2 / "flat" at 1.4: 96.34 / 96.10 % at 30 m,
+89.59 / 91.31 % at 20 m, 21.17 / 83.79 % at 15 m, 8.05 / 38.74 % at 10 m (F&F alone 41.38 %).
+The class default stays "dm" at 2, the design the shipped 30 and 95 m policies were trained
+with.
 """
 
 from __future__ import annotations
@@ -187,8 +187,8 @@ class TrackedStateFeedback:
             poor acquisition cannot raise it out of reach, a good one cannot set it too low.
         high_even_gain: beyond the paper: a modal gain in [0, 1] on the command of the even
             modes of radial order >= ``HIGH_EVEN_ORDER`` (the others keep 1), applied to what
-            :meth:`_command` returns, the integrator's or a policy's. A lower gain slows the
-            runaway of those modes that a lost lock is, at the cost of their correction's lag.
+            :meth:`_command` returns, the integrator's or a policy's. A lower gain slows a lost
+            lock's runaway on those modes, at the cost of their correction's lag.
             Needs the model's ``first_noll`` (:meth:`OpticsDynamics.radial_orders`) unless 1.
         twin_of: what the twin check's second fit starts from: ``"prior"`` (the first design),
             the twin of the prior, i.e. of the last state moved by the DM's known change; or
