@@ -20,6 +20,7 @@ import functools
 import numpy as np
 
 from .config import NCPAConfig
+from .fastmath import cbrt32
 from .optics import TELESCOPE_DIAMETER, build_optics, make_pupil_grid, zernike_modes
 from .screens import FrozenFlowBatch
 
@@ -263,7 +264,7 @@ class PhysicsCore:
                 counts = rngs[i].poisson(image[j] * scale + cfg.background)
                 measured[j] = (counts - cfg.background) / scale
         difference = measured - self.ideal_image
-        obs = np.cbrt(difference)
+        obs = cbrt32(difference)
 
         if isinstance(sel, slice):
             self._last_residual = phase  # a fresh array each step: keep it, no copy

@@ -53,3 +53,36 @@ def test_core_step_on_all_envs_equals_stepping_them_by_index():
         np.testing.assert_allclose(cores[0].images, cores[1].images, rtol=1e-5, atol=1e-6)
         for key, value in cores[0].metrics.items():
             np.testing.assert_allclose(value, cores[1].metrics[key], rtol=1e-5, atol=1e-6, err_msg=key)
+
+
+def test_cbrt32_is_within_one_ulp_of_the_exact_cube_root_and_keeps_special_values():
+    from ncpa_gym.fastmath import NEWTON_MIN_SIZE, cbrt32
+
+    # every 7th mantissa of exponents that cover the first guess's three residues (mod 3) at
+    # both ends of the range and around 1 (the error pattern repeats every 3 exponents)
+    mantissas = np.arange(0, 2**23, 7, dtype=np.uint32)
+    exponents = np.array([1, 2, 3, 100, 101, 102, 126, 127, 128, 252, 253, 254], dtype=np.uint32)
+    bits = ((exponents[:, None] << np.uint32(23)) | mantissas).ravel()
+    x = bits.view(np.float32)
+    x = np.concatenate([x, -x])
+    exact = np.cbrt(x.astype(np.float64))
+    ulp = np.spacing(np.abs(exact).astype(np.float32)).astype(np.float64)
+    assert np.max(np.abs(cbrt32(x) - exact) / ulp) < 0.75  # np.cbrt's own: 0.92
+    special = np.array([0.0, -0.0, 1e-45, -3e-39, np.inf, -np.inf, np.nan], dtype=np.float32)
+    special = np.concatenate([special, np.ones(NEWTON_MIN_SIZE, np.float32)])  # the iteration's size
+    with np.errstate(all="raise"):  # and no floating-point warning from them
+        out = cbrt32(special)
+    np.testing.assert_array_equal(out, np.cbrt(special))
+    assert np.signbit(out[1]) and out.shape == special.shape
+    small = x[: NEWTON_MIN_SIZE - 1]  # a single env's image: np.cbrt's, bit for bit
+    np.testing.assert_array_equal(cbrt32(small), np.cbrt(small))
+    assert cbrt32(x.reshape(2, -1)[:, ::-1]).shape == (2, x.size // 2)  # any layout, a new array
+
+
+def test_cbrt32_refuses_other_dtypes():
+    import pytest
+
+    from ncpa_gym.fastmath import cbrt32
+
+    with pytest.raises(TypeError, match="float32"):
+        cbrt32(np.ones(3))
