@@ -38,7 +38,8 @@ from benchmarks.agents import DATA_DIR
 SETTINGS = {"gain": float, "dither": float, "prior_weight": float, "frames_per_fit": int,
             "twin_frames": int, "iterations": int, "probe_steps": int, "probe_std": float,
             "extra_modes": int, "chord": lambda v: bool(int(v)), "relock": float,
-            "relock_from": str, "high_even_gain": float, "twin_of": str}
+            "relock_from": str, "high_even_gain": float, "twin_of": str,
+            "dither_pattern": str}
 """The settings ``--grid`` takes; ``extra_modes`` (the model's Zernike modes beyond the DM's) only
 with ``--calibration``: a checkpoint's model keeps those it was trained with; ``relock`` and
 ``relock_from`` only with ``--acquisition``."""

@@ -23,7 +23,8 @@ import time
 from pathlib import Path
 from typing import Any, Sequence
 
-from .config import ACQUISITIONS, LATENT_FIELD_DOCS, RELOCK_FROM, PRESETS, TWIN_OF, LatentPolicyConfig, PO4NCPAConfig
+from .config import (ACQUISITIONS, DITHER_PATTERNS, LATENT_FIELD_DOCS, PRESETS, RELOCK_FROM, TWIN_OF,
+                     LatentPolicyConfig, PO4NCPAConfig)
 
 
 def _bool(text: str) -> bool:
@@ -171,6 +172,14 @@ def build_parser() -> argparse.ArgumentParser:
     lt.add_argument("--twin-of", choices=TWIN_OF, default="prior",
                     help="what the twin check negates: the prior (the first design) or the last "
                          "state, then moved by the DM's known change (beyond the paper)")
+    lt.add_argument("--dither-pattern", choices=DITHER_PATTERNS, default="alternating",
+                    help="the known dither's signs: all modes -dither then +dither in turn (the "
+                         "first design) or a seeded random sign per mode and frame (beyond the "
+                         "paper)")
+    lt.add_argument("--relock-twin", action="store_true",
+                    help="with --acquisition: a lost lock first flips the tracked state to its "
+                         "twin and tracks on; a second one within 20 frames relocks (beyond the "
+                         "paper)")
     lt.add_argument("--episodes", type=int, default=1_000_000, help="training episodes")
     lt.add_argument("--time-limit", type=float, default=None, metavar="MINUTES",
                     help="stop after this much training time (schedule and lr decay follow it)")
@@ -323,6 +332,12 @@ def cmd_train_latent(args: argparse.Namespace) -> int:
     controller_kwargs = {} if args.high_even_gain == 1.0 else {"high_even_gain": args.high_even_gain}
     if args.twin_of != "prior":
         controller_kwargs["twin_of"] = args.twin_of
+    if args.dither_pattern != "alternating":
+        controller_kwargs["dither_pattern"] = args.dither_pattern
+    if args.relock_twin and not args.acquisition:
+        raise SystemExit("po4ncpa train-latent: --relock-twin needs --acquisition")
+    if args.relock_twin:
+        controller_kwargs["relock_twin"] = True
     if args.forecast:
         from .frozen_flow import env_wind
         controller_kwargs["forecast_wind"] = env_wind(env)

@@ -461,3 +461,7 @@ the DM the tracker left, or a flattened DM."""
 TWIN_OF = ("prior", "state")
 """What the twin check negates (``TrackedStateFeedback``'s ``twin_of``): the prior (the last
 state moved by the DM's change, the first design) or the last state, then moved by that change."""
+
+DITHER_PATTERNS = ("alternating", "random")
+"""The signs of the known dither (``TrackedStateFeedback``'s ``dither_pattern``): one pattern, all
+modes ``+dither`` then all ``-dither`` (the first design), or a fresh seeded sign per mode and frame."""

@@ -93,7 +93,7 @@ from typing import Any, Mapping
 import numpy as np
 import torch
 
-from .config import ACQUISITIONS, RELOCK_FROM, TWIN_OF
+from .config import ACQUISITIONS, DITHER_PATTERNS, RELOCK_FROM, TWIN_OF
 from .frozen_flow import FrozenFlowForecast, env_wind
 from .optics_model import OpticsDynamics
 
@@ -101,6 +101,14 @@ ACQUIRE_STEPS = 20
 """``probe_steps`` of the factories with an acquisition: F&F's steps before the tracking starts.
 At r0 = 20 m (seed 0, tip/tilt kept) F&F's frames reach their level within ~5 steps; 20 is a
 margin, not a tuned value."""
+
+TWIN_RELOCK_WINDOW = 20
+"""``relock_twin``: a lost lock within this many frames of a twin relock is not a flip the twin
+undoes; the acquisition (``relock_from``) takes it."""
+
+TWIN_RELOCK_GRACE = 3
+"""``relock_twin``: frames after a twin relock before the lock test runs again (its median of
+three frames still holds the frames of the flip)."""
 
 HIGH_EVEN_ORDER = 6
 """The lowest Zernike radial order of the modes ``high_even_gain`` scales: in the lost locks at
@@ -196,6 +204,14 @@ class TrackedStateFeedback:
             DM's change is known, sign included: only the estimate can be the twin. At gain 1
             the prior's DM modes are the last state plus minus itself, about zero, and so is
             their twin: the first design's check then compares two fits from the same start.
+        dither_pattern: ``"alternating"`` (the first design), every dithered mode at ``-dither``
+            then ``+dither`` frame by frame: the diversity always lies along one direction of
+            the modes; or beyond it, ``"random"``, a seeded random sign per mode and frame, so
+            that it turns from frame to frame at the same cost (the same ``dither**2`` per mode).
+        relock_twin: beyond the first design, a lost lock first replaces the tracked state by
+            its twin (the flip that loses a lock, undone; the DM stays) and tracks on without
+            the twin check for that frame; a second loss within ``TWIN_RELOCK_WINDOW`` frames
+            goes to the acquisition (``relock_from``). ``twin_relocks`` counts them per episode.
     """
 
     name = "po4ncpa-feedback"
@@ -206,7 +222,8 @@ class TrackedStateFeedback:
                  dither: float | None = None, seed: int = 0,
                  forecast_wind: tuple[float, float] | None = None, chord: bool | None = None,
                  acquisition: str | None = None, calibration: Any = None, relock: float = 2.0,
-                 relock_from: str = "dm", high_even_gain: float = 1.0, twin_of: str = "prior"):
+                 relock_from: str = "dm", high_even_gain: float = 1.0, twin_of: str = "prior",
+                 dither_pattern: str = "alternating", relock_twin: bool = False):
         if not isinstance(model, OpticsDynamics) or model.zonal_iterations:
             raise ValueError("TrackedStateFeedback needs the modal optics model "
                              "(dynamics_model='optics', no zonal stage)")
@@ -231,6 +248,9 @@ class TrackedStateFeedback:
         if twin_of not in TWIN_OF:
             raise ValueError(f"twin_of must be one of {TWIN_OF}, got {twin_of!r}")
         self.twin_of = twin_of
+        if dither_pattern not in DITHER_PATTERNS:
+            raise ValueError(f"dither_pattern must be one of {DITHER_PATTERNS}, got {dither_pattern!r}")
+        self.dither_pattern = dither_pattern
         if forecast_wind is not None:
             try:
                 wind = np.asarray(forecast_wind, dtype=np.float64)
@@ -258,7 +278,7 @@ class TrackedStateFeedback:
                 raise ValueError(f"the calibration has {self._acquirer.calibration.num_modes} DM "
                                  f"modes, the model {model.n_commands}")
         self.acquisition, self.calibration, self.relock = acquisition, calibration, float(relock)
-        self.relock_from = relock_from
+        self.relock_from, self.relock_twin = relock_from, bool(relock_twin)
         self.model = model.eval()
         self.gain, self.prior_weight = float(gain), float(prior_weight)
         self.frames_per_fit, self.twin_frames = int(frames_per_fit), int(twin_frames)
@@ -315,6 +335,9 @@ class TrackedStateFeedback:
         self._reference = np.inf
         self._best_reference = np.inf  # relock_from="flat": the best acquisition's so far
         self._flatten = False  # relock_from="flat": the command being chosen flattens the DM
+        self._twin_relock_step = -np.inf  # relock_twin: the last one's step
+        self._hold_sign = False  # relock_twin: the next fit keeps the flipped state's sign
+        self.twin_relocks = 0
         if self._acquirer is not None:
             self._acquirer.reset()
 
@@ -355,13 +378,19 @@ class TrackedStateFeedback:
         elif self._state is None:
             action = self.probe_std * torch.randn(self.action_dim, generator=self._probes)
         else:
-            sign = 1.0 if self._step % 2 else -1.0
             action = self._modal_gain * self._command(self.command_state, self._position)
-            action = action + sign * self.dither * self._dithered
+            action = action + self.dither * self._dither_signs() * self._dithered
         action = action.clamp(-1.0, 1.0)
         self._position = (self._position + action).clamp(-1.0, 1.0)  # the env's DM clip
         self._step += 1
         return action.numpy().astype(np.float32), state
+
+    def _dither_signs(self) -> torch.Tensor | float:
+        """This frame's dither signs: -1 / +1 in turn on every mode (``"alternating"``), or a
+        seeded random sign per mode (``"random"``, from the probes' generator)."""
+        if self.dither_pattern == "alternating":
+            return 1.0 if self._step % 2 else -1.0
+        return 2.0 * torch.randint(0, 2, (self.action_dim,), generator=self._probes) - 1.0
 
     def _check_lock(self, image: np.ndarray, prev: np.ndarray) -> None:
         """With an acquisition: while it commands, its frames set the reference quality; while
@@ -369,7 +398,14 @@ class TrackedStateFeedback:
         self._quality = (self._quality + [float(np.square(image, dtype=np.float64).sum())])[-10:]
         if self._state is None:
             self._reference = min(float(np.median(self._quality)), self.relock * self._best_reference)
+        elif self._step < self._twin_relock_step + TWIN_RELOCK_GRACE:
+            return
         elif np.median(self._quality[-3:]) > self.relock * self._reference:
+            if self.relock_twin and self._step > self._twin_relock_step + TWIN_RELOCK_WINDOW:
+                self._state = self._state @ self._twin.T
+                self._twin_relock_step, self._hold_sign = self._step, True
+                self.twin_relocks += 1
+                return
             self._state = None
             if self.relock_from == "flat":  # this step's command flattens the DM, then F&F
                 self._best_reference = min(self._best_reference, self._reference)
@@ -430,7 +466,8 @@ class TrackedStateFeedback:
         age = torch.arange(len(frames) - 1, -1, -1, dtype=rel.dtype)[:, None]
         offsets = model.pad(rel, model.n_modal) - age * drift
         first = len(frames) - min(self.frames_per_fit, len(frames))
-        starts = self._starts if self.twin_frames else self._starts[:1]
+        starts = self._starts if self.twin_frames and not self._hold_sign else self._starts[:1]
+        self._hold_sign = False
         if self.twin_of == "prior":
             priors = [(self._state + moved + drift) @ m.T for m in starts]
         else:  # the sign candidates of the last estimate, each moved by the known DM change

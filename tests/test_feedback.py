@@ -72,6 +72,38 @@ def test_the_dither_alternates_on_the_even_modes(controller):
     np.testing.assert_allclose(diff[~even], 0.0, atol=1e-4)
 
 
+def test_the_random_dither_pattern_turns_at_the_same_amplitude(controller):
+    """``dither_pattern="random"``: the same +-dither on exactly the even modes as the alternating
+    pattern, with signs that differ between modes and between frames, the same again after a
+    reset (seeded)."""
+    env = gym.make("NCPA-DynamicSI-v0")
+    plain = TrackedStateFeedback(controller.model, dither=0.0)
+    dithered = TrackedStateFeedback(controller.model, dither=0.1, dither_pattern="random")
+    even = sfq.even_radial_order(4, 55)
+    signs = []
+    for _ in range(2):  # the second episode replays the first
+        obs, _ = env.reset(seed=2)
+        episode = []
+        for step in range(9):
+            a_plain, _ = plain.predict(obs)
+            a_dither, _ = dithered.predict(obs)
+            if step >= 6:  # tracking: the same fits, as both saw the same frames and commands
+                diff = a_dither - a_plain
+                free = even & (np.abs(a_plain) < 0.85)
+                np.testing.assert_allclose(np.abs(diff[free]), 0.1, atol=1e-4)
+                np.testing.assert_allclose(diff[~even], 0.0, atol=1e-4)
+                episode.append(np.sign(diff[free][:20]))
+                # keep the DM of both alike: the plain controller's command, dither added
+                dithered._position, dithered._state = plain._position.clone(), plain._state.clone()
+            obs, _, _, _, _ = env.step(a_plain)
+        signs.append(np.array(episode))
+    first = signs[0]
+    assert first.shape == (3, 20)
+    assert all(0 < (row > 0).sum() < 20 for row in first)  # mixed across modes
+    assert not np.array_equal(first[0], first[1]) and not np.array_equal(first[1], first[2])
+    np.testing.assert_array_equal(signs[0], signs[1])
+
+
 def test_the_high_even_gain_scales_the_command_of_the_high_even_modes_only():
     """``high_even_gain``: fed the same frames, the first fitted command (no dither) is scaled by
     the gain on the modes of even radial order >= 6 (hcipy's Noll-to-Zernike orders, tip/tilt kept
@@ -336,6 +368,39 @@ def test_the_twin_check_of_the_last_state_undoes_a_flipped_sign_at_once():
     assert after["state"] > 0.5 and after["prior"] < 0.0, after
 
 
+def test_a_twin_relock_flips_the_state_first_then_hands_over():
+    """``relock_twin`` at r0 = 20 m, a tracked state flipped to its twin on purpose under the
+    first design's check (which cannot undo it, see above), so that the lock is lost ~35 frames
+    later: that first loss flips the state back and keeps the DM and the tracking; as the drift
+    has gone beyond a flip, the loss persists and, past the grace frames and within the window,
+    F&F takes the loop from a flattened DM."""
+    from po4ncpa_agent.feedback import (TWIN_RELOCK_GRACE, TWIN_RELOCK_WINDOW,
+                                        acquired_from_calibration)
+
+    env = large_aberration_env(80)
+    ctl = acquired_from_calibration(env, extra_modes=20, relock_from="flat", relock=1.4,
+                                    relock_twin=True)
+    obs, _ = env.reset(seed=0)
+    flipped = handed_over = None
+    for step in range(80):
+        before = None if ctl.state is None else ctl.state.clone()
+        action, _ = ctl.predict(obs)
+        if step == 34:
+            ctl._state = ctl._state @ ctl._twin.T
+        if ctl.twin_relocks and flipped is None:
+            flipped = step
+            assert ctl.state is not None and not ctl._flatten
+            # the twin of the last state was the one prior, no twin candidate: close to it
+            twin = before @ ctl._twin.T
+            assert (ctl.state - twin).norm() < 0.5 * (ctl.state - before).norm()
+        if step > 34 and ctl.state is None and handed_over is None:
+            handed_over = step
+        obs, _, _, _, info = env.step(action)
+    assert flipped is not None and handed_over is not None, (flipped, handed_over)
+    assert flipped + TWIN_RELOCK_GRACE <= handed_over <= flipped + TWIN_RELOCK_WINDOW
+    assert ctl.twin_relocks == 1
+
+
 def test_the_acquisitions_bad_input_is_refused():
     from baselines.calibration import BenchCalibration
     from baselines.fast_and_furious import FastAndFurious
@@ -350,6 +415,8 @@ def test_the_acquisitions_bad_input_is_refused():
         from_calibration(env, acquisition="fast-and-furious", relock_from="open-loop")
     with pytest.raises(ValueError, match="twin_of must be one of"):
         from_calibration(env, twin_of="twin")
+    with pytest.raises(ValueError, match="dither_pattern must be one of"):
+        from_calibration(env, dither_pattern="sine")
     with pytest.raises(ValueError, match="needs the env's calibration"):
         TrackedStateFeedback(from_calibration(env).model, acquisition="fast-and-furious")
     with pytest.raises(ValueError, match="fast-and-furious works on standard imaging"):

@@ -146,7 +146,7 @@ def test_the_cli_the_spec_and_the_learning_curve(tmp_path):
 
 def test_the_cli_sets_the_acquisition_and_its_relock(tmp_path):
     """``--acquisition fast-and-furious --relock-from flat --relock 1.4 --twin-of state
-    --high-even-gain 0.5`` reach the saved controller, which the loaded agent rebuilds (the
+    --high-even-gain 0.5 --dither-pattern random --relock-twin`` reach the saved controller, which the loaded agent rebuilds (the
     model's Noll indices, which the modal gain needs, saved with it)."""
     path = tmp_path / "acq_cli.pt"
     assert po4ncpa_main(["train-latent", "--env", "NCPA-DynamicSI-v0", "--env-kwargs",
@@ -154,12 +154,13 @@ def test_the_cli_sets_the_acquisition_and_its_relock(tmp_path):
                          "--episodes", "1", "--hidden", "8", "--policy-iterations", "1",
                          "--acquisition", "fast-and-furious", "--relock-from", "flat",
                          "--relock", "1.4", "--twin-of", "state", "--high-even-gain", "0.5",
-                         "--checkpoint", str(path), "--no-progress", "--threads", "1"]) == 0
+                         "--dither-pattern", "random", "--relock-twin", "--checkpoint", str(path), "--no-progress", "--threads", "1"]) == 0
     controller = LatentPolicyAgent.load(path).controller
     assert controller.acquisition == "fast-and-furious"
     assert controller.relock_from == "flat" and controller.relock == 1.4
     assert controller.twin_of == "state" and controller.high_even_gain == 0.5
     assert controller.model.first_noll == 2 and controller._modal_gain.min() == 0.5
+    assert controller.dither_pattern == "random" and controller.relock_twin
 
 
 def test_bad_input_is_refused(env, model, tmp_path):
