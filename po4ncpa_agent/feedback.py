@@ -75,6 +75,15 @@ policies were trained and measured with. A modal gain of 0.5 on the even modes o
 relocks over those 1000 steps at 20 m; 91.73 % and 29 relocks against 57 over 5000) but costs
 with ``twin_of="state"`` (92.76 %, 6 relocks).
 
+A lost lock under ``twin_of="state"`` is still most often a flip the check missed, and the flat
+relock that answers it costs 20 F&F frames from open loop. ``relock_twin`` (beyond the first
+design) first flips the state back to its twin, the DM kept, and relocks only if the frames are
+lost again within ``TWIN_RELOCK_WINDOW`` frames. On the shipped 20 m policy (5000 steps, seed 0):
+93.21 % with 11 twin relocks and 4 flat ones, against 92.58 % with 14 flat relocks; seed 1:
+93.53 against 93.34 % (fitting + delay 94.14 / 94.11 %). A variant
+that, once a flip had brought the frames back, raised the reference to their level (a worse
+stretch of screen rather than a lost lock) gave 92.64 % with 15 and 7: not kept.
+
 At 15 m and below F&F, taken over from the DM a lost lock leaves, does not recover, and its poor
 level then becomes the reference; ``relock_from="flat"`` flattens the DM first and caps the
 reference at ``relock`` times the best acquisition's (the best alone is too low in a worse

@@ -130,6 +130,8 @@ def test_shipped_latent_r0_sweep_checkpoint(r0):
     env = gym.make("NCPA-DynamicSI-v0", remove_tip_tilt=False, r0=r0)
     controller = agent.controller
     assert controller.acquisition == "fast-and-furious" and controller.probe_steps == ACQUIRE_STEPS
+    if r0 == 20.0:  # the rules it is documented with (docs/reproduction.md, section 6)
+        assert controller.relock_from == "flat" and controller.twin_of == "state" and controller.relock_twin
     np.testing.assert_allclose(controller.calibration.z_max, env.unwrapped.core.z_max, rtol=1e-6)
     flat = np.array([h["flatten_dm"] for h in agent.history])
     seconds = np.array([h["train_seconds"] for h in agent.history])
