@@ -216,11 +216,13 @@ class TrackedStateFeedback:
         dither_pattern: ``"alternating"`` (the first design), every dithered mode at ``-dither``
             then ``+dither`` frame by frame: the diversity always lies along one direction of
             the modes; or beyond it, ``"random"``, a seeded random sign per mode and frame, so
-            that it turns from frame to frame at the same cost (the same ``dither**2`` per mode).
-        relock_twin: beyond the first design, a lost lock first replaces the tracked state by
-            its twin (the flip that loses a lock, undone; the DM stays) and tracks on without
-            the twin check for that frame; a second loss within ``TWIN_RELOCK_WINDOW`` frames
-            goes to the acquisition (``relock_from``). ``twin_relocks`` counts them per episode.
+            that it turns from frame to frame at the same cost (the same ``dither**2`` per mode;
+            on dynamic PC not better: ``docs/reproduction.md``, "What to try next", item 5).
+        relock_twin: beyond the first design, with an acquisition: a lost lock first replaces
+            the tracked state by its twin (the flip that loses a lock, undone; the DM stays) and
+            tracks on without the twin check for that frame; the lock test waits
+            ``TWIN_RELOCK_GRACE`` frames, and a loss within ``TWIN_RELOCK_WINDOW`` frames goes
+            to the acquisition (``relock_from``). ``twin_relocks`` counts them per episode.
     """
 
     name = "po4ncpa-feedback"
@@ -269,6 +271,8 @@ class TrackedStateFeedback:
                 raise ValueError(f"forecast_wind must be None or (x, y) pixels per frame, got "
                                  f"{forecast_wind!r}")
             forecast_wind = (float(wind[0]), float(wind[1]))
+        if relock_twin and acquisition is None:
+            raise ValueError("relock_twin needs an acquisition (its relock test is the one it answers)")
         self._acquirer = None
         if acquisition is not None:
             if acquisition not in ACQUISITIONS:

@@ -417,6 +417,8 @@ def test_the_acquisitions_bad_input_is_refused():
         from_calibration(env, twin_of="twin")
     with pytest.raises(ValueError, match="dither_pattern must be one of"):
         from_calibration(env, dither_pattern="sine")
+    with pytest.raises(ValueError, match="relock_twin needs an acquisition"):
+        from_calibration(env, relock_twin=True)
     with pytest.raises(ValueError, match="needs the env's calibration"):
         TrackedStateFeedback(from_calibration(env).model, acquisition="fast-and-furious")
     with pytest.raises(ValueError, match="fast-and-furious works on standard imaging"):
