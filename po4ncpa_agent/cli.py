@@ -334,9 +334,7 @@ def cmd_train_latent(args: argparse.Namespace) -> int:
         controller_kwargs["twin_of"] = args.twin_of
     if args.dither_pattern != "alternating":
         controller_kwargs["dither_pattern"] = args.dither_pattern
-    if args.relock_twin and not args.acquisition:
-        raise SystemExit("po4ncpa train-latent: --relock-twin needs --acquisition")
-    if args.relock_twin:
+    if args.relock_twin:  # without --acquisition the controller refuses it (a ValueError below)
         controller_kwargs["relock_twin"] = True
     if args.forecast:
         from .frozen_flow import env_wind

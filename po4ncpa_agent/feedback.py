@@ -79,7 +79,7 @@ A lost lock under ``twin_of="state"`` is still most often a flip the check misse
 relock that answers it costs 20 F&F frames from open loop. ``relock_twin`` (beyond the first
 design) first flips the state back to its twin, the DM kept, and relocks only if the frames are
 lost again within ``TWIN_RELOCK_WINDOW`` frames. On the shipped 20 m policy (5000 steps, seed 0):
-93.21 % with 11 twin relocks and 4 flat ones, against 92.58 % with 14 flat relocks; seed 1:
+93.22 % with 11 twin relocks and 4 flat ones, against 92.58 % with 14 flat relocks; seed 1:
 93.53 against 93.34 % (fitting + delay 94.14 / 94.11 %). A variant
 that, once a flip had brought the frames back, raised the reference to their level (a worse
 stretch of screen rather than a lost lock) gave 92.64 % with 15 and 7: not kept.
