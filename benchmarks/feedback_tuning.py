@@ -12,7 +12,8 @@ One episode per setting on the same screen (``--seed``), from a flat DM; prints 
 of the env's figure over steps ``--discard``.. (Strehl on SI, coronagraphic light on PC), the error
 budget of the state estimate, the lost locks (with ``--acquisition``) and the wall time. The
 controller's defaults were chosen this way on seed 0 (the first 1000 steps of SI, 300 of PC);
-evaluate a choice on other seeds with ``ncpa-bench paper``.
+evaluate a choice on other seeds with ``ncpa-bench paper``. With ``--calibration --forecast`` the
+controller is ``optics-feedback-forecast``'s, ``FORECAST_DEFAULTS`` included.
 
 The error budget: each step, the estimated state's DM-mode part against the true residual's
 coefficients in the model's modes (a least-squares fit of the env's residual phase over the
@@ -150,7 +151,8 @@ def main(argv: list[str] | None = None) -> int:
     if not isinstance(env_kwargs, dict):
         parser.error("--env-kwargs must be a JSON object")
     torch.set_num_threads(args.threads)
-    from po4ncpa_agent.feedback import TrackedStateFeedback, from_calibration
+    from po4ncpa_agent.feedback import (TrackedStateFeedback, forecast_from_calibration,
+                                        from_calibration)
     from po4ncpa_agent.optics_model import OpticsDynamics
 
     kwargs = {}
@@ -192,14 +194,17 @@ def main(argv: list[str] | None = None) -> int:
     print("|" + "---:|" * (len(names) + 6))
     for values in itertools.product(*grid.values()) if grid else [()]:
         settings = dict(zip(names, values))
-        if args.forecast:
+        if args.forecast and model is not None:
             settings["forecast_wind"] = env_wind(env)
         if args.acquisition is not None:
             settings = with_calibration({"acquisition": args.acquisition,
                                          "probe_steps": ACQUIRE_STEPS, **settings}, env)
         try:
-            controller = (from_calibration(env, **settings) if model is None
-                          else TrackedStateFeedback(model, **settings))
+            if model is not None:
+                controller = TrackedStateFeedback(model, **settings)
+            else:  # the forecast's defaults where they differ (FORECAST_DEFAULTS)
+                build = forecast_from_calibration if args.forecast else from_calibration
+                controller = build(env, **settings)
         except ValueError as exc:
             parser.error(str(exc))
         truth = StateTruth(controller.model, env)

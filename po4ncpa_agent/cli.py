@@ -154,6 +154,10 @@ def build_parser() -> argparse.ArgumentParser:
     lt.add_argument("--model", default="calibration", metavar="calibration|PATH",
                     help="the optics model: the env's calibration (default) or a PO4NCPA "
                          "checkpoint's")
+    lt.add_argument("--extra-modes", type=int, default=None, metavar="N",
+                    help="with --model calibration: the model's Zernike modes beyond the DM's "
+                         "(default: po4ncpa_agent.feedback.DEFAULTS of the env's focal plane, "
+                         "FORECAST_DEFAULTS with --forecast)")
     lt.add_argument("--forecast", action="store_true",
                     help="track and correct with the frozen-flow forecast at the env's "
                          "configured wind (po4ncpa_agent.frozen_flow; beyond the paper)")
@@ -172,6 +176,10 @@ def build_parser() -> argparse.ArgumentParser:
     lt.add_argument("--twin-of", choices=TWIN_OF, default="prior",
                     help="what the twin check negates: the prior (the first design) or the last "
                          "state, then moved by the DM's known change (beyond the paper)")
+    lt.add_argument("--dither", type=float, default=None, metavar="D",
+                    help="the known dither, in action units (default: "
+                         "po4ncpa_agent.feedback.DEFAULTS of the model's focal plane, "
+                         "FORECAST_DEFAULTS with --forecast and the calibration model)")
     lt.add_argument("--dither-pattern", choices=DITHER_PATTERNS, default="alternating",
                     help="the known dither's signs: all modes -dither then +dither in turn (the "
                          "first design) or a seeded random sign per mode and frame (beyond the "
@@ -308,6 +316,7 @@ def cmd_train_latent(args: argparse.Namespace) -> int:
     import ncpa_gym  # noqa: F401  (registers the NCPA envs)
     import torch
 
+    from .feedback import FORECAST_DEFAULTS, calibration_model, focal_plane
     from .latent_policy import LatentPolicyAgent
 
     changes = {k[len("latent_"):]: v for k, v in vars(args).items()
@@ -323,8 +332,21 @@ def cmd_train_latent(args: argparse.Namespace) -> int:
         raise SystemExit(f"po4ncpa train-latent: {exc}")
     if args.threads is not None:
         torch.set_num_threads(args.threads)
+    # the calibration model with --forecast: the forecast's defaults where they differ (saved
+    # with the model and the controller, so a checkpoint keeps what it was trained with)
+    forecast_defaults = (FORECAST_DEFAULTS.get(focal_plane(env), {})
+                         if args.forecast and args.model == "calibration" else {})
+    extra_modes = forecast_defaults.get("extra_modes") if args.extra_modes is None else args.extra_modes
+    dither = forecast_defaults.get("dither") if args.dither is None else args.dither
     model = None
-    if args.model != "calibration":
+    if extra_modes is not None:
+        if args.model != "calibration":
+            raise SystemExit("po4ncpa train-latent: --extra-modes is for --model calibration (a "
+                             "checkpoint's model keeps the extra modes it was trained with)")
+        if extra_modes < 0:
+            raise SystemExit(f"po4ncpa train-latent: --extra-modes must be >= 0, got {extra_modes}")
+        model = calibration_model(env, extra_modes)
+    elif args.model != "calibration":
         if not Path(args.model).is_file():
             raise SystemExit(f"po4ncpa train-latent: --model {args.model}: no such file")
         from .agent import PO4NCPA
@@ -332,6 +354,8 @@ def cmd_train_latent(args: argparse.Namespace) -> int:
     controller_kwargs = {} if args.high_even_gain == 1.0 else {"high_even_gain": args.high_even_gain}
     if args.twin_of != "prior":
         controller_kwargs["twin_of"] = args.twin_of
+    if dither is not None:
+        controller_kwargs["dither"] = dither
     if args.dither_pattern != "alternating":
         controller_kwargs["dither_pattern"] = args.dither_pattern
     if args.relock_twin:  # without --acquisition the controller refuses it (a ValueError below)

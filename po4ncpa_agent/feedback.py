@@ -124,9 +124,9 @@ HIGH_EVEN_ORDER = 6
 r0 = 20 m the error of the even modes of radial orders 6 and 8 grew largest (seed 0, against the
 true residual)."""
 
-__all__ = ["ACQUIRE_STEPS", "ACQUISITIONS", "DEFAULTS", "HIGH_EVEN_ORDER", "TrackedStateFeedback",
-           "acquired_from_calibration", "calibration_model", "forecast_from_calibration",
-           "from_calibration", "with_calibration"]
+__all__ = ["ACQUIRE_STEPS", "ACQUISITIONS", "DEFAULTS", "FORECAST_DEFAULTS", "HIGH_EVEN_ORDER",
+           "TrackedStateFeedback", "acquired_from_calibration", "calibration_model", "focal_plane",
+           "forecast_from_calibration", "from_calibration", "with_calibration"]
 
 DEFAULTS = {
     "none": {"gain": 1.0, "dither": 0.06, "extra_modes": 100, "iterations": 6, "chord": False},
@@ -139,7 +139,8 @@ of a tracked fit (``chord``: the first Jacobian kept). Behind the perfect
 coronagraph (300 steps of dynamic PC, seed 0, mean light over steps 20..): gain 0.7 / 0.9 / 1.0
 at dither 0.1 gave 0.630 / 0.561 / 0.554 %, dither 0.05 / 0.07 / 0.08 at gain 1.0 (0.9 for
 0.05) 0.667 / 0.551 / 0.522 %; 100 extra modes the same light as 50 (0.523 against 0.551 % at
-dither 0.07, 0.631 against 0.630 % at gain 0.7) at 1.6-2 x the time. The true state in place of
+dither 0.07, 0.631 against 0.630 % at gain 0.7) at 1.6-2 x the time (without the forecast; with
+it 100 pay, ``FORECAST_DEFAULTS``). The true state in place of
 the estimate gives 0.175 % without dither (fitting + delay) and 0.253 % with 0.07: there the
 estimate's error, not the dither, is the larger cost. Behind the vector vortex (the METIS case,
 photon noise on; 300 steps of dynamic VVC, seed 0, with the frozen-flow forecast, 20 extra
@@ -154,6 +155,19 @@ there: x40.5 / x45.2 over 5000 steps of seeds 0 / 1). A full Jacobian
 per iteration costs 18 x the SI one there, so the fits keep their first (chord) for 3
 iterations: 0.22 s per step instead of 0.87 s for 6 full ones (0.099 % against 0.102 % over 60
 steps)."""
+
+FORECAST_DEFAULTS = {"perfect": {"dither": 0.05, "extra_modes": 100}}
+"""Where :func:`forecast_from_calibration` (the frozen-flow forecast) departs from ``DEFAULTS``.
+Behind the perfect coronagraph the estimate's error sat in the highest DM modes (radial orders
+8-10: an error as large as the residual itself with 50 extra modes) and in the extra modes (an
+error larger than the truth): the extra modes alias onto the DM's highest ones. Without a forecast 100
+extra modes changed nothing (0.523 against 0.551 %); with it, the aberration beyond the DM moves with
+the flow like the rest, and (300 steps of dynamic PC, seed 0, twin of the state, mean light
+over steps 20..; fitting + delay 0.210 %) 0 / 20 / 50 / 100 / 150 extra modes at dither 0.08
+gave 0.339 / 0.286 / 0.257 / 0.221 / 0.225 %, and with 100 a dither of 0.08 / 0.065 / 0.05
+0.221 / 0.212 / 0.196 %; over 1000 steps 0.222 % at 0.05 (fitting + delay 0.218 %; with 50
+extra modes at 0.08 0.257 %), the error 0.00044 / 0.00050 rad^2 even / odd. The true state at
+dither 0 / 0.05 leaves 0.108 / 0.148 % (1000 steps)."""
 
 
 class TrackedStateFeedback:
@@ -511,7 +525,9 @@ def from_calibration(env: Any, extra_modes: int | None = None, **kwargs: Any
 
 def forecast_from_calibration(env: Any, **kwargs: Any) -> TrackedStateFeedback:
     """:func:`from_calibration` with the frozen-flow forecast at the env's configured wind
-    (:func:`~.frozen_flow.env_wind`; beyond the paper): agent spec ``optics-feedback-forecast``."""
+    (:func:`~.frozen_flow.env_wind`; beyond the paper), ``FORECAST_DEFAULTS`` in place of
+    ``DEFAULTS`` where they differ: agent spec ``optics-feedback-forecast``."""
+    kwargs = {**FORECAST_DEFAULTS.get(focal_plane(env), {}), **kwargs}
     return from_calibration(env, forecast_wind=env_wind(env), **kwargs)
 
 
@@ -538,9 +554,14 @@ def with_calibration(kwargs: dict, env: Any) -> dict:
 def calibration_model(env: Any, extra_modes: int | None = None) -> OpticsDynamics:
     """``OpticsDynamics.from_env`` with ``extra_modes`` from ``DEFAULTS`` of the env's focal plane
     when None."""
+    if extra_modes is None:
+        extra_modes = DEFAULTS[focal_plane(env)]["extra_modes"]
+    return OpticsDynamics.from_env(env, extra_modes=extra_modes)
+
+
+def focal_plane(env: Any) -> str:
+    """The ``DEFAULTS`` key of an ncpa_gym env's focal plane."""
     core = getattr(env.unwrapped, "core", None)
     if core is None:
         raise ValueError("the optics model needs an ncpa_gym env (env.unwrapped.core)")
-    if extra_modes is None:
-        extra_modes = DEFAULTS[OpticsDynamics.FOCAL_PLANES[core.optics.focal_type]]["extra_modes"]
-    return OpticsDynamics.from_env(env, extra_modes=extra_modes)
+    return OpticsDynamics.FOCAL_PLANES[core.optics.focal_type]

@@ -11,7 +11,7 @@ import ncpa_gym  # noqa: F401
 from baselines.references import make_agent
 from benchmarks import state_fit_quality as sfq
 from benchmarks.agents import DATA_DIR, parse_agent_specs
-from po4ncpa_agent.feedback import TrackedStateFeedback
+from po4ncpa_agent.feedback import TrackedStateFeedback, forecast_from_calibration
 from po4ncpa_agent.optics_model import OpticsDynamics
 
 torch.set_num_threads(1)
@@ -193,6 +193,17 @@ def test_behind_the_vector_vortex_with_photon_noise_and_the_forecast():
     assert controller.model.coronagraph == "vortex" and len(controller._starts) == 4
     assert controller._dithered.sum() == 55 and controller.chord and controller.iterations == 3
     assert np.median(_closed_loop_light(controller, env, 30)[15:]) < 0.2 * 0.01
+
+
+def test_the_forecast_defaults_behind_the_perfect_coronagraph():
+    """``optics-feedback-forecast`` on dynamic PC takes ``FORECAST_DEFAULTS`` (100 extra modes,
+    dither 0.05; given keywords win) and closes the loop: after its probes the light is below
+    0.5 % (open loop about 2.7 %)."""
+    env = gym.make("NCPA-DynamicPC-v0", max_episode_steps=30)
+    controller = make_agent("optics-feedback-forecast", env)
+    assert controller.model.n_modal == 55 + 100 and controller.dither == 0.05
+    assert forecast_from_calibration(env, dither=0.08, extra_modes=4).dither == 0.08
+    assert np.median(_closed_loop_light(controller, env, 30)[15:]) < 0.005
 
 
 def test_the_tuning_benchmark_prints_a_row_per_setting(capsys):

@@ -126,19 +126,21 @@ def test_behind_the_vortex_the_checkpoint_stays_small_and_round_trips(tmp_path):
 
 def test_the_cli_the_spec_and_the_learning_curve(tmp_path):
     """``po4ncpa train-latent`` on static PC writes a checkpoint that the agent spec loads (with
-    ``--forecast``'s wind) and ``po4ncpa plot`` draws (its history has PO4NCPA's keys, the
-    coronagraphic light included)."""
+    ``--forecast``'s wind, ``--dither`` and the calibration model of ``--extra-modes``) and
+    ``po4ncpa plot`` draws (its history has PO4NCPA's keys, the coronagraphic light included)."""
     path = tmp_path / "cli.pt"
     assert po4ncpa_main(["train-latent", "--env", "NCPA-StaticPC-v0", "--env-kwargs",
                          '{"max_episode_steps": 8}', "--episodes", "1", "--hidden", "8",
                          "--policy-iterations", "1", "--checkpoint", str(path), "--no-progress",
-                         "--threads", "1", "--forecast"]) == 0
+                         "--threads", "1", "--forecast", "--extra-modes", "4",
+                         "--dither", "0.03"]) == 0
     assert parse_agent_specs(f"po4ncpa-latent:{path}") == [f"po4ncpalatent:{path}"]
     agent = make_agent(f"po4ncpalatent:{path}")
     assert isinstance(agent, LatentPolicyAgent) and agent.action_dim == 55
     assert agent.env_id == "NCPA-StaticPC-v0" and agent.image_shape == (33, 33)
     assert agent.figure_key == "coronagraphic_light_last"
     assert agent.controller.forecast_wind == (0.0, 0.0)  # --forecast: a static env's wind
+    assert agent.model.n_modal == 55 + 4 and agent.controller.dither == 0.03
     assert 0 < agent.history[0]["coronagraphic_light_last"] < 1
     assert po4ncpa_main(["plot", "--checkpoint", str(path), "--out", str(tmp_path / "c.png")]) == 0
     assert (tmp_path / "c.png").stat().st_size > 10_000
@@ -177,6 +179,12 @@ def test_bad_input_is_refused(env, model, tmp_path):
         LatentPolicyAgent.load(tmp_path / "x.pt")
     with pytest.raises(SystemExit, match="no such file"):
         po4ncpa_main(["train-latent", "--env", "NCPA-StaticSI-v0", "--model", str(tmp_path / "no.pt"),
+                      "--checkpoint", str(tmp_path / "y.pt")])
+    with pytest.raises(SystemExit, match="--extra-modes is for --model calibration"):
+        po4ncpa_main(["train-latent", "--env", "NCPA-StaticSI-v0", "--model", str(tmp_path / "x.pt"),
+                      "--extra-modes", "10", "--checkpoint", str(tmp_path / "y.pt")])
+    with pytest.raises(SystemExit, match="--extra-modes must be >= 0"):
+        po4ncpa_main(["train-latent", "--env", "NCPA-StaticSI-v0", "--extra-modes", "-1",
                       "--checkpoint", str(tmp_path / "y.pt")])
 
 
