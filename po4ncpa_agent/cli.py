@@ -173,9 +173,10 @@ def build_parser() -> argparse.ArgumentParser:
     lt.add_argument("--high-even-gain", type=float, default=1.0, metavar="GAIN",
                     help="a modal gain in [0, 1] on the command of the even modes of radial "
                          "order >= 6 (1: none, the first design; beyond the paper)")
-    lt.add_argument("--twin-of", choices=TWIN_OF, default="prior",
-                    help="what the twin check negates: the prior (the first design) or the last "
-                         "state, then moved by the DM's known change (beyond the paper)")
+    lt.add_argument("--twin-of", choices=TWIN_OF, default=None,
+                    help="what the twin check negates: the prior (the first design, the default "
+                         "but where FORECAST_DEFAULTS say otherwise) or the last state, then "
+                         "moved by the DM's known change (beyond the paper)")
     lt.add_argument("--dither", type=float, default=None, metavar="D",
                     help="the known dither, in action units (default: "
                          "po4ncpa_agent.feedback.DEFAULTS of the model's focal plane, "
@@ -352,8 +353,9 @@ def cmd_train_latent(args: argparse.Namespace) -> int:
         from .agent import PO4NCPA
         model = PO4NCPA.load(args.model, verbose=0).dynamics
     controller_kwargs = {} if args.high_even_gain == 1.0 else {"high_even_gain": args.high_even_gain}
-    if args.twin_of != "prior":
-        controller_kwargs["twin_of"] = args.twin_of
+    twin_of = forecast_defaults.get("twin_of", "prior") if args.twin_of is None else args.twin_of
+    if twin_of != "prior":
+        controller_kwargs["twin_of"] = twin_of
     if dither is not None:
         controller_kwargs["dither"] = dither
     if args.dither_pattern != "alternating":

@@ -156,7 +156,7 @@ per iteration costs 18 x the SI one there, so the fits keep their first (chord) 
 iterations: 0.22 s per step instead of 0.87 s for 6 full ones (0.099 % against 0.102 % over 60
 steps)."""
 
-FORECAST_DEFAULTS = {"perfect": {"dither": 0.05, "extra_modes": 100}}
+FORECAST_DEFAULTS = {"perfect": {"dither": 0.05, "extra_modes": 100, "twin_of": "state"}}
 """Where :func:`forecast_from_calibration` (the frozen-flow forecast) departs from ``DEFAULTS``.
 Behind the perfect coronagraph the estimate's error sat in the highest DM modes (radial orders
 8-10: an error as large as the residual itself with 50 extra modes) and in the extra modes (an
@@ -167,7 +167,9 @@ over steps 20..; fitting + delay 0.210 %) 0 / 20 / 50 / 100 / 150 extra modes at
 gave 0.339 / 0.286 / 0.257 / 0.221 / 0.225 %, and with 100 a dither of 0.08 / 0.065 / 0.05
 0.221 / 0.212 / 0.196 %; over 1000 steps 0.222 % at 0.05 (fitting + delay 0.218 %; with 50
 extra modes at 0.08 0.257 %), the error 0.00044 / 0.00050 rad^2 even / odd. The true state at
-dither 0 / 0.05 leaves 0.108 / 0.148 % (1000 steps)."""
+dither 0 / 0.05 leaves 0.108 / 0.148 % (1000 steps). All with the twin check of the last state,
+which these settings need: with the first design's (``twin_of="prior"``) the loop lost its lock
+after ~800 steps and stayed at ~20 % (5000 steps of seed 0: 17.1 %)."""
 
 
 class TrackedStateFeedback:

@@ -197,11 +197,12 @@ def test_behind_the_vector_vortex_with_photon_noise_and_the_forecast():
 
 def test_the_forecast_defaults_behind_the_perfect_coronagraph():
     """``optics-feedback-forecast`` on dynamic PC takes ``FORECAST_DEFAULTS`` (100 extra modes,
-    dither 0.05; given keywords win) and closes the loop: after its probes the light is below
+    dither 0.05, the twin of the last state; given keywords win) and closes the loop: after its probes the light is below
     0.5 % (open loop about 2.7 %)."""
     env = gym.make("NCPA-DynamicPC-v0", max_episode_steps=30)
     controller = make_agent("optics-feedback-forecast", env)
     assert controller.model.n_modal == 55 + 100 and controller.dither == 0.05
+    assert controller.twin_of == "state"
     assert forecast_from_calibration(env, dither=0.08, extra_modes=4).dither == 0.08
     assert np.median(_closed_loop_light(controller, env, 30)[15:]) < 0.005
 
