@@ -169,7 +169,9 @@ gave 0.339 / 0.286 / 0.257 / 0.221 / 0.225 %, and with 100 a dither of 0.08 / 0.
 extra modes at 0.08 0.257 %), the error 0.00044 / 0.00050 rad^2 even / odd. The true state at
 dither 0 / 0.05 leaves 0.108 / 0.148 % (1000 steps). All with the twin check of the last state,
 which these settings need: with the first design's (``twin_of="prior"``) the loop lost its lock
-after ~800 steps and stayed at ~20 % (5000 steps of seed 0: 17.1 %)."""
+after ~800 steps and stayed at ~20 % (5000 steps of seed 0: 17.1 %). Over 5000 steps of seeds 0 / 1
+(fitting + delay 0.217 / 0.221 %): this controller 0.264 / 0.270 %, the latent-state policy
+trained with these settings 0.236 / 0.231 % (``docs/reproduction.md``, section 4)."""
 
 
 class TrackedStateFeedback:
