@@ -5,6 +5,8 @@
     python benchmarks/agent_speed.py --checkpoint benchmarks/data/po4ncpa_static_si.pt
     python benchmarks/agent_speed.py --preset cpu-30min --set dyn_gate_channels=4
     python benchmarks/agent_speed.py --preset optics      # the optics-structured model
+    python benchmarks/agent_speed.py --controllers        # the tracked-state controllers
+    python benchmarks/agent_speed.py --controllers --compare-estimators --steps 200
 
 Prints one table:
 - policy inference latency at batch 1 (median over many calls), both the raw network and the
@@ -14,6 +16,15 @@ Prints one table:
 - one training episode of Algorithm 1 split into env (20 steps), dynamics and policy Adam steps
   (8 and 5 through H in [2, 7] imagined steps in the paper's configuration), averaged over
   ``--episodes``.
+
+With ``--controllers``, one table of the tracked-state controllers instead (each shipped
+latent-state policy, and the state feedback with the frozen-flow forecast on each dynamic env):
+the per-frame compute of ``predict`` (median and p99 over ``--steps`` frames after the first 20,
+one env, seed ``--seed``) and each stage's share of it (``TrackedStateFeedback.stage_seconds``:
+the tracked fit, the sign candidates' comparison, the forecast, the control law; "other" is the
+rest: the first fit after the probes, the probes and the bookkeeping). ``--compare-estimators``
+adds, for each controller, a row with the other estimator of ``feedback.ESTIMATORS`` and the
+ratio of the medians.
 """
 
 from __future__ import annotations
@@ -48,8 +59,19 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--calls", type=int, default=2000, help="policy calls for the latency")
     parser.add_argument("--device", default="cpu")
     parser.add_argument("--checkpoint", help="time this agent's networks instead of fresh ones")
+    parser.add_argument("--controllers", action="store_true",
+                        help="time the tracked-state controllers (one table) instead")
+    parser.add_argument("--steps", type=int, default=300, help="--controllers: frames per controller")
+    parser.add_argument("--seed", type=int, default=7, help="--controllers: the env's seed")
+    parser.add_argument("--compare-estimators", action="store_true",
+                        help="--controllers: also run each with the other estimator")
     add_config_arguments(parser)
     args = parser.parse_args(argv)
+    if args.controllers:
+        if args.steps < 40:
+            parser.error("--steps must be >= 40 (the first 20 frames are not timed)")
+        torch.set_num_threads(args.threads)
+        return controller_table(args.steps, args.seed, args.compare_estimators)
 
     import gymnasium as gym
     import ncpa_gym  # noqa: F401
@@ -133,6 +155,82 @@ def main(argv: list[str] | None = None) -> int:
     print(f"{'-' * width}  {'-' * 10}")
     for name, value in rows:
         print(f"{name:<{width}}  {value}")
+    return 0
+
+
+def _controllers() -> list[tuple[str, str, object]]:
+    """(label, env id, factory of the controller given the env) of every shipped latent-state
+    policy and of the state feedback with the forecast on each dynamic env."""
+    from pathlib import Path
+
+    from po4ncpa_agent.feedback import forecast_from_calibration
+    from po4ncpa_agent.latent_policy import LatentPolicyAgent
+
+    out = []
+    for env_id in ("NCPA-DynamicSI-v0", "NCPA-DynamicPC-v0", "NCPA-DynamicVVC-v0"):
+        out.append(("optics-feedback-forecast", env_id,
+                    lambda env, **kw: forecast_from_calibration(env, **kw)))
+    data = Path(__file__).resolve().parent / "data"
+    for path in sorted(data.glob("po4ncpa_latent*.pt")):
+        agent = LatentPolicyAgent.load(path)
+
+        def factory(env, agent=agent, **kw):
+            from po4ncpa_agent.latent_policy import LatentPolicyController
+
+            return LatentPolicyController(agent.model, agent.actor,
+                                          **{**agent.controller_kwargs, **kw})
+        out.append((path.stem, agent.env_id, factory))
+    return out
+
+
+def _time_controller(controller, env, steps: int, seed: int) -> tuple[np.ndarray, dict]:
+    """Seconds of each ``predict`` after the first 20 frames, and the stages' seconds over them."""
+    obs, _ = env.reset(seed=seed)
+    times = []
+    for t in range(steps):
+        if t == 20:
+            controller.stage_seconds = dict.fromkeys(controller.stage_seconds, 0.0)
+        t0 = time.perf_counter()
+        action, _ = controller.predict(obs)
+        times.append(time.perf_counter() - t0)
+        obs, _, terminated, truncated, _ = env.step(action)
+        if terminated or truncated:  # static envs: episodes of 20 steps from fresh screens
+            seed += 1
+            obs, _ = env.reset(seed=seed)
+    return np.array(times[20:]), dict(controller.stage_seconds)
+
+
+def controller_table(steps: int, seed: int, compare: bool) -> int:
+    """Print the per-frame compute of every tracked-state controller (module docstring)."""
+    import gymnasium as gym
+    import ncpa_gym  # noqa: F401
+
+    from po4ncpa_agent.feedback import ESTIMATORS, STAGES
+
+    print(f"Tracked-state controllers: predict per frame on {platform.processor() or platform.machine()},"
+          f" torch {torch.__version__}, {torch.get_num_threads()} thread(s); {steps - 20} frames "
+          f"after the first 20, seed {seed}")
+    head = (f"| controller | env | estimator | median ms | p99 ms | "
+            + " | ".join(STAGES) + " | other | x median |")
+    print(head)
+    print("|" + "---|" * (head.count("|") - 1))
+    for label, env_id, factory in _controllers():
+        # dynamic envs: one episode of all the frames; static ones: their 20-step episodes
+        env = gym.make(env_id, **({"max_episode_steps": steps} if "Dynamic" in env_id else {}))
+        own = factory(env)
+        variants = [own.estimator] + ([e for e in ESTIMATORS if e != own.estimator] if compare else [])
+        first = None
+        for estimator in variants:
+            controller = own if estimator == own.estimator else factory(env, estimator=estimator)
+            times, stages = _time_controller(controller, env, steps, seed)
+            total, median = times.sum(), 1e3 * float(np.median(times))
+            first = median if first is None else first
+            shares = [100 * stages[k] / total for k in STAGES]
+            cells = " | ".join(f"{x:.0f} %" for x in shares)
+            print(f"| {label} | {env_id} | {estimator} | {median:.1f} | "
+                  f"{1e3 * np.percentile(times, 99):.1f} | {cells} | {100 - sum(shares):.0f} % | "
+                  f"x{median / first:.2f} |", flush=True)
+        env.close()
     return 0
 
 

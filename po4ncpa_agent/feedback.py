@@ -96,6 +96,7 @@ with.
 
 from __future__ import annotations
 
+import time
 from pathlib import Path
 from typing import Any, Mapping
 
@@ -105,6 +106,21 @@ import torch
 from .config import ACQUISITIONS, DITHER_PATTERNS, RELOCK_FROM, TWIN_OF
 from .frozen_flow import FrozenFlowForecast, env_wind
 from .optics_model import OpticsDynamics
+from .tracking import LinearisedFit
+
+ESTIMATORS = ("gauss-newton", "linearised")
+"""How a tracked state is fitted each frame: ``"gauss-newton"`` fits every sign candidate with
+:meth:`OpticsDynamics.infer` (exact Jacobian at every iteration) and keeps the one whose images fit
+the last frames best; ``"linearised"`` (:class:`~.tracking.LinearisedFit`) keeps the candidate
+whose prior fits them best and fits only that one, with the focal field's derivative fixed at the
+unaberrated pupil."""
+
+LINEARISED_ITERATIONS = 3
+"""Iterations of a linearised tracked fit (``DEFAULTS``' ``iterations`` are Gauss-Newton's)."""
+
+STAGES = ("fit", "twin check", "forecast", "command")
+"""The stages of :attr:`TrackedStateFeedback.stage_seconds`: the tracked fit, the comparison of
+the sign candidates, the frozen-flow forecast, the control law (integrator or policy)."""
 
 ACQUIRE_STEPS = 20
 """``probe_steps`` of the factories with an acquisition: F&F's steps before the tracking starts.
@@ -129,13 +145,18 @@ __all__ = ["ACQUIRE_STEPS", "ACQUISITIONS", "DEFAULTS", "FORECAST_DEFAULTS", "HI
            "forecast_from_calibration", "from_calibration", "with_calibration"]
 
 DEFAULTS = {
-    "none": {"gain": 1.0, "dither": 0.06, "extra_modes": 100, "iterations": 6, "chord": False},
-    "perfect": {"gain": 1.0, "dither": 0.08, "extra_modes": 50, "iterations": 6, "chord": False},
-    "vortex": {"gain": 1.0, "dither": 0.05, "extra_modes": 50, "iterations": 3, "chord": True},
+    "none": {"gain": 1.0, "dither": 0.06, "extra_modes": 100, "estimator": "linearised",
+             "iterations": 6, "chord": False},
+    "perfect": {"gain": 1.0, "dither": 0.08, "extra_modes": 50, "estimator": "gauss-newton",
+                "iterations": 6, "chord": False},
+    "vortex": {"gain": 1.0, "dither": 0.05, "extra_modes": 50, "estimator": "gauss-newton",
+               "iterations": 3, "chord": True},
 }
 """Defaults per coronagraph of the model (``"none"``: standard imaging): the controller's gain
-and dither, the extra modes of :func:`from_calibration`'s model and the Gauss-Newton iterations
-of a tracked fit (``chord``: the first Jacobian kept). Behind the perfect
+and dither, the extra modes of :func:`from_calibration`'s model, the tracked fit's estimator
+(``ESTIMATORS``; on standard imaging the linearised fit of :mod:`.tracking`, with
+``LINEARISED_ITERATIONS``, measured there) and the Gauss-Newton iterations of a tracked fit
+(``chord``: the first Jacobian kept). Behind the perfect
 coronagraph (300 steps of dynamic PC, seed 0, mean light over steps 20..): gain 0.7 / 0.9 / 1.0
 at dither 0.1 gave 0.630 / 0.561 / 0.554 %, dither 0.05 / 0.07 / 0.08 at gain 1.0 (0.9 for
 0.05) 0.667 / 0.551 / 0.522 %; 100 extra modes the same light as 50 (0.523 against 0.551 % at
@@ -185,7 +206,13 @@ class TrackedStateFeedback:
         prior_weight: weight of the pull towards the previous state (``track_episode``'s).
         frames_per_fit: frames per tracked fit (the newest and its past).
         twin_frames: frames of the twin check (0: none).
-        iterations: Gauss-Newton iterations per tracked fit (None: ``DEFAULTS``).
+        iterations: iterations per tracked fit (None: ``DEFAULTS``).
+        estimator: how the tracked fit is solved, one of ``ESTIMATORS`` (None: ``DEFAULTS``,
+            ``"linearised"`` (beyond the first design, :class:`~.tracking.LinearisedFit`) on
+            standard imaging, ``"gauss-newton"`` behind the coronagraphs; ``"gauss-newton"``
+            with an acquisition, whose large aberrations the linearised fit does not follow:
+            at r0 = 20 m, tip/tilt kept, seed 0, 82.7 % mean Strehl over steps 25-60 against
+            more than 92 %).
         probe_steps: known random probes at an episode's start, before the first fit.
         probe_std: their standard deviation, in action units.
         dither: a known diversity added to every later command, in action units: +-dither on
@@ -252,14 +279,18 @@ class TrackedStateFeedback:
                  forecast_wind: tuple[float, float] | None = None, chord: bool | None = None,
                  acquisition: str | None = None, calibration: Any = None, relock: float = 2.0,
                  relock_from: str = "dm", high_even_gain: float = 1.0, twin_of: str = "prior",
-                 dither_pattern: str = "alternating", relock_twin: bool = False):
+                 dither_pattern: str = "alternating", relock_twin: bool = False,
+                 estimator: str | None = None):
         if not isinstance(model, OpticsDynamics) or model.zonal_iterations:
             raise ValueError("TrackedStateFeedback needs the modal optics model "
                              "(dynamics_model='optics', no zonal stage)")
         defaults = DEFAULTS[model.coronagraph]
         gain = defaults["gain"] if gain is None else gain
         dither = defaults["dither"] if dither is None else dither
-        iterations = defaults["iterations"] if iterations is None else iterations
+        if estimator is None:  # large aberrations (an acquisition's) need the exact Jacobian
+            estimator = "gauss-newton" if acquisition is not None else defaults["estimator"]
+        if iterations is None:
+            iterations = LINEARISED_ITERATIONS if estimator == "linearised" else defaults["iterations"]
         chord = defaults["chord"] if chord is None else chord
         if not 0 < gain <= 1:
             raise ValueError(f"gain must be in (0, 1], got {gain}")
@@ -277,6 +308,9 @@ class TrackedStateFeedback:
         if twin_of not in TWIN_OF:
             raise ValueError(f"twin_of must be one of {TWIN_OF}, got {twin_of!r}")
         self.twin_of = twin_of
+        if estimator not in ESTIMATORS:
+            raise ValueError(f"estimator must be one of {ESTIMATORS}, got {estimator!r}")
+        self.estimator = estimator
         if dither_pattern not in DITHER_PATTERNS:
             raise ValueError(f"dither_pattern must be one of {DITHER_PATTERNS}, got {dither_pattern!r}")
         self.dither_pattern = dither_pattern
@@ -338,6 +372,8 @@ class TrackedStateFeedback:
         self.forecast_wind = forecast_wind
         self._transition = (None if forecast_wind is None
                             else FrozenFlowForecast.for_model(model).transition(forecast_wind))
+        self._fit = LinearisedFit(model, self.iterations) if estimator == "linearised" else None
+        self.stage_seconds = dict.fromkeys(STAGES, 0.0)
         self._started = False
         self._state: torch.Tensor | None = None
         self.reset()
@@ -348,7 +384,10 @@ class TrackedStateFeedback:
         from .agent import PO4NCPA
 
         agent = PO4NCPA.load(path, verbose=0)
-        kwargs = with_calibration(kwargs, env)
+        # a PO4NCPA checkpoint's model has refined maps, whose twin is no sign map: there the
+        # linearised fit lost (60 steps of dynamic SI, po4ncpa_dynamic_si.pt: median Strehl
+        # 98.3 % against more than 99 % with Gauss-Newton)
+        kwargs = with_calibration({"estimator": "gauss-newton", **kwargs}, env)
         out = cls(agent.dynamics, **kwargs)
         out.env_id, out.image_shape = agent.env_id, getattr(agent, "image_shape", None)
         return out
@@ -409,7 +448,12 @@ class TrackedStateFeedback:
         elif self._state is None:
             action = self.probe_std * torch.randn(self.action_dim, generator=self._probes)
         else:
-            action = self._modal_gain * self._command(self.command_state, self._position)
+            t0 = time.perf_counter()
+            command_state = self.command_state
+            t1 = time.perf_counter()
+            action = self._modal_gain * self._command(command_state, self._position)
+            self.stage_seconds["forecast"] += t1 - t0
+            self.stage_seconds["command"] += time.perf_counter() - t1
             action = action + self.dither * self._dither_signs() * self._dithered
         action = action.clamp(-1.0, 1.0)
         self._position = (self._position + action).clamp(-1.0, 1.0)  # the env's DM clip
@@ -491,6 +535,7 @@ class TrackedStateFeedback:
         elif self._state is None:  # the first fit: every frame since the episode's start
             self._state = model.infer(frames[None], rel[None])[0]
             return
+        t0 = time.perf_counter()
         drift = self._drift(positions[-2])
         moved = model.pad(positions[-1] - positions[-2], model.n_modal)
         # frame j sits at the known DM offset, less the aberration's forecast drift since then
@@ -504,19 +549,35 @@ class TrackedStateFeedback:
         else:  # the sign candidates of the last estimate, each moved by the known DM change
             priors = [s + moved + self._drift(positions[-2], s)
                       for s in (self._state @ m.T for m in starts)]
+        t1 = time.perf_counter()
+        self.stage_seconds["forecast"] += t1 - t0
+        k = len(frames) - min(self.twin_frames, len(frames))
+        if self._fit is not None:
+            fit = self._fit.fit(frames[first:], offsets[first:], torch.stack(priors),
+                                self.prior_weight, torch.stack(starts))
+            t2 = time.perf_counter()
+            self.stage_seconds["fit"] += t2 - t1
+            if len(fit) > 1:
+                seen = self._fit.render(fit[:, None] + offsets[None, k:])
+                cost = ((seen - frames[k:].flatten(1)) ** 2).sum(dim=(1, 2))
+                fit = fit[int(cost.argmin())][None]
+            self._state = fit[0]
+            self.stage_seconds["twin check"] += time.perf_counter() - t2
+            return
         fit = [model.infer(frames[None, first:], offsets[None, first:],
                            iterations=self.iterations, twin_restart=False,
                            prior=prior[None], prior_weight=self.prior_weight,
                            chord=self.chord)[0]
                for prior in priors]
+        t2 = time.perf_counter()
+        self.stage_seconds["fit"] += t2 - t1
         if len(fit) == 1:
             self._state = fit[0]
         else:
-            k = len(frames) - min(self.twin_frames, len(frames))
             cost = torch.stack([((model.render(z[None] + offsets[k:]) - frames[k:]) ** 2).sum()
                                 for z in fit])
             self._state = fit[int(cost.argmin())]
-
+        self.stage_seconds["twin check"] += time.perf_counter() - t2
 
 def from_calibration(env: Any, extra_modes: int | None = None, **kwargs: Any
                      ) -> TrackedStateFeedback:

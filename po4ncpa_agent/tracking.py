@@ -1,0 +1,150 @@
+"""Beyond the paper: a real-time fit of the tracked optics-model state on standard imaging.
+
+:meth:`OpticsDynamics.infer` fits a state by damped Gauss-Newton with the exact Jacobian of the
+images, rebuilt at every iteration: one focal transform per mode and frame (155 modes and two
+frames: ~25 ms on one core of the 2-core reference machine), six iterations per fit and one fit
+per sign candidate, 150-400 ms per frame. :class:`LinearisedFit` keeps the images exact and
+approximates only the curvature and the derivative:
+
+- every trial's images, residual and cost are the model's own (the full non-linear image);
+- the image's Jacobian ``2 Re(conj(F) dF/dz) / peak`` takes the exact focal field ``F`` of the
+  iterate and the focal field's derivative ``dF/dz`` fixed at the unaberrated pupil (computed
+  once): its relative error is first order in the residual phase, and a gradient costs two
+  products with fixed matrices;
+- the curvature ``J^T W J`` is built once per frame, from the newest frame at the first
+  candidate's prior (times the number of frames), and serves every iteration and every sign
+  candidate (the twin of a state has the same image, so its curvature is the twin map's
+  congruence of the first one's: for the Zernike twin of a symmetric pupil, a sign map, one
+  Cholesky factor serves all);
+- a heavy Levenberg damping (``damping`` times the mean curvature) keeps the steps short;
+  trials that raise the exact cost are refused.
+
+The sign candidates are all fitted, in one batch, and compared as before by their fit of the last
+frames (``TrackedStateFeedback``, ``estimator="linearised"``, the default on standard imaging).
+
+Measured (300 steps of dynamic SI, seed 7, mean Strehl over steps 20..; one thread, the machine
+shared): the shipped latent-state policy 99.54 % against 99.51 % with Gauss-Newton, the state
+feedback 99.54 % against 99.50 %; over 5000 steps of the held-out seeds, see
+``docs/research_notes.md``. A damping of 0.01 / 0.1 / 1 gave the policy 92.1 / 99.09 / 99.54 %;
+comparing the candidates' priors instead of their fits lost the lock (81 %). Behind the perfect
+coronagraph, where the image is second order in the phase and its curvature moves with the state,
+the same fit lost the lock (7-11 % coronagraphic light against 0.21 %), and a curvature rebuilt
+at every iteration per candidate gave 0.48 % for half Gauss-Newton's time: the coronagraphs keep
+:meth:`OpticsDynamics.infer`.
+"""
+
+from __future__ import annotations
+
+import torch
+
+from .optics_model import OpticsDynamics, cube_root
+
+__all__ = ["LinearisedFit"]
+
+
+class LinearisedFit:
+    """Damped Gauss-Newton fit of an optics model's modal state to a few frames, with the focal
+    field's derivative fixed at the unaberrated pupil and one curvature per frame.
+
+    Args:
+        model: the modal optics model (no zonal stage); its parameters are read once, so build a
+            new fit after changing them.
+        iterations: iterations per fit.
+        damping: the steps' Levenberg damping, relative to the mean curvature.
+    """
+
+    def __init__(self, model: OpticsDynamics, iterations: int, damping: float = 1.0):
+        if iterations < 1:
+            raise ValueError(f"iterations must be >= 1, got {iterations}")
+        if not damping >= 0:
+            raise ValueError(f"damping must be >= 0, got {damping}")
+        self.model, self.iterations, self.damping = model, int(iterations), float(damping)
+        with torch.no_grad():
+            p, n = model.n_modal, model.amplitude.shape[-1]
+            self.maps = torch.cat([model.command_maps, model.extra_maps]).reshape(p, n * n).clone()
+            self.ideal = model._ideal()
+            field = model.amplitude.to(torch.complex64)
+            d_field = 1j * field * self.maps.reshape(p, n, n)  # (P, n, n)
+            d_focal = model._channels(d_field, self.ideal[0])  # (P, C, m, m)
+            self.channels = d_focal.shape[1]
+            # dF/dz as real and imaginary parts (C, m*m, P), and the image Jacobian's factor
+            d_focal = d_focal.flatten(2).permute(1, 2, 0)
+            self.d_real, self.d_imag = d_focal.real.contiguous(), d_focal.imag.contiguous()
+            self.scale = 2.0 / (float(self.ideal[1]) * self.channels)
+
+    @torch.no_grad()
+    def fields(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """Focal fields (..., C * m * m) and images (..., m * m) of modal states x (..., P)."""
+        model, n = self.model, self.model.amplitude.shape[-1]
+        phase = (x @ self.maps).unflatten(-1, (n, n))
+        field = torch.polar(model.amplitude.expand_as(phase), phase)
+        focal = model._channels(field, self.ideal[0])  # (..., C, m, m)
+        image = model._intensity(focal, self.ideal[1])
+        return focal.flatten(-3), image.flatten(-2)
+
+    @torch.no_grad()
+    def render(self, x: torch.Tensor) -> torch.Tensor:
+        """Observations ``cbrt(image - ideal image)`` (..., m * m) of modal states x (..., P), as
+        :meth:`OpticsDynamics.render`."""
+        return cube_root(self.fields(x)[1] - self.ideal[2].flatten())
+
+    @torch.no_grad()
+    def fit(self, frames: torch.Tensor, offsets: torch.Tensor, priors: torch.Tensor,
+            prior_weight: float, starts: torch.Tensor) -> torch.Tensor:
+        """States (B, P) of the newest of ``frames`` (J, m, m), one per prior of ``priors`` (B, P)
+        (the sign candidates: ``priors[c]`` is the last estimate mapped by ``starts[c]`` (B, P, P)
+        and moved), frame j being the image of ``z + offsets[j]`` (``offsets`` (J, P)). Each fit
+        starts from its prior and is pulled towards it by ``prior_weight * c * |z - prior|^2``
+        (c the mean curvature). The curvature is built once, at the first prior, and mapped to the
+        other candidates by their ``starts`` (the twin of a state has the same image, so its
+        curvature is the twin map's congruence of it)."""
+        model = self.model
+        target = (frames ** 3 + self.ideal[2]).flatten(1)  # (J, m*m)
+        weight = (target.clamp_min(0) + model.floor).rsqrt()
+        w2 = weight ** 2
+        shape = (self.channels, target.shape[1])
+
+        def evaluate(z):
+            """Focal fields (B, J, C, m*m), residuals (B, J, m*m) and fit costs (B,) of z."""
+            focal, image = self.fields(z[:, None] + offsets)
+            residual = image - target
+            return focal.unflatten(-1, shape), residual, (residual ** 2 * w2).sum(dim=(1, 2))
+
+        z = priors.clone()
+        focal, residual, current = evaluate(z)
+        # the image's Jacobian 2 Re(conj(F) dF/dz) / (peak C) of the newest frame at the first
+        # prior, weighted; the curvature of all the frames is its own times their number
+        newest = focal[0, -1]
+        jac = newest.real[..., None] * self.d_real + newest.imag[..., None] * self.d_imag
+        jac = jac.sum(0) * (self.scale * weight[-1, :, None])
+        jtj = (jac.T @ jac) * len(frames)
+        scale = jtj.diagonal().mean().clamp_min(1e-12)
+        pull = prior_weight * scale
+        eye = torch.eye(z.shape[1], dtype=z.dtype)
+        shift = ((self.damping + model.ridge) * scale + pull) * eye
+        signs = starts.diagonal(dim1=1, dim2=2)
+        if (starts - torch.diag_embed(signs)).abs().max() < 1e-6:  # sign maps: S (H + mu) S
+            factor = torch.linalg.cholesky(jtj + shift)
+
+            def solve(v):
+                return signs * torch.cholesky_solve((signs * v)[..., None], factor)[..., 0]
+        else:
+            factor = torch.linalg.cholesky(starts @ jtj @ starts.transpose(1, 2) + shift)
+
+            def solve(v):
+                return torch.cholesky_solve(v[..., None], factor)[..., 0]
+        for _ in range(self.iterations):
+            g = focal.conj() * (w2 * residual)[:, :, None]  # (B, J, C, m*m)
+            g = g.sum(1)
+            grad = (g.real.flatten(1) @ self.d_real.flatten(0, 1) + (-g.imag).flatten(1)
+                    @ self.d_imag.flatten(0, 1)) * self.scale
+            grad = grad + pull * (z - priors) + model.ridge * scale * z
+            trial = z + solve(-grad)
+            t_focal, t_residual, t_fit = evaluate(trial)
+            new = t_fit + pull * ((trial - priors) ** 2).sum(dim=1)
+            better = new <= current
+            z = torch.where(better[:, None], trial, z)
+            focal = torch.where(better[:, None, None, None], t_focal, focal)
+            residual = torch.where(better[:, None, None], t_residual, residual)
+            current = torch.where(better, new, current)
+        return z

@@ -1,0 +1,142 @@
+"""po4ncpa_agent.tracking: the linearised tracked fit, against the model's own images and its
+exact Gauss-Newton fit, and in closed loop on the real env."""
+
+from __future__ import annotations
+
+import gymnasium as gym
+import numpy as np
+import pytest
+import torch
+
+import ncpa_gym  # noqa: F401
+from po4ncpa_agent.feedback import (DEFAULTS, ESTIMATORS, STAGES, acquired_from_calibration,
+                                   forecast_from_calibration)
+from po4ncpa_agent.optics_model import OpticsDynamics
+from po4ncpa_agent.tracking import LinearisedFit
+
+torch.set_num_threads(1)
+
+
+@pytest.fixture(scope="module")
+def model():
+    """Standard imaging, the focal plane whose controllers use the linearised fit."""
+    model = OpticsDynamics.from_env(gym.make("NCPA-DynamicSI-v0"), extra_modes=20).eval()
+    for p in model.parameters():
+        p.requires_grad_(False)
+    return model
+
+
+def _case(model, seed=0):
+    """Two frames of a known state z (the older one at a known DM offset), and a prior near z."""
+    g = torch.Generator().manual_seed(seed)
+    p, k = model.n_modal, model.n_commands
+    z = 0.05 * torch.randn(p, generator=g)
+    offsets = torch.zeros(2, p)
+    offsets[0, :k] = 0.08 * torch.randn(k, generator=g)
+    with torch.no_grad():
+        frames = model.render(z[None] + offsets)
+    prior = z + 0.02 * torch.randn(p, generator=g)
+    return z, frames, offsets, prior
+
+
+def test_the_images_are_the_models_own(model):
+    z, frames, offsets, _ = _case(model)
+    fit = LinearisedFit(model, 3)
+    rendered = fit.render(z[None] + offsets).reshape(frames.shape)
+    assert torch.allclose(rendered, frames, atol=1e-5)
+
+
+@pytest.mark.parametrize("env_id", ["NCPA-DynamicSI-v0", "NCPA-DynamicPC-v0"])
+def test_the_jacobians_error_is_first_order_in_the_phase(env_id):
+    """The image Jacobian from the field derivative at zero phase against the model's exact one
+    (``OpticsDynamics._jacobian``): equal at zero phase, and a relative error that doubles with
+    the phase (behind the perfect coronagraph the Jacobian itself is first order in it)."""
+    model = OpticsDynamics.from_env(gym.make(env_id), extra_modes=20).eval()
+    fit = LinearisedFit(model, 3)
+    direction = torch.randn(1, 1, model.n_modal, generator=torch.Generator().manual_seed(1))
+    errors = []
+    for amplitude in (0.0, 0.002, 0.004):
+        x = amplitude * direction
+        _, exact = model._jacobian(x, model._ideal())
+        focal, _ = fit.fields(x[0])
+        focal = focal.unflatten(-1, (fit.channels, -1))
+        approx = ((focal.real[..., None] * fit.d_real + focal.imag[..., None] * fit.d_imag)
+                  .sum(1) * fit.scale)
+        error = (approx - exact[0]).abs().max() / exact.abs().max().clamp_min(1e-12)
+        errors.append(float(error.detach()))
+    assert errors[0] < 1e-4
+    assert 1.6 < errors[2] / errors[1] < 2.4, errors
+
+
+def test_the_fit_lowers_the_cost_towards_the_exact_fit(model):
+    """From a prior off the truth, the fit's images match the frames better than the prior's, and
+    the state lands nearer the exact Gauss-Newton fit than the prior is."""
+    z, frames, offsets, prior = _case(model)
+    fit = LinearisedFit(model, 6)
+    eye = torch.eye(model.n_modal)[None]
+    state = fit.fit(frames, offsets, prior[None], 0.003, eye)[0]
+    exact = model.infer(frames[None], offsets[None], iterations=6, twin_restart=False,
+                        prior=prior[None], prior_weight=0.003)[0]
+
+    def cost(x):
+        return float(((model.render(x[None] + offsets) - frames) ** 2).sum())
+
+    assert cost(state) < 0.5 * cost(prior)
+    assert (state - exact).norm() < 0.75 * (prior - exact).norm()
+
+
+def test_sign_candidates_share_the_curvature(model):
+    """The twin's sign map takes the one-factor path, a general map the congruence of the first
+    candidate's curvature, with the same result; the twin candidate fits the frames worse."""
+    z, frames, offsets, prior = _case(model)
+    fit = LinearisedFit(model, 3)
+    twin = model.twin_matrix()
+    starts = torch.stack([torch.eye(model.n_modal), twin])
+    priors = torch.stack([prior, prior @ twin.T])
+    both = fit.fit(frames, offsets, priors, 0.003, starts)
+    seen = fit.render(both[:, None] + offsets)
+    cost = ((seen - frames.flatten(1)) ** 2).sum(dim=(1, 2))
+    assert cost[0] < cost[1]
+    general = starts.clone()
+    general[1, 0, 1] = 1e-3  # no longer a sign map
+    other = fit.fit(frames, offsets, priors, 0.003, general)
+    assert torch.allclose(other[0], both[0], atol=1e-4)
+
+
+def test_bad_input_is_refused():
+    model = OpticsDynamics.from_env(gym.make("NCPA-DynamicSI-v0"), extra_modes=0)
+    with pytest.raises(ValueError, match="iterations"):
+        LinearisedFit(model, 0)
+    with pytest.raises(ValueError, match="damping"):
+        LinearisedFit(model, 3, damping=-1.0)
+    env = gym.make("NCPA-DynamicSI-v0")
+    with pytest.raises(ValueError, match="estimator must be one of"):
+        forecast_from_calibration(env, estimator="newton")
+
+
+def test_the_estimator_follows_the_focal_plane():
+    assert DEFAULTS["none"]["estimator"] == "linearised"
+    assert DEFAULTS["perfect"]["estimator"] == DEFAULTS["vortex"]["estimator"] == "gauss-newton"
+    assert set(ESTIMATORS) == {"gauss-newton", "linearised"}
+    controller = forecast_from_calibration(gym.make("NCPA-DynamicSI-v0"))
+    assert controller.estimator == "linearised" and controller.iterations == 3
+    acquired = acquired_from_calibration(gym.make("NCPA-DynamicSI-v0"), extra_modes=0)
+    assert acquired.estimator == "gauss-newton" and acquired.iterations == 6
+
+
+def test_closes_the_loop_in_real_time_steps_on_dynamic_si():
+    """The state feedback with the forecast and the linearised fit keeps dynamic SI's Strehl up,
+    and books its time in the stages."""
+    steps = 80
+    env = gym.make("NCPA-DynamicSI-v0", max_episode_steps=steps)
+    controller = forecast_from_calibration(env)
+    obs, info = env.reset(seed=3)
+    strehl = []
+    for _ in range(steps):
+        action, _ = controller.predict(obs)
+        obs, _, _, _, info = env.step(action)
+        strehl.append(info["strehl"])
+    strehl = np.array(strehl)
+    assert np.median(strehl[20:]) > 0.99 and strehl[20:].mean() > 0.985
+    assert set(controller.stage_seconds) == set(STAGES)
+    assert controller.stage_seconds["fit"] > 0 and controller.stage_seconds["twin check"] > 0
