@@ -23,8 +23,8 @@ the per-frame compute of ``predict`` (median and p99 over ``--steps`` frames aft
 one env, seed ``--seed``) and each stage's share of it (``TrackedStateFeedback.stage_seconds``:
 the tracked fit, the sign candidates' comparison, the forecast, the control law; "other" is the
 rest: the first fit after the probes, the probes and the bookkeeping). ``--compare-estimators``
-adds, for each controller, a row with the other estimator of ``feedback.ESTIMATORS`` and the
-ratio of the medians.
+adds, for each controller on the linearised fit, a row with the exact Gauss-Newton fit it
+replaces and the ratio of the medians.
 """
 
 from __future__ import annotations
@@ -64,7 +64,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--steps", type=int, default=300, help="--controllers: frames per controller")
     parser.add_argument("--seed", type=int, default=7, help="--controllers: the env's seed")
     parser.add_argument("--compare-estimators", action="store_true",
-                        help="--controllers: also run each with the other estimator")
+                        help="--controllers: also run those on the linearised fit with Gauss-Newton")
     add_config_arguments(parser)
     args = parser.parse_args(argv)
     if args.controllers:
@@ -205,7 +205,7 @@ def controller_table(steps: int, seed: int, compare: bool) -> int:
     import gymnasium as gym
     import ncpa_gym  # noqa: F401
 
-    from po4ncpa_agent.feedback import ESTIMATORS, STAGES
+    from po4ncpa_agent.feedback import STAGES
 
     print(f"Tracked-state controllers: predict per frame on {platform.processor() or platform.machine()},"
           f" torch {torch.__version__}, {torch.get_num_threads()} thread(s); {steps - 20} frames "
@@ -218,7 +218,8 @@ def controller_table(steps: int, seed: int, compare: bool) -> int:
         # dynamic envs: one episode of all the frames; static ones: their 20-step episodes
         env = gym.make(env_id, **({"max_episode_steps": steps} if "Dynamic" in env_id else {}))
         own = factory(env)
-        variants = [own.estimator] + ([e for e in ESTIMATORS if e != own.estimator] if compare else [])
+        variants = [own.estimator] + (["gauss-newton"] if compare and own.estimator != "gauss-newton"
+                                      else [])
         first = None
         for estimator in variants:
             controller = own if estimator == own.estimator else factory(env, estimator=estimator)

@@ -115,6 +115,20 @@ the last frames best; ``"linearised"`` (:class:`~.tracking.LinearisedFit`) keeps
 whose prior fits them best and fits only that one, with the focal field's derivative fixed at the
 unaberrated pupil."""
 
+def default_estimator(coronagraph: str, forecast: bool, acquisition: bool) -> str:
+    """The tracked fit of a controller: ``"linearised"`` (:class:`~.tracking.LinearisedFit`,
+    beyond the first design) on standard imaging with the frozen-flow forecast and no
+    acquisition, ``"gauss-newton"`` everywhere else, where the linearised fit was measured to
+    lose: behind the perfect coronagraph (7-11 % coronagraphic light over 300 steps against
+    0.21 %, ``docs/research_notes.md``), with an acquisition's large aberrations (r0 = 20 m,
+    tip/tilt kept, seed 0: 82.7 % mean Strehl over steps 25-60 against more than 92 %) and
+    without the forecast, whose priors lag the moving screen (the shipped latent-state policy
+    ``po4ncpa_latent_dynamic_si.pt``, 5000 steps of seed 100: 97.37 % against 99.21 %)."""
+    if coronagraph not in DEFAULTS:
+        raise ValueError(f"coronagraph must be one of {sorted(DEFAULTS)}, got {coronagraph!r}")
+    return "linearised" if coronagraph == "none" and forecast and not acquisition else "gauss-newton"
+
+
 LINEARISED_ITERATIONS = 3
 """Iterations of a linearised tracked fit (``DEFAULTS``' ``iterations`` are Gauss-Newton's)."""
 
@@ -140,23 +154,20 @@ HIGH_EVEN_ORDER = 6
 r0 = 20 m the error of the even modes of radial orders 6 and 8 grew largest (seed 0, against the
 true residual)."""
 
-__all__ = ["ACQUIRE_STEPS", "ACQUISITIONS", "DEFAULTS", "FORECAST_DEFAULTS", "HIGH_EVEN_ORDER",
-           "TrackedStateFeedback", "acquired_from_calibration", "calibration_model", "focal_plane",
-           "forecast_from_calibration", "from_calibration", "with_calibration"]
+__all__ = ["ACQUIRE_STEPS", "ACQUISITIONS", "DEFAULTS", "ESTIMATORS", "FORECAST_DEFAULTS",
+           "HIGH_EVEN_ORDER", "STAGES", "TrackedStateFeedback", "acquired_from_calibration",
+           "calibration_model", "default_estimator", "focal_plane", "forecast_from_calibration",
+           "from_calibration", "with_calibration"]
 
 DEFAULTS = {
-    "none": {"gain": 1.0, "dither": 0.06, "extra_modes": 100, "estimator": "linearised",
-             "iterations": 6, "chord": False},
-    "perfect": {"gain": 1.0, "dither": 0.08, "extra_modes": 50, "estimator": "gauss-newton",
-                "iterations": 6, "chord": False},
-    "vortex": {"gain": 1.0, "dither": 0.05, "extra_modes": 50, "estimator": "gauss-newton",
-               "iterations": 3, "chord": True},
+    "none": {"gain": 1.0, "dither": 0.06, "extra_modes": 100, "iterations": 6, "chord": False},
+    "perfect": {"gain": 1.0, "dither": 0.08, "extra_modes": 50, "iterations": 6, "chord": False},
+    "vortex": {"gain": 1.0, "dither": 0.05, "extra_modes": 50, "iterations": 3, "chord": True},
 }
 """Defaults per coronagraph of the model (``"none"``: standard imaging): the controller's gain
-and dither, the extra modes of :func:`from_calibration`'s model, the tracked fit's estimator
-(``ESTIMATORS``; on standard imaging the linearised fit of :mod:`.tracking`, with
-``LINEARISED_ITERATIONS``, measured there) and the Gauss-Newton iterations of a tracked fit
-(``chord``: the first Jacobian kept). Behind the perfect
+and dither, the extra modes of :func:`from_calibration`'s model and the Gauss-Newton iterations
+of a tracked fit (``chord``: the first Jacobian kept; :func:`default_estimator` says where the
+linearised fit replaces Gauss-Newton). Behind the perfect
 coronagraph (300 steps of dynamic PC, seed 0, mean light over steps 20..): gain 0.7 / 0.9 / 1.0
 at dither 0.1 gave 0.630 / 0.561 / 0.554 %, dither 0.05 / 0.07 / 0.08 at gain 1.0 (0.9 for
 0.05) 0.667 / 0.551 / 0.522 %; 100 extra modes the same light as 50 (0.523 against 0.551 % at
@@ -207,12 +218,8 @@ class TrackedStateFeedback:
         frames_per_fit: frames per tracked fit (the newest and its past).
         twin_frames: frames of the twin check (0: none).
         iterations: iterations per tracked fit (None: ``DEFAULTS``).
-        estimator: how the tracked fit is solved, one of ``ESTIMATORS`` (None: ``DEFAULTS``,
-            ``"linearised"`` (beyond the first design, :class:`~.tracking.LinearisedFit`) on
-            standard imaging, ``"gauss-newton"`` behind the coronagraphs; ``"gauss-newton"``
-            with an acquisition, whose large aberrations the linearised fit does not follow:
-            at r0 = 20 m, tip/tilt kept, seed 0, 82.7 % mean Strehl over steps 25-60 against
-            more than 92 %).
+        estimator: how the tracked fit is solved, one of ``ESTIMATORS`` (None:
+            :func:`default_estimator`).
         probe_steps: known random probes at an episode's start, before the first fit.
         probe_std: their standard deviation, in action units.
         dither: a known diversity added to every later command, in action units: +-dither on
@@ -287,8 +294,9 @@ class TrackedStateFeedback:
         defaults = DEFAULTS[model.coronagraph]
         gain = defaults["gain"] if gain is None else gain
         dither = defaults["dither"] if dither is None else dither
-        if estimator is None:  # large aberrations (an acquisition's) need the exact Jacobian
-            estimator = "gauss-newton" if acquisition is not None else defaults["estimator"]
+        if estimator is None:
+            estimator = default_estimator(model.coronagraph, forecast_wind is not None,
+                                          acquisition is not None)
         if iterations is None:
             iterations = LINEARISED_ITERATIONS if estimator == "linearised" else defaults["iterations"]
         chord = defaults["chord"] if chord is None else chord

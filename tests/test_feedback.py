@@ -263,11 +263,10 @@ def test_the_true_state_leaves_no_estimate_error_and_does_better(capsys):
 
 
 def test_defaults_follow_the_focal_plane():
-    """``DEFAULTS``: SI gain 1.0, dither 0.06, 100 extra calibration modes, the linearised fit
-    (3 iterations; 6 full Gauss-Newton ones when chosen); the perfect coronagraph gain 1.0,
-    dither 0.08, 50, 6 full Gauss-Newton iterations; the vortex 50 extra modes, dither 0.05 and
-    3 chord iterations; with an acquisition, Gauss-Newton on SI too; a non-NCPA env is refused
-    by name."""
+    """``DEFAULTS``: SI gain 1.0, dither 0.06, 100 extra calibration modes; the perfect
+    coronagraph gain 1.0, dither 0.08, 50; both 6 full Gauss-Newton iterations (the linearised
+    fit's 3 with the forecast on SI); the vortex 50 extra modes, dither 0.05 and 3 chord
+    iterations; a non-NCPA env is refused by name."""
     from po4ncpa_agent.feedback import DEFAULTS, from_calibration
 
     si = from_calibration(gym.make("NCPA-DynamicSI-v0"))
@@ -275,10 +274,9 @@ def test_defaults_follow_the_focal_plane():
     assert (si.gain, si.dither, si.model.n_extra) == (1.0, 0.06, 100) and si.state is None
     assert (pc.gain, pc.dither, pc.model.n_extra) == (1.0, 0.08, 50)
     assert DEFAULTS["none"]["gain"] == si.gain and DEFAULTS["perfect"]["dither"] == pc.dither
-    assert (si.estimator, si.iterations, pc.estimator, pc.iterations, pc.chord) == (
-        "linearised", 3, "gauss-newton", 6, False)
-    exact = from_calibration(gym.make("NCPA-DynamicSI-v0"), estimator="gauss-newton")
-    assert (exact.iterations, exact.chord) == (6, False)
+    assert (si.iterations, si.chord, pc.iterations, pc.chord) == (6, False, 6, False)
+    forecast = forecast_from_calibration(gym.make("NCPA-DynamicSI-v0"))
+    assert (forecast.estimator, forecast.iterations) == ("linearised", 3)
     vvc = from_calibration(gym.make("NCPA-DynamicVVC-v0"))
     assert (vvc.gain, vvc.dither, vvc.model.n_extra) == (1.0, 0.05, 50)
     assert (vvc.iterations, vvc.chord) == (3, True)

@@ -9,8 +9,8 @@ import pytest
 import torch
 
 import ncpa_gym  # noqa: F401
-from po4ncpa_agent.feedback import (DEFAULTS, ESTIMATORS, STAGES, acquired_from_calibration,
-                                   forecast_from_calibration)
+from po4ncpa_agent.feedback import (ESTIMATORS, STAGES, acquired_from_calibration,
+                                   default_estimator, forecast_from_calibration, from_calibration)
 from po4ncpa_agent.optics_model import OpticsDynamics
 from po4ncpa_agent.tracking import LinearisedFit
 
@@ -114,10 +114,16 @@ def test_bad_input_is_refused():
         forecast_from_calibration(env, estimator="newton")
 
 
-def test_the_estimator_follows_the_focal_plane():
-    assert DEFAULTS["none"]["estimator"] == "linearised"
-    assert DEFAULTS["perfect"]["estimator"] == DEFAULTS["vortex"]["estimator"] == "gauss-newton"
+def test_the_estimator_is_linearised_only_where_it_was_measured_to_hold():
+    """Standard imaging with the forecast and no acquisition; never behind a coronagraph."""
     assert set(ESTIMATORS) == {"gauss-newton", "linearised"}
+    assert default_estimator("none", forecast=True, acquisition=False) == "linearised"
+    for args in (("none", False, False), ("none", True, True), ("perfect", True, False),
+                 ("vortex", True, False)):
+        assert default_estimator(*args) == "gauss-newton", args
+    with pytest.raises(ValueError, match="coronagraph must be one of"):
+        default_estimator("lyot", True, False)
+    assert from_calibration(gym.make("NCPA-DynamicSI-v0"), extra_modes=0).estimator == "gauss-newton"
     controller = forecast_from_calibration(gym.make("NCPA-DynamicSI-v0"))
     assert controller.estimator == "linearised" and controller.iterations == 3
     acquired = acquired_from_calibration(gym.make("NCPA-DynamicSI-v0"), extra_modes=0)
