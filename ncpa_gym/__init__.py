@@ -5,11 +5,13 @@
     env = gymnasium.make("NCPA-DynamicPC-v0", r0=30.0)
     envs = gymnasium.make_vec("NCPA-StaticSI-v0", num_envs=64)
     envs = gymnasium.make_vec("NCPA-StaticSI-v0", num_envs=64, autoreset_mode="SAME_STEP")
+    env = gymnasium.make("NCPA-StaticSI-v0", dm_gain_error=0.05, bandwidth=0.1)  # bench errors
 
 Adapters for Stable-Baselines3, Tianshou and TorchRL on the same batched core are in
 :mod:`ncpa_gym.integrations`.
 """
 
+from .bench_errors import BenchErrors
 from .config import PRESETS, NCPAConfig
 from .env import NCPAEnv
 from .registration import ENV_IDS, register_envs
@@ -18,5 +20,5 @@ from .vector import NCPAVectorEnv, make_vec
 
 register_envs()
 
-__all__ = ["ENV_IDS", "PRESETS", "NCPAConfig", "NCPAEnv", "NCPAVectorEnv", "make_vec", "reward_fn", "register_envs"]
+__all__ = ["ENV_IDS", "PRESETS", "BenchErrors", "NCPAConfig", "NCPAEnv", "NCPAVectorEnv", "make_vec", "reward_fn", "register_envs"]
 __version__ = "0.1.0"

@@ -82,19 +82,21 @@ class NCPAConfig:
     def dt(self) -> float:
         return 1.0 / self.frame_rate
 
-    def replace(self, _caller: str = "NCPAConfig.replace", **changes) -> "NCPAConfig":
+    def replace(self, _caller: str = "NCPAConfig.replace", _also_valid: tuple[str, ...] = (),
+                **changes) -> "NCPAConfig":
         """``dataclasses.replace`` that names the valid keywords when a key is unknown.
 
         An unknown key raises a ``TypeError`` worded as Python words it ("``_caller``() got an
         unexpected keyword argument 'NAME'"), so that libraries which retry without an optional
-        keyword they pass (TorchRL's ``GymEnv`` passes ``frameskip``) recognise it.
+        keyword they pass (TorchRL's ``GymEnv`` passes ``frameskip``) recognise it. The message
+        lists ``_also_valid`` (keywords the caller took out before) beside the fields.
         """
         valid = [f.name for f in dataclasses.fields(self)]
         unknown = [key for key in changes if key not in valid]
         if unknown:
             also = f" (also unknown: {', '.join(map(repr, unknown[1:]))})" if len(unknown) > 1 else ""
             raise TypeError(f"{_caller}() got an unexpected keyword argument {unknown[0]!r}{also}; "
-                            f"valid NCPA env keywords: {', '.join(sorted(valid))}")
+                            f"valid NCPA env keywords: {', '.join(sorted(valid + list(_also_valid)))}")
         return dataclasses.replace(self, **changes)
 
     def to_dict(self) -> dict:

@@ -10,6 +10,11 @@ Per step, for every env of the batch (``a`` in [-1, 1]^K, ``c`` the DM command i
     E      =  aperture * exp(i phase)
     image  =  |focal(E)|^2 / peak(|SI(aperture)|^2)           (then noise, if enabled)
     obs    =  cbrt(image - image_ideal)
+
+With bench errors (:mod:`ncpa_gym.bench_errors`) the frames are those of the instrument as built
+(:mod:`ncpa_gym.bench`: the true DM maps ``Z'``, focal path and detector, and the command ``c``
+reaching the DM ``extra_delay`` frames late), while ``optics``, ``dm_modes_rad``, ``z_max``,
+``config`` and ``ideal_image`` stay the nominal design that controllers calibrate from.
 """
 
 from __future__ import annotations
@@ -19,6 +24,8 @@ import functools
 
 import numpy as np
 
+from .bench import Detector, FocalPath, true_dm_modes
+from .bench_errors import BenchErrors
 from .config import NCPAConfig
 from .fastmath import cbrt32
 from .optics import TELESCOPE_DIAMETER, build_optics, make_pupil_grid, zernike_modes
@@ -103,12 +110,17 @@ class BatchState:
 class PhysicsCore:
     """B NCPA envs sharing one configuration; all state arrays have a leading batch axis."""
 
-    def __init__(self, config: NCPAConfig, batch_size: int, state: "BatchState | None" = None):
+    def __init__(self, config: NCPAConfig, batch_size: int, state: "BatchState | None" = None,
+                 bench_errors: BenchErrors | None = None):
         """``state``: arrays to keep the batch's state in (rows of a shared block, for
-        :class:`~ncpa_gym.sharded.ShardedCore`); new ones when None."""
+        :class:`~ncpa_gym.sharded.ShardedCore`); new ones when None. ``bench_errors``: how the
+        simulated instrument differs from ``config``'s design (none when None)."""
         if batch_size < 1:
             raise ValueError(f"batch_size must be >= 1, got {batch_size}")
+        errors = BenchErrors() if bench_errors is None else bench_errors
+        errors.check_focal_plane(config.focal_plane)
         self.config = config
+        self.bench_errors = errors
         self.batch_size = batch_size
         cfg = config
         n = cfg.pupil_pixels
@@ -172,6 +184,16 @@ class PhysicsCore:
         self._next_coeffs = np.zeros((b, k))
         self._next_fitting_var = np.zeros(b)
         self._last_residual = np.zeros((b, n * n), dtype=np.float32)
+
+        # The instrument as built: each piece is the nominal one (the same object) when exact.
+        self._true_dm_modes = self._dm_modes
+        if errors.moves_dm:
+            self._true_dm_modes = (true_dm_modes(cfg, errors) * self.rad_per_nm).astype(np.float32)
+        self._focal_path = FocalPath(cfg, errors, optics) if errors.changes_focal_path else None
+        self._detector = (Detector(cfg, errors, self.focal_shape, self.peak_photons)
+                          if errors.changes_detector else None)
+        # Commands on their way to the DM, oldest first: (extra_delay, B, K).
+        self._delay_line = np.zeros((errors.extra_delay, b, k)) if errors.extra_delay else None
 
     # ----------------------------------------------------------------------------------------
     def _ideal_image(self) -> np.ndarray:
@@ -244,20 +266,27 @@ class PhysicsCore:
         powers = _power(fields, 2.0 * optics.ideal_peak)
         return psf, np.add(powers[0], powers[1], out=powers[0])
 
-    def _observe(self, sel, rngs) -> np.ndarray:
-        """Image the frames prepared for ``sel`` (slice or indices): returns o and fills ``metrics``."""
+    def _observe(self, sel, rngs, dm=None) -> np.ndarray:
+        """Image the frames prepared for ``sel`` (slice or indices) with the DM at ``dm`` (the
+        command ``self.dm[sel]`` when None): returns o and fills ``metrics``."""
         cfg = self.config
         n = cfg.pupil_pixels
-        dm = self.dm[sel]
-        phase = dm.astype(np.float32) @ self._dm_modes
+        if dm is None:
+            dm = self.dm[sel]
+        phase = dm.astype(np.float32) @ self._true_dm_modes
         np.subtract(self._next_phase[sel], phase, out=phase)
-        field = np.empty(phase.shape, dtype=np.complex64)
-        trig = np.cos(phase)
-        np.multiply(trig, self._aperture_flat, out=field.real)
-        np.multiply(np.sin(phase, out=trig), self._aperture_flat, out=field.imag)
-        psf, image = self._images_from_field(field.reshape(-1, n, n))
+        if self._focal_path is None:
+            field = np.empty(phase.shape, dtype=np.complex64)
+            trig = np.cos(phase)
+            np.multiply(trig, self._aperture_flat, out=field.real)
+            np.multiply(np.sin(phase, out=trig), self._aperture_flat, out=field.imag)
+            psf, image = self._images_from_field(field.reshape(-1, n, n))
+        else:
+            psf, image = self._focal_path.images(phase)
         measured = image
-        if cfg.noise:
+        if self._detector is not None:
+            measured = self._detector.frames(image, [rngs[i] for i in np.arange(self.batch_size)[sel]])
+        elif cfg.noise:
             measured = np.empty_like(image)
             scale = self.peak_photons
             for j, i in enumerate(np.arange(self.batch_size)[sel]):
@@ -272,10 +301,17 @@ class PhysicsCore:
             self._last_residual[sel] = phase
         m = self.metrics
         ncpa = self._next_coeffs[sel]
-        residual = ncpa - dm
         gram = self._control_gram
-        control2 = np.add.reduce((residual @ gram) * residual, axis=1)
-        total2 = self._next_fitting_var[sel] + control2
+        if self._true_dm_modes is self._dm_modes:
+            residual = ncpa - dm
+            control2 = np.add.reduce((residual @ gram) * residual, axis=1)
+            total2 = self._next_fitting_var[sel] + control2
+        else:  # the DM's true shape is not its command's nominal one: measure the residual phase itself
+            projected = phase @ self._screen_functionals
+            k = cfg.num_modes
+            residual = projected[:, :k] / self.rad_per_nm
+            control2 = np.add.reduce((residual @ gram) * residual, axis=1)
+            total2 = ((phase * phase) @ self._weights32 - projected[:, k] ** 2) / self.rad_per_nm**2
         m["strehl"][sel] = np.maximum.reduce(psf, axis=(1, 2))
         m["residual_rms_nm"][sel] = np.sqrt(np.maximum(total2, 0.0))
         m["residual_rms_control_nm"][sel] = np.sqrt(np.maximum(control2, 0.0))
@@ -311,6 +347,8 @@ class PhysicsCore:
             sel = self._selection(index)
             self.flow.reset(np.arange(self.batch_size)[sel], rngs)
             self.dm[sel] = 0.0
+            if self._delay_line is not None:
+                self._delay_line[:, sel] = 0.0
             self.prev_action[sel] = 0.0
             self._prepare_next(sel)
             obs = self._observe(sel, rngs)
@@ -334,7 +372,13 @@ class PhysicsCore:
             np.maximum(command, self._minus_z_max, out=self.dm)
         else:
             self.dm[sel] = np.maximum(command, self._minus_z_max, out=command)
-        obs = self._observe(sel, rngs)
+        applied = None
+        if self._delay_line is not None:  # the DM takes the oldest command; the new one queues
+            line = self._delay_line
+            applied = line[0, sel].copy()
+            line[:-1, sel] = line[1:, sel]
+            line[-1, sel] = self.dm[sel]
+        obs = self._observe(sel, rngs, applied)
         self.images[sel, 1] = self.images[sel, 0]
         self.images[sel, 0] = obs
         self.prev_action[sel] = actions

@@ -9,6 +9,7 @@ import numpy as np
 from gymnasium import spaces
 
 from ._blas import single_blas_thread
+from .bench_errors import BenchErrors
 from .config import PRESETS, NCPAConfig
 from .core import PhysicsCore
 from .render import render_frame
@@ -17,11 +18,17 @@ from .reward import reward_fn as _reward_fn
 OBSERVATION_BOUND = 2.0  # |o| <= cbrt(max normalised intensity) ~ 1; the bound leaves room for noise
 
 
-def make_config(preset: str, overrides: dict[str, Any], caller: str = "NCPAEnv.__init__") -> NCPAConfig:
-    """The preset's config with user keywords applied (unknown keywords raise a TypeError)."""
+def make_config(preset: str, overrides: dict[str, Any],
+                caller: str = "NCPAEnv.__init__") -> tuple[NCPAConfig, BenchErrors]:
+    """The preset's config with user keywords applied, and the bench errors among them (unknown
+    keywords raise a TypeError, bad values a ValueError)."""
     if preset not in PRESETS:
         raise ValueError(f"unknown NCPA preset {preset!r}; expected one of {sorted(PRESETS)}")
-    return PRESETS[preset].replace(caller, **overrides)
+    names = BenchErrors.field_names()
+    config = PRESETS[preset].replace(caller, names, **{k: v for k, v in overrides.items() if k not in names})
+    errors, _ = BenchErrors.split(overrides)
+    errors.check_focal_plane(config.focal_plane)
+    return config, errors
 
 
 def make_spaces(config: NCPAConfig, focal_shape) -> tuple[spaces.Dict, spaces.Box]:
@@ -139,7 +146,11 @@ class NCPAEnv(PhysicsFacts, gym.Env):
     ## Arguments
     Every field of :class:`ncpa_gym.config.NCPAConfig` is a keyword of ``gymnasium.make``:
     ``r0``, ``outer_scale``, ``wind_speed``, ``num_modes``, ``noise``, ``remove_tip_tilt``,
-    ``pupil_pixels``, ... ; plus ``render_mode="rgb_array"``.
+    ``pupil_pixels``, ... ; plus ``render_mode="rgb_array"``. So is every field of
+    :class:`ncpa_gym.bench_errors.BenchErrors` (``dm_gain_error``, ``dm_shift``, ``bandwidth``,
+    ``extra_delay``, ...: an instrument that differs from its design, all off by default; the
+    env's ``config``, ``core.optics`` and ``core.dm_modes_rad`` stay the design, the errors are
+    ``bench_errors``).
 
     ## Info
     ``strehl``, ``coronagraphic_light`` (PC, VVC), ``residual_rms_nm``,
@@ -157,10 +168,10 @@ class NCPAEnv(PhysicsFacts, gym.Env):
     def __init__(self, preset: str = "StaticSI", render_mode: str | None = None, **overrides):
         if render_mode is not None and render_mode not in self.metadata["render_modes"]:
             raise ValueError(f"render_mode must be None or one of {self.metadata['render_modes']}, got {render_mode!r}")
-        self.config = make_config(preset, overrides)
+        self.config, self.bench_errors = make_config(preset, overrides)
         self.preset = preset
         self.render_mode = render_mode
-        self.core = PhysicsCore(self.config, batch_size=1)
+        self.core = PhysicsCore(self.config, batch_size=1, bench_errors=self.bench_errors)
         self.metadata = {**self.metadata, "render_fps": self.config.frame_rate}
         self.observation_space, self.action_space = make_spaces(self.config, self.core.focal_shape)
         self._has_reset = False

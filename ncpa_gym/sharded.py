@@ -25,6 +25,7 @@ from typing import Any
 import numpy as np
 from threadpoolctl import threadpool_limits
 
+from .bench_errors import BenchErrors
 from .config import NCPAConfig
 from .core import BatchState, PhysicsCore
 
@@ -80,12 +81,12 @@ def _state(views: dict[str, np.ndarray]) -> BatchState:
     return BatchState(*(views[key] for key in _STATE_KEYS), metrics)
 
 
-def _worker(conn, config: NCPAConfig, lo: int, hi: int, path: str, layout) -> None:
+def _worker(conn, config: NCPAConfig, lo: int, hi: int, path: str, layout, bench_errors: BenchErrors) -> None:
     """A worker's loop: a PhysicsCore on rows lo:hi of the shared block, driven by ``conn``."""
     try:
         threadpool_limits(1)  # one BLAS thread: the cores are the workers'
         views = _views(_map(path), layout)
-        core = PhysicsCore(config, hi - lo, _state(views).rows(lo, hi))
+        core = PhysicsCore(config, hi - lo, _state(views).rows(lo, hi), bench_errors)
         actions, rewards = views["actions"][lo:hi], views["rewards"][lo:hi]
         rngs: list[Any] = [None] * (hi - lo)
         conn.send(("ok", None))
@@ -147,11 +148,12 @@ class ShardedCore:
     is unsafe).
     """
 
-    def __init__(self, config: NCPAConfig, batch_size: int, workers: int):
+    def __init__(self, config: NCPAConfig, batch_size: int, workers: int, bench_errors: BenchErrors | None = None):
         if not 1 <= workers <= batch_size:
             raise ValueError(f"workers must be in [1, batch_size={batch_size}], got {workers}")
         self.config, self.batch_size = config, batch_size
-        facts = PhysicsCore(config, 1)  # the configuration's constants, as every worker has them
+        self.bench_errors = BenchErrors() if bench_errors is None else bench_errors
+        facts = PhysicsCore(config, 1, bench_errors=self.bench_errors)  # the constants every worker has
         self.optics, self.z_max, self.mode_indices = facts.optics, facts.z_max, facts.mode_indices
         self.ideal_image, self.focal_shape = facts.ideal_image, facts.focal_shape
         self.peak_photons, self.rad_per_nm = facts.peak_photons, facts.rad_per_nm
@@ -176,7 +178,7 @@ class ShardedCore:
         self._conns, self._processes = [], []
         for lo, hi in zip(self.bounds[:-1], self.bounds[1:]):
             parent, child = ctx.Pipe()
-            process = ctx.Process(target=_worker, args=(child, config, int(lo), int(hi), path, layout),
+            process = ctx.Process(target=_worker, args=(child, config, int(lo), int(hi), path, layout, self.bench_errors),
                                   daemon=True, name=f"ncpa-worker-{lo}-{hi}")
             process.start()
             child.close()

@@ -79,7 +79,7 @@ class NCPAVectorEnv(PhysicsFacts, VectorEnv):
         if render_mode is not None and render_mode not in self.metadata["render_modes"]:
             raise ValueError(f"render_mode must be None or 'rgb_array', got {render_mode!r}")
         self.autoreset_mode = parse_autoreset_mode(autoreset_mode)
-        self.config = make_config(preset, overrides, "NCPAVectorEnv.__init__")
+        self.config, self.bench_errors = make_config(preset, overrides, "NCPAVectorEnv.__init__")
         self.preset = preset
         self.num_envs = int(num_envs)
         self.max_episode_steps = max_episode_steps
@@ -90,8 +90,9 @@ class NCPAVectorEnv(PhysicsFacts, VectorEnv):
                 or not 0 <= num_workers <= self.num_envs):
             raise ValueError(f"num_workers must be an integer in [0, num_envs={self.num_envs}], got {num_workers!r}")
         self.num_workers = int(num_workers)
-        self.core = (PhysicsCore(self.config, batch_size=self.num_envs) if self.num_workers == 0
-                     else ShardedCore(self.config, self.num_envs, self.num_workers))
+        self.core = (PhysicsCore(self.config, batch_size=self.num_envs, bench_errors=self.bench_errors)
+                     if self.num_workers == 0
+                     else ShardedCore(self.config, self.num_envs, self.num_workers, self.bench_errors))
         self.single_observation_space, self.single_action_space = make_spaces(self.config, self.core.focal_shape)
         self.observation_space = batch_space(self.single_observation_space, self.num_envs)
         self.action_space = batch_space(self.single_action_space, self.num_envs)
