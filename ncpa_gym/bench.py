@@ -16,7 +16,8 @@ simulates the frames through the pieces built here instead:
 - :class:`Detector`: a flat-field error and read noise on top of the photon and background noise.
 
 Images stay normalised by the nominal ideal PSF's peak (monochromatic, at the design's plate
-scale), as the camera's frames are by a fixed calibration.
+scale), as the camera's frames are by a fixed calibration: a pixel that spans a wider angle
+collects more light.
 """
 
 from __future__ import annotations
@@ -66,8 +67,9 @@ class FocalPath:
         ratios = errors.wavelength_ratios()  # lambda_j / lambda_0
         self.phase_scales = (1.0 / ratios).astype(np.float32)
         # Equal flux per wavelength; a pixel of fixed angle holds (lambda_0 / lambda_j)^2 times the
-        # intensity of the lambda_j / D-sampled transform (the PSF's energy spreads as lambda^2).
-        self.weights = (1.0 / ratios) ** 2 / ratios.size / optics.ideal_peak
+        # intensity of the lambda_j / D-sampled transform (the PSF's energy spreads as lambda^2),
+        # and a pixel (1 + e) times wider in angle collects (1 + e)^2 times the light.
+        self.weights = ((1.0 + errors.plate_scale_error) / ratios) ** 2 / ratios.size / optics.ideal_peak
         coords = optics.focal_coords * (1.0 + errors.plate_scale_error)  # lambda_0 / D
         self.fourier = [_fourier_matrices(coords / r, x, y) for r in ratios]
         self.aperture = optics.aperture.astype(np.float32).reshape(n, n)
