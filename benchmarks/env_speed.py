@@ -4,6 +4,7 @@ against that HCIPy loop at larger pupil samplings (``--ratio-pixels``, 128 by de
 
     python -m benchmarks.env_speed [--quick] [--ratio-pixels 128]
     python -m benchmarks.env_speed --baseline DIR [--ids NCPA-DynamicSI-v0 ...]   # before / after
+    python -m benchmarks.env_speed --bench-errors [--baseline DIR]   # each bench error off and on
 
 ``--baseline DIR`` times another version of the package (``DIR/ncpa_gym``, e.g. from
 ``git archive REV ncpa_gym | tar -x -C DIR``) against this one, block by block in turn in one
@@ -11,6 +12,10 @@ process, and prints both and their ratio: on a shared machine, where the same co
 by tens of per cent between runs, those ratios are what a before/after can rely on. Which version's
 envs are built first moves a figure by a few per cent (memory layout; up to 5-7 % at 128 pupil
 pixels): ``--after-first`` swaps the order, run both.
+
+``--bench-errors`` times the single env's step with each bench error (``ncpa_gym.bench_errors``)
+on, beside the same env with all of them off, in turn in one process; with ``--baseline DIR`` the
+error-free version in ``DIR`` too (what "off" costs against it).
 
 Figures are medians over repeated blocks, on one BLAS thread, as rates per CPU second of this
 process (robust when the machine is shared) and per wall-clock second (what a user sees on an
@@ -134,9 +139,16 @@ def main(argv=None) -> None:
                         help="only compare: time DIR/ncpa_gym (another version) against this one, in turn")
     parser.add_argument("--ids", nargs="*", default=None, help="env ids of --baseline (default: all six)")
     parser.add_argument("--after-first", action="store_true", help="--baseline: build this tree's envs first")
+    parser.add_argument("--bench-errors", action="store_true",
+                        help="only time the single env with each bench error off and on (with --baseline DIR: "
+                             "and the error-free version in DIR)")
     args = parser.parse_args(argv)
     scale = 0.1 if args.quick else 1.0
     blocks = 3 if args.quick else 5
+    if args.bench_errors:
+        for row in bench_errors_table(args.ids or BENCH_ERROR_IDS, scale, blocks + 2, baseline=args.baseline):
+            print(row, flush=True)
+        return
     if args.baseline:
         for row in baseline_table(args.baseline, args.ids or ncpa_gym.ENV_IDS, args.num_envs, scale, blocks + 2,
                                   after_first=args.after_first):
@@ -343,6 +355,62 @@ def workers_table(workers=(2,), env_ids=("NCPA-DynamicSI-v0",), num_envs: int = 
                 ratio = rates[w] / one
                 cells += [f"{np.median(rates[w]):,.0f}", f"x{np.median(ratio):.2f} ({ratio.min():.2f}-{ratio.max():.2f})"]
             yield f"| {env_id} | " + " | ".join(cells) + " |"
+
+
+BENCH_ERROR_IDS = ("NCPA-StaticSI-v0", "NCPA-DynamicPC-v0", "NCPA-StaticVVC-v0")
+BENCH_ERRORS = {  # a typical magnitude of each error, as timed
+    "dm_gain_error": 0.05, "dm_mode_gain_rms": 0.05, "dm_shift": (0.02, 0.0), "dm_rotation": 1.0,
+    "dm_magnification": 0.02, "plate_scale_error": 0.02, "read_noise": 10.0, "flat_field_rms": 0.01,
+    "vortex_offset": (0.1, 0.0), "lyot_offset": (0.01, 0.0), "bandwidth": 0.1, "extra_delay": 1,
+}
+"""(``bandwidth``: ``bandwidth_samples`` at its default, 5 wavelengths; the offsets on the VVC only.)"""
+
+
+def bench_errors_table(env_ids=BENCH_ERROR_IDS, scale: float = 1.0, blocks: int = 7, baseline: str | None = None):
+    """Yields markdown rows: the single env's step time (ms per CPU second of this process, one BLAS
+    thread) with all bench errors off, then each on alone, every variant of an env timed in turn in
+    each block; ratios are medians of the blockwise on / off (and off / the error-free version)."""
+    if baseline:
+        load_baseline(baseline)
+    yield (f"Single env step with each bench error off and on: {os.cpu_count()} CPUs, load average "
+           f"{os.getloadavg()[0]:.1f}, one BLAS thread, zero actions, medians of {blocks} blocks, ms per step "
+           "(CPU); ratio: median of the blockwise ratios (range)")
+    yield ""
+    yield "| env | error | value | step (ms) | ratio to off |"
+    yield "|---|---|---|---:|---:|"
+    with threadpool_limits(1):
+        for env_id in env_ids:
+            vvc = "VVC" in env_id
+            variants = {"all off (default)": {}}
+            variants.update({name: {name: value} for name, value in BENCH_ERRORS.items()
+                             if vvc or name not in ("vortex_offset", "lyot_offset")})
+            steps = {name: int((60 if vvc else 600) * scale) + 5 for name in variants}
+            if vvc:  # the VVC's moved focal path runs HCIPy's vortex every step: fewer steps
+                for name in ("plate_scale_error", "vortex_offset", "lyot_offset", "bandwidth"):
+                    steps[name] = int(10 * scale) + 3
+            blocks_of = {name: _single_block(env_id, steps[name], **kw) for name, kw in variants.items()}
+            if baseline:
+                steps["error-free version"] = steps["all off (default)"]
+                blocks_of["error-free version"] = _single_block("Baseline-" + env_id, steps["error-free version"])
+            times = {name: [] for name in blocks_of}
+            for block in blocks_of.values():
+                block()  # warm-up
+            for _ in range(blocks):
+                for name, block in blocks_of.items():
+                    start = time.process_time()
+                    block()
+                    times[name].append(1e3 * (time.process_time() - start) / steps[name])
+            off = np.array(times["all off (default)"])
+            for name, kw in variants.items():
+                t = np.array(times[name])
+                ratio = t / off
+                value = "-" if not kw else kw[name]
+                cell = "1" if not kw else f"x{np.median(ratio):.2f} ({ratio.min():.2f}-{ratio.max():.2f})"
+                yield f"| {env_id} | {name} | {value} | {np.median(t):.3f} | {cell} |"
+            if baseline:
+                ratio = off / np.array(times["error-free version"])
+                yield (f"| {env_id} | error-free version ({baseline}) | - | {np.median(times['error-free version']):.3f} "
+                       f"| off / it: x{np.median(ratio):.2f} ({ratio.min():.2f}-{ratio.max():.2f}) |")
 
 
 RATIO_IDS = ("NCPA-StaticSI-v0", "NCPA-DynamicSI-v0", "NCPA-StaticPC-v0", "NCPA-DynamicPC-v0")

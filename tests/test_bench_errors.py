@@ -413,6 +413,22 @@ def test_errors_reach_the_vector_env_pickle_and_json_spec():
     assert gym.envs.registration.EnvSpec.from_json(env.spec.to_json()).kwargs["dm_shift"] == [0.02, 0.0]
 
 
+def test_errors_reach_the_worker_processes_and_pass_the_env_checker():
+    from gymnasium.utils.env_checker import check_env
+
+    keywords = {"dm_gain_error": 0.1, "dm_rotation": 3.0, "plate_scale_error": 0.02, "read_noise": 50.0,
+                "flat_field_rms": 0.02, "extra_delay": 1}
+    results = []
+    for workers in (0, 2):
+        envs = gym.make_vec("NCPA-DynamicSI-v0", num_envs=4, num_workers=workers, **keywords)
+        envs.reset(seed=1)
+        results.append(envs.step(np.full((4, 55), 0.1, np.float32)))
+        envs.close()
+    np.testing.assert_allclose(results[0][0]["images"], results[1][0]["images"], atol=1e-5)
+    check_env(gym.make("NCPA-StaticVVC-v0", vortex_offset=(0.05, 0.0), lyot_offset=(0.0, 0.01),
+                       **keywords).unwrapped, skip_render_check=True)
+
+
 # ------------------------------------------------------------------- nominal calibration only
 PERTURBED = {"dm_gain_error": 0.1, "dm_mode_gain_rms": 0.05, "dm_shift": (0.02, 0.01), "dm_rotation": 2.0,
              "dm_magnification": 0.02, "plate_scale_error": 0.03, "bandwidth": 0.1}
