@@ -146,7 +146,8 @@ def main(argv=None) -> None:
     scale = 0.1 if args.quick else 1.0
     blocks = 3 if args.quick else 5
     if args.bench_errors:
-        for row in bench_errors_table(args.ids or BENCH_ERROR_IDS, scale, blocks + 2, baseline=args.baseline):
+        for row in bench_errors_table(args.ids or BENCH_ERROR_IDS, rounds=15 if args.quick else 60,
+                                      baseline=args.baseline):
             print(row, flush=True)
         return
     if args.baseline:
@@ -366,15 +367,17 @@ BENCH_ERRORS = {  # a typical magnitude of each error, as timed
 """(``bandwidth``: ``bandwidth_samples`` at its default, 5 wavelengths; the offsets on the VVC only.)"""
 
 
-def bench_errors_table(env_ids=BENCH_ERROR_IDS, scale: float = 1.0, blocks: int = 7, baseline: str | None = None):
+def bench_errors_table(env_ids=BENCH_ERROR_IDS, scale: float = 1.0, rounds: int = 60, baseline: str | None = None):
     """Yields markdown rows: the single env's step time (ms per CPU second of this process, one BLAS
-    thread) with all bench errors off, then each on alone, every variant of an env timed in turn in
-    each block; ratios are medians of the blockwise on / off (and off / the error-free version)."""
+    thread) with all bench errors off, then each on alone. Every variant of an env runs a short
+    block in each of ``rounds`` rounds, in turn (the order reversed every other round), so that
+    a shared machine's load falls on all alike; ratios are medians over rounds of on / off (and
+    off / the error-free version), with their interquartile range."""
     if baseline:
         load_baseline(baseline)
     yield (f"Single env step with each bench error off and on: {os.cpu_count()} CPUs, load average "
-           f"{os.getloadavg()[0]:.1f}, one BLAS thread, zero actions, medians of {blocks} blocks, ms per step "
-           "(CPU); ratio: median of the blockwise ratios (range)")
+           f"{os.getloadavg()[0]:.1f}, one BLAS thread, zero actions, {rounds} rounds of short blocks in turn, "
+           "median ms per step (CPU); ratio: median of the roundwise ratios (interquartile range)")
     yield ""
     yield "| env | error | value | step (ms) | ratio to off |"
     yield "|---|---|---|---:|---:|"
@@ -384,10 +387,10 @@ def bench_errors_table(env_ids=BENCH_ERROR_IDS, scale: float = 1.0, blocks: int 
             variants = {"all off (default)": {}}
             variants.update({name: {name: value} for name, value in BENCH_ERRORS.items()
                              if vvc or name not in ("vortex_offset", "lyot_offset")})
-            steps = {name: int((60 if vvc else 600) * scale) + 5 for name in variants}
+            steps = {name: int((10 if vvc else 40) * scale) + 2 for name in variants}
             if vvc:  # the VVC's moved focal path runs HCIPy's vortex every step: fewer steps
                 for name in ("plate_scale_error", "vortex_offset", "lyot_offset", "bandwidth"):
-                    steps[name] = int(10 * scale) + 3
+                    steps[name] = 2
             blocks_of = {name: _single_block(env_id, steps[name], **kw) for name, kw in variants.items()}
             if baseline:
                 steps["error-free version"] = steps["all off (default)"]
@@ -395,22 +398,25 @@ def bench_errors_table(env_ids=BENCH_ERROR_IDS, scale: float = 1.0, blocks: int 
             times = {name: [] for name in blocks_of}
             for block in blocks_of.values():
                 block()  # warm-up
-            for _ in range(blocks):
-                for name, block in blocks_of.items():
+            for k in range(rounds):
+                for name, block in (list(blocks_of.items())[::-1] if k % 2 else blocks_of.items()):
                     start = time.process_time()
                     block()
                     times[name].append(1e3 * (time.process_time() - start) / steps[name])
             off = np.array(times["all off (default)"])
+
+            def ratio_cell(ratio, prefix=""):
+                low, high = np.percentile(ratio, [25, 75])
+                return f"{prefix}x{np.median(ratio):.3f} ({low:.2f}-{high:.2f})"
+
             for name, kw in variants.items():
                 t = np.array(times[name])
-                ratio = t / off
                 value = "-" if not kw else kw[name]
-                cell = "1" if not kw else f"x{np.median(ratio):.2f} ({ratio.min():.2f}-{ratio.max():.2f})"
-                yield f"| {env_id} | {name} | {value} | {np.median(t):.3f} | {cell} |"
+                yield f"| {env_id} | {name} | {value} | {np.median(t):.3f} | {ratio_cell(t / off) if kw else '1'} |"
             if baseline:
-                ratio = off / np.array(times["error-free version"])
-                yield (f"| {env_id} | error-free version ({baseline}) | - | {np.median(times['error-free version']):.3f} "
-                       f"| off / it: x{np.median(ratio):.2f} ({ratio.min():.2f}-{ratio.max():.2f}) |")
+                free = np.array(times["error-free version"])
+                yield (f"| {env_id} | error-free version ({baseline}) | - | {np.median(free):.3f} "
+                       f"| {ratio_cell(off / free, 'off / it: ')} |")
 
 
 RATIO_IDS = ("NCPA-StaticSI-v0", "NCPA-DynamicSI-v0", "NCPA-StaticPC-v0", "NCPA-DynamicPC-v0")

@@ -48,6 +48,14 @@ def true_dm_modes(config: NCPAConfig, errors: BenchErrors) -> np.ndarray:
     return modes * errors.mode_gains(config.num_modes)[:, None]
 
 
+def _add_power(out: np.ndarray, field: np.ndarray, weight: float) -> None:
+    """``out += weight * |field|^2`` for a complex64 ``field``, in float32."""
+    power = np.square(field.real)
+    power += np.square(field.imag)
+    power *= np.float32(weight)
+    out += power
+
+
 def _fourier_matrices(coords: np.ndarray, x: np.ndarray, y: np.ndarray):
     """``F = m1 @ E @ m2`` at focal coordinates ``coords`` (lambda / D of the light imaged)."""
     m1 = np.exp(-2j * np.pi * np.outer(coords, y) / TELESCOPE_DIAMETER)
@@ -102,18 +110,19 @@ class FocalPath:
         psf = np.zeros((b, m, m), dtype=np.float32)
         image = psf if self.kind == "SI" else np.zeros((b, m, m), dtype=np.float32)
         fields = []
-        for scale, (m1, m2), weight in zip(self.phase_scales, self.fourier, self.weights):
+        for j, (scale, (m1, m2), weight) in enumerate(zip(self.phase_scales, self.fourier, self.weights)):
             arg = (phase * scale).reshape(b, n, n)
-            field = (self.aperture * np.exp(1j * arg)).astype(np.complex64)
+            field = np.empty((b, n, n), dtype=np.complex64)
+            np.multiply(np.cos(arg), self.aperture, out=field.real)
+            np.multiply(np.sin(arg), self.aperture, out=field.imag)
             fields.append(field)
             focal = m1 @ field @ m2
-            psf += np.float32(weight) * np.abs(focal) ** 2
-        if self.kind == "PC":
-            for field, (m1, m2), ideal, weight in zip(fields, self.fourier, self.ideal_fields, self.weights):
-                alpha = (field.reshape(b, -1) @ self.aperture.ravel()) / self.aperture_norm
-                focal = m1 @ field @ m2 - alpha[:, None, None] * ideal
-                image += np.float32(weight) * np.abs(focal) ** 2
-        elif self.kind == "VVC":
+            _add_power(psf, focal, weight)
+            if self.kind == "PC":
+                alpha = (field.reshape(b, -1) @ self.aperture.ravel()) / np.float32(self.aperture_norm)
+                focal -= alpha[:, None, None] * self.ideal_fields[j]
+                _add_power(image, focal, weight)
+        if self.kind == "VVC":
             # One HCIPy propagation per charge for all wavelengths (the vortex is achromatic).
             pupils = np.stack([f * t for f, t in zip(fields, self.tilts_in)]).reshape(-1, n * n)
             wavefront = hcipy.Wavefront(hcipy.Field(pupils, self.grid), 1.0)
@@ -121,7 +130,7 @@ class FocalPath:
                 lyot = np.asarray(vortex.forward(wavefront).electric_field).reshape(len(fields), b, n, n)
                 for j, ((m1, m2), mask, weight) in enumerate(zip(self.fourier, self.lyot_masks, self.weights)):
                     focal = m1 @ (lyot[j] * mask).astype(np.complex64) @ m2
-                    image += np.float32(weight / 2) * np.abs(focal) ** 2
+                    _add_power(image, focal, weight / 2)
         return psf, image
 
 

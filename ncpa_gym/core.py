@@ -190,6 +190,12 @@ class PhysicsCore:
         if errors.moves_dm:
             self._true_dm_modes = (true_dm_modes(cfg, errors) * self.rad_per_nm).astype(np.float32)
         self._focal_path = FocalPath(cfg, errors, optics) if errors.changes_focal_path else None
+        # The metrics compare with the bench's own unaberrated frame: on any bench a flat wavefront
+        # scores a Strehl of 1 and no coronagraphic light (the observation keeps the design's).
+        self._bench_peak, self._bench_ideal_image, self._bench_psf_sum = 1.0, self.ideal_image, self._ideal_psf_sum
+        if self._focal_path is not None:
+            psf, image = self._focal_path.images(np.zeros((1, n * n), dtype=np.float32))
+            self._bench_peak, self._bench_ideal_image, self._bench_psf_sum = float(psf.max()), image[0], float(psf.sum())
         self._detector = (Detector(cfg, errors, self.focal_shape, self.peak_photons)
                           if errors.changes_detector else None)
         # Commands on their way to the DM, oldest first: (extra_delay, B, K).
@@ -312,7 +318,8 @@ class PhysicsCore:
             residual = projected[:, :k] / self.rad_per_nm
             control2 = np.add.reduce((residual @ gram) * residual, axis=1)
             total2 = ((phase * phase) @ self._weights32 - projected[:, k] ** 2) / self.rad_per_nm**2
-        m["strehl"][sel] = np.maximum.reduce(psf, axis=(1, 2))
+        strehl = np.maximum.reduce(psf, axis=(1, 2))
+        m["strehl"][sel] = strehl if self._focal_path is None else strehl / self._bench_peak
         m["residual_rms_nm"][sel] = np.sqrt(np.maximum(total2, 0.0))
         m["residual_rms_control_nm"][sel] = np.sqrt(np.maximum(control2, 0.0))
         m["ncpa_coeffs"][sel] = ncpa
@@ -321,10 +328,10 @@ class PhysicsCore:
         if m["image"] is not m["psf"]:  # SI: the image is the PSF, one array for both
             m["image"][sel] = image
         if "coronagraphic_light" in m:
-            if measured is not image:
-                difference = image - self.ideal_image
+            if measured is not image or self._focal_path is not None:
+                difference = image - self._bench_ideal_image
             light = np.add.reduce(difference.reshape(image.shape[0], -1), axis=1)
-            m["coronagraphic_light"][sel] = light / self._ideal_psf_sum
+            m["coronagraphic_light"][sel] = light / self._bench_psf_sum
         return obs
 
     def _selection(self, index):

@@ -291,6 +291,24 @@ def test_vvc_offsets_and_bandwidth_equal_hcipy_vector_vortex(vortex_offset, lyot
     assert np.abs(info["image"] - core.ideal_image).max() > 1e-5  # the offsets leak light
 
 
+@pytest.mark.parametrize("env_id, keywords, differs", [
+    ("NCPA-StaticSI-v0", {"bandwidth": 0.2, "plate_scale_error": 0.03}, True),
+    ("NCPA-StaticPC-v0", {"bandwidth": 0.1, "plate_scale_error": -0.02}, False),
+    ("NCPA-StaticVVC-v0", {"vortex_offset": (0.2, 0.1), "lyot_offset": (0.01, 0.0), "plate_scale_error": 0.02},
+     True)])
+def test_metrics_are_the_bench_own_and_the_observation_the_design(env_id, keywords, differs):
+    """A flat wavefront: a Strehl of 1 and no coronagraphic light on any bench, while the observation
+    (the frame minus the design's PSF_ideal) shows what differs from the design (nothing for the
+    perfect coronagraph, perfect at every wavelength and plate scale)."""
+    env = gym.make(env_id, noise=False, **keywords)
+    env.reset(seed=0)
+    env.unwrapped.core._next_phase[:] = 0.0
+    obs, reward, _, _, info = env.step(np.zeros(55, np.float32))
+    assert info["strehl"] == pytest.approx(1.0, abs=1e-6)
+    assert info.get("coronagraphic_light", 0.0) == pytest.approx(0.0, abs=1e-9)
+    assert (reward < -1e-3) if differs else (reward > -1e-6)
+
+
 # -------------------------------------------------------------------------------- the detector
 def frames(env, steps):
     """Measured frames (o^3 + PSF_ideal) and noiseless images of a static env under zero actions."""
