@@ -151,9 +151,6 @@ class BenchErrors:
                     raise ValueError(f"{name} applies to the vector vortex envs (VVC); the {focal_plane} "
                                      "path has no vortex or Lyot stop to move")
 
-    def to_dict(self) -> dict:
-        return dataclasses.asdict(self)
-
     # ------------------------------------------------------------------------------ what is on
     @property
     def moves_dm(self) -> bool:
@@ -174,10 +171,6 @@ class BenchErrors:
     @property
     def changes_detector(self) -> bool:
         return self.read_noise != 0 or self.flat_field_rms != 0
-
-    @property
-    def any(self) -> bool:
-        return self.moves_dm or self.changes_focal_path or self.changes_detector or self.extra_delay != 0
 
     # ------------------------------------------------------------------------------ seeded draws
     def mode_gains(self, num_modes: int) -> np.ndarray:
