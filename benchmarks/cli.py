@@ -4,6 +4,7 @@
     ncpa-bench compare --env NCPA-DynamicPC-v0 --agents open-loop,fitting-delay,po4ncpa:ckpt.pt --steps 2000
     ncpa-bench paper static-si --po4ncpa ckpt.pt      # one of the paper's experiments, its protocol
     ncpa-bench paper r0-sweep --steps 500             # Strehl versus r0 (quick)
+    ncpa-bench robustness --error dm_gain_error       # agents on benches that are not their model
     ncpa-bench speed --quick                          # env and agent throughput, one table
     ncpa-bench envs                                   # the registered envs and their parameters
     ncpa-bench sweep benchmarks/sweeps/smoke.toml     # a grid of trainings on Ray (local or --address auto)
@@ -23,7 +24,7 @@ import argparse
 import sys
 from typing import Optional, Sequence
 
-from benchmarks import cli_compare, cli_envs, cli_plot, cli_speed, sweep_cli
+from benchmarks import cli_compare, cli_envs, cli_plot, cli_robustness, cli_speed, sweep_cli
 from benchmarks.agents import DATA_DIR, REFERENCE_SPECS, agent_labels, default_agents, parse_agent_specs, \
     shipped_checkpoint
 from benchmarks.cli_common import DEFAULT_ENV, DEFAULT_OUT, RESULTS_SCHEMA, RESULTS_SCHEMA_VERSION, CLIError, \
@@ -42,7 +43,7 @@ __all__ = ["main", "build_parser", "parse_agent_specs", "default_agents", "shipp
            "run_comparison", "CLIError"]
 
 #: the subcommand modules, in the order of ``ncpa-bench --help``; each adds its subcommand(s) with ``add_parser(sub)``
-SUBCOMMAND_MODULES = (cli_compare, cli_speed, cli_plot, cli_envs, sweep_cli)
+SUBCOMMAND_MODULES = (cli_compare, cli_robustness, cli_speed, cli_plot, cli_envs, sweep_cli)
 
 
 def build_parser() -> argparse.ArgumentParser:

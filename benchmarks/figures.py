@@ -343,6 +343,36 @@ def plot_sweep(values: Sequence[float], results: Mapping[str, Sequence[Evaluatio
     return _save(fig, path)
 
 
+def plot_robustness(values: Sequence[float], results: Mapping[str, Sequence[EvaluationResult]], path: str,
+                    error: str, unit: str, metric: str, metric_label: str) -> str:
+    """The env's metric (``metric``, an :class:`EvaluationResult` attribute, in %) and the residual
+    RMS versus the magnitude of one bench error, one line per agent (``results[agent][k]`` at
+    ``values[k]``)."""
+    x = np.asarray(values, dtype=np.float64)
+    colors = agent_colors(list(results))
+    fig, (a1, a2) = plt.subplots(1, 2, figsize=(13, 4.8))
+    for lab, rs in results.items():
+        a1.plot(x, [100 * getattr(r, metric) for r in rs], color=colors[lab], marker="o", lw=1.8, label=lab)
+        a2.plot(x, [r.residual_rms_nm_median for r in rs], color=colors[lab], marker="o", lw=1.8, label=lab)
+    if metric != "strehl_mean":
+        a1.set_yscale("log")
+    a2.set_yscale("log")
+    for ax in (a1, a2):
+        ax.set_xticks(x)
+        ax.set_xlabel(f"{error} ({unit})")
+        ax.grid(True, which="both", alpha=0.3)
+    a1.set_ylabel(f"{metric_label}, mean over summary frames")
+    a1.set_title(metric_label)
+    a1.legend(fontsize=8)
+    a2.set_ylabel("residual wavefront RMS (nm), median")
+    a2.set_title("residual RMS (the true residual phase)")
+    first = next(iter(results.values()))[0]
+    fig.suptitle(f"{first.env_id}: controllers calibrated from the nominal design, bench with {error}\n"
+                 f"{_run_text(first)}", fontsize=11)
+    fig.tight_layout()
+    return _save(fig, path)
+
+
 # ---------------------------------------------------------------------------- all of one run
 def plot_all(results: Sequence[EvaluationResult], outdir: str, ideal_image=None, grid_lambda_d=None,
              prefix: str = "") -> list[str]:
