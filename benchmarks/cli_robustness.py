@@ -119,7 +119,8 @@ def cmd_robustness(args) -> int:
     _write_json(outdir / "results.json", data)
     table = robustness_table(args.error, values, by_agent, env_id)
     first = by_agent[labels[0]][0]
-    lines = [f"{env_id} with {base or 'the default physics'}; {args.error} ({unit}) over {', '.join(f'{v:g}' for v in values)}; "
+    grid = ", ".join(f"{v:g}" for v in values)
+    lines = [f"{env_id} with {base or 'the default physics'}; {args.error} ({unit}) over {grid}; "
              f"{first.protocol} protocol, {first.n_episodes} episode(s) x {first.n_steps} steps per value, seed "
              f"{first.seed} (the same screens at every value).",
              f"Agents (calibrated from the nominal design): {', '.join(specs)}. Total wall time {wall:.1f} s."]
@@ -151,7 +152,8 @@ def add_parser(sub) -> None:
             "--agents fitting,efc,optics-feedback"))
     p.add_argument("--env", default="NCPA-StaticSI-v0", metavar="ID", help="env id (default NCPA-StaticSI-v0)")
     p.add_argument("--error", required=True, metavar="NAME", help=f"the bench error to vary: {', '.join(GRIDS)}")
-    p.add_argument("--values", default=None, metavar="LIST", help="its magnitudes, comma-separated (default: the grid above)")
+    p.add_argument("--values", default=None, metavar="LIST",
+                   help="its magnitudes, comma-separated (default: the grid above)")
     p.add_argument("--agents", default=None, metavar="LIST",
                    help=f"comma-separated agent specs: {AGENT_SPECS_HELP} (default: compare's agents of the env "
                         "and optics-feedback)")

@@ -27,7 +27,8 @@ import hcipy
 
 from .bench_errors import BenchErrors
 from .config import NCPAConfig
-from .optics import TELESCOPE_DIAMETER, VORTEX_Q, Optics, make_lyot_stop, make_pupil_grid, zernike_modes
+from .optics import TELESCOPE_DIAMETER, VORTEX_Q, Optics, build_optics, make_focal_grid, make_lyot_stop, \
+    make_pupil_grid, mft_matrices, zernike_modes
 
 
 def moved_dm_grid(grid: hcipy.CartesianGrid, errors: BenchErrors) -> hcipy.CartesianGrid:
@@ -56,13 +57,6 @@ def _add_power(out: np.ndarray, field: np.ndarray, weight: float) -> None:
     out += power
 
 
-def _fourier_matrices(coords: np.ndarray, x: np.ndarray, y: np.ndarray):
-    """``F = m1 @ E @ m2`` at focal coordinates ``coords`` (lambda / D of the light imaged)."""
-    m1 = np.exp(-2j * np.pi * np.outer(coords, y) / TELESCOPE_DIAMETER)
-    m2 = np.exp(-2j * np.pi * np.outer(x, coords) / TELESCOPE_DIAMETER)
-    return m1.astype(np.complex64), m2.astype(np.complex64)
-
-
 class FocalPath:
     """Pupil phase (rad at the science wavelength) -> (PSF, image) of the bench as built."""
 
@@ -78,8 +72,11 @@ class FocalPath:
         # intensity of the lambda_j / D-sampled transform (the PSF's energy spreads as lambda^2),
         # and a pixel (1 + e) times wider in angle collects (1 + e)^2 times the light.
         self.weights = ((1.0 + errors.plate_scale_error) / ratios) ** 2 / ratios.size / optics.ideal_peak
-        coords = optics.focal_coords * (1.0 + errors.plate_scale_error)  # lambda_0 / D
-        self.fourier = [_fourier_matrices(coords / r, x, y) for r in ratios]
+        # The design's pixels at (1 + e) / r_j times their positions in lambda_j / D.
+        focal = make_focal_grid(config.pixels_per_lambda_d, config.field_of_view)
+        self.fourier = [tuple(m.astype(np.complex64) for m in
+                              mft_matrices(grid, focal.scaled((1.0 + errors.plate_scale_error) / r)))
+                        for r in ratios]
         self.aperture = optics.aperture.astype(np.float32).reshape(n, n)
         if self.kind == "PC":
             self.ideal_fields = [m1 @ self.aperture.astype(np.complex64) @ m2 for m1, m2 in self.fourier]
@@ -96,8 +93,6 @@ class FocalPath:
             self.lyot_masks = [(lyot * np.exp(1j * tilt / r)).astype(np.complex64) for r in ratios]
 
     def __reduce__(self):  # rebuilt from its recipe (HCIPy's operators need not travel)
-        from .optics import build_optics
-
         cfg = self.config
         return (FocalPath, (cfg, self.errors, build_optics(cfg.pupil_pixels, cfg.focal_plane,
                                                            cfg.pixels_per_lambda_d, cfg.field_of_view)))

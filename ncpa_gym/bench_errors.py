@@ -136,13 +136,6 @@ class BenchErrors:
     def field_names(cls) -> tuple[str, ...]:
         return tuple(f.name for f in dataclasses.fields(cls))
 
-    @classmethod
-    def split(cls, overrides: dict) -> tuple["BenchErrors", dict]:
-        """The bench errors named in ``overrides`` (env keywords) and the remaining keywords."""
-        names = cls.field_names()
-        errors = cls(**{key: value for key, value in overrides.items() if key in names})
-        return errors, {key: value for key, value in overrides.items() if key not in names}
-
     def check_focal_plane(self, focal_plane: str) -> None:
         """Refuse the coronagraph errors on a path that has no vortex or Lyot stop."""
         if focal_plane != "VVC":

@@ -195,7 +195,8 @@ class PhysicsCore:
         self._bench_peak, self._bench_ideal_image, self._bench_psf_sum = 1.0, self.ideal_image, self._ideal_psf_sum
         if self._focal_path is not None:
             psf, image = self._focal_path.images(np.zeros((1, n * n), dtype=np.float32))
-            self._bench_peak, self._bench_ideal_image, self._bench_psf_sum = float(psf.max()), image[0], float(psf.sum())
+            self._bench_peak, self._bench_psf_sum = float(psf.max()), float(psf.sum())
+            self._bench_ideal_image = image[0]
         self._detector = (Detector(cfg, errors, self.focal_shape, self.peak_photons)
                           if errors.changes_detector else None)
         # Commands on their way to the DM, oldest first: (extra_delay, B, K).

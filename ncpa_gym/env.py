@@ -26,9 +26,7 @@ def make_config(preset: str, overrides: dict[str, Any],
         raise ValueError(f"unknown NCPA preset {preset!r}; expected one of {sorted(PRESETS)}")
     names = BenchErrors.field_names()
     config = PRESETS[preset].replace(caller, names, **{k: v for k, v in overrides.items() if k not in names})
-    errors, _ = BenchErrors.split(overrides)
-    errors.check_focal_plane(config.focal_plane)
-    return config, errors
+    return config, BenchErrors(**{k: v for k, v in overrides.items() if k in names})
 
 
 def make_spaces(config: NCPAConfig, focal_shape) -> tuple[spaces.Dict, spaces.Box]:

@@ -178,7 +178,8 @@ class ShardedCore:
         self._conns, self._processes = [], []
         for lo, hi in zip(self.bounds[:-1], self.bounds[1:]):
             parent, child = ctx.Pipe()
-            process = ctx.Process(target=_worker, args=(child, config, int(lo), int(hi), path, layout, self.bench_errors),
+            process = ctx.Process(target=_worker,
+                                  args=(child, config, int(lo), int(hi), path, layout, self.bench_errors),
                                   daemon=True, name=f"ncpa-worker-{lo}-{hi}")
             process.start()
             child.close()
