@@ -22,8 +22,8 @@ collects more light.
 
 from __future__ import annotations
 
-import numpy as np
 import hcipy
+import numpy as np
 
 from .bench_errors import BenchErrors
 from .config import NCPAConfig
@@ -41,7 +41,8 @@ def moved_dm_grid(grid: hcipy.CartesianGrid, errors: BenchErrors) -> hcipy.Carte
 
 
 def true_dm_modes(config: NCPAConfig, errors: BenchErrors) -> np.ndarray:
-    """(K, N*N) float64 phase maps of the DM as built, per unit of each mode's nominal coefficient."""
+    """(K, N*N) float64 maps of the DM's modes as built (Noll-normalised Zernike values on the moved
+    footprint times each mode's gain): the shape one unit of each nominal coefficient makes."""
     grid = make_pupil_grid(config.pupil_pixels)
     if errors.moves_dm_footprint:
         grid = moved_dm_grid(grid, errors)
