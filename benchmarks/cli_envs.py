@@ -58,6 +58,10 @@ def cmd_envs(args) -> int:
     print("|---|" + "---:|" * len(ids))
     for k in keys:
         print(f"| {units.get(k, k)} | " + " | ".join(fmt(info[i].get(k, "-")) for i in ids) + " |")
+    from ncpa_gym import BenchErrors
+
+    print(f"\nBench errors (keywords too, all off by default; docs/bench_errors.md): "
+          f"{', '.join(BenchErrors.field_names())}")
     return 0
 
 

@@ -70,8 +70,8 @@ def error_free_package(tmp_path_factory):
     except (OSError, subprocess.CalledProcessError) as error:
         pytest.skip(f"the error-free commit {ERROR_FREE_COMMIT} is not reachable with git here: {error}")
     folder = tmp_path_factory.mktemp("error_free")
-    with tarfile.open(fileobj=io.BytesIO(archive)) as tar:
-        tar.extractall(folder, filter="data")
+    with tarfile.open(fileobj=io.BytesIO(archive)) as tar:  # (the data filter where Python has it)
+        tar.extractall(folder, **({"filter": "data"} if hasattr(tarfile, "data_filter") else {}))
     from benchmarks.env_speed import load_baseline
 
     load_baseline(str(folder))
