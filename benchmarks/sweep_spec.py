@@ -29,7 +29,7 @@ add evaluation-only trials: a policy trained at one env point evaluated at other
 
     [[envs]]
     id = "NCPA-StaticSI-v0"
-    kwargs = { remove_tip_tilt = false }
+    kwargs = { remove_tip_tilt = false }   # any env keyword, the bench errors included
     grid = { r0 = [95, 30, 20, 15, 10] }   # the cartesian product of all grids
 
     [[agents]]
@@ -47,7 +47,8 @@ add evaluation-only trials: a policy trained at one env point evaluated at other
 
     [[agents]]
     type = "reference"
-    name = "fitting"                   # open-loop | fitting | fitting-delay | ...
+    name = "fitting"                   # open-loop | fitting | fitting-delay, or a classical controller:
+                                       # fast-and-furious | efc | optics-feedback | ... (nothing trained)
 
     [[transfers]]                      # evaluate trained policies elsewhere
     agent = "po4ncpa"
@@ -327,6 +328,7 @@ class _Parser:
 
     def env(self, env: Any, where: str, env_keys: list[str]) -> list[tuple[str, dict, dict]]:
         from benchmarks.cli_common import _env_ids
+        from ncpa_gym.bench_errors import BenchErrors
         from ncpa_gym.config import NCPAConfig
 
         env = self.table(env, where)
@@ -335,7 +337,7 @@ class _Parser:
         ids = _env_ids()
         if env_id not in ids:
             self.fail(f"{where}.id", f"unknown env {env_id!r} (registered: {', '.join(ids)})")
-        defaults = {f.name: f.default for f in dataclasses.fields(NCPAConfig)}
+        defaults = {f.name: f.default for cls in (NCPAConfig, BenchErrors) for f in dataclasses.fields(cls)}
         valid = list(defaults) + list(_EXTRA_ENV_KWARGS)
         kwargs = self.table(env.get("kwargs", {}), f"{where}.kwargs")
         for key in kwargs:
@@ -369,11 +371,12 @@ class _Parser:
         self.keys(agent, _AGENT_KEYS[kind], where)
         res = self.resources(agent.get("resources", {}), f"{where}.resources", resources)
         if kind == "reference":
-            from baselines.references import REFERENCES
+            from baselines.references import CLASSICAL, REFERENCES
 
             name = agent.get("name")
-            if name not in REFERENCES:
-                self.fail(f"{where}.name", f"unknown reference {name!r} (known: {', '.join(REFERENCES)})")
+            if name not in REFERENCES and name not in CLASSICAL:
+                known = ", ".join([*REFERENCES, *CLASSICAL])
+                self.fail(f"{where}.name", f"unknown reference {name!r} (known: {known})")
             self.label(name, where, labels, kind)
             return [Trial(name=_safe(f"{name}__{_env_name(env_id, point)}"), kind=kind, agent=name,
                           env_id=env_id, env_kwargs=kw, point=dict(point), seed=None,

@@ -41,7 +41,8 @@ def _write(tmp_path: Path, text: str, name: str = "s.toml") -> Path:
 
 def test_ready_sweep_files():
     names = sorted(p.stem for p in SWEEPS.glob("*.toml"))
-    assert names == ["dynamic-pc", "dynamic-si", "metis-vvc", "r0-sweep", "smoke", "static-pc", "static-si"]
+    assert names == ["dynamic-pc", "dynamic-si", "metis-vvc", "r0-sweep", "robustness-static-si", "smoke",
+                     "static-pc", "static-si"]
     for path in SWEEPS.glob("*.toml"):
         sweep = load_sweep(path)
         assert sweep.name == path.stem and sweep.trials
@@ -59,6 +60,12 @@ def test_ready_sweep_files():
         src = r0.trial(t.source)
         assert src.env_kwargs["r0"] == 20.0 and src.seed == t.seed
         assert t.env_kwargs["r0"] in (15.0, 10.0) and t.point["trained_at"] == "r0=20"
+
+    robustness = load_sweep(SWEEPS / "robustness-static-si.toml")  # bench errors, classical agents as references
+    assert robustness.env_keys == ["dm_gain_error", "dm_shift", "bandwidth"]
+    assert {t.agent for t in robustness.trials if t.kind == "reference"} >= {"fast-and-furious", "optics-feedback"}
+    assert len([t for t in robustness.trials if t.kind == "po4ncpa"]) == 5 + 3 + 3  # one seed per bench
+    assert [0.02, 0.0] in [t.env_kwargs.get("dm_shift") for t in robustness.trials]
 
     smoke = load_sweep(SWEEPS / "smoke.toml")
     assert len(smoke.trials) == 2 * 2 + 2 * 2  # a 2 x 2 PO4NCPA grid (r0 x seed) + 2 references x 2 r0
