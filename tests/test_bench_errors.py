@@ -42,21 +42,21 @@ def nominal_peak(core):
 
 def step_known(env, seed=0, scale=0.3):
     """Reset, remember the coming frame's screen (rad at 11 um), step one random action: returns
-    (screen, DM command in nm, info) of the frame observed."""
+    (screen, DM command in nm, observation, info) of the frame observed."""
     env.reset(seed=seed)
     core = env.unwrapped.core
     screen = core.screen_rad[0].astype(np.float64).copy()
     action = np.random.default_rng(seed).uniform(-scale, scale, env.action_space.shape).astype(np.float32)
-    obs, reward, _, _, info = env.step(action)
+    obs, _, _, _, info = env.step(action)
     return screen, info["dm_coeffs"], obs, info
 
 
-def zernike_surface(grid_coords, config, command_nm, gains=None):
+def zernike_surface(grid_coords, config, command_nm):
     """HCIPy DM (Noll-normalised Zernike influence functions on ``grid_coords``): its phase at 11 um
     for a command of ``command_nm`` nm of wavefront (a surface of half of it)."""
     modes = hcipy.make_zernike_basis(config.num_modes, TELESCOPE_DIAMETER, grid_coords, config.first_noll)
     dm = hcipy.DeformableMirror(modes)
-    dm.actuators = np.asarray(command_nm) * (1.0 if gains is None else gains) * 1e-9 / 2
+    dm.actuators = np.asarray(command_nm) * 1e-9 / 2
     return np.asarray(dm.phase_for(WAVELENGTH))
 
 
