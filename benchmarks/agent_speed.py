@@ -6,7 +6,7 @@
     python benchmarks/agent_speed.py --preset cpu-30min --set dyn_gate_channels=4
     python benchmarks/agent_speed.py --preset optics      # the optics-structured model
     python benchmarks/agent_speed.py --controllers        # the tracked-state controllers
-    python benchmarks/agent_speed.py --controllers --compare-estimators --steps 200
+    python benchmarks/agent_speed.py --controllers --compare-estimators --match forecast_dynamic_si
 
 Prints one table:
 - policy inference latency at batch 1 (median over many calls), both the raw network and the
@@ -63,6 +63,8 @@ def main(argv: list[str] | None = None) -> int:
                         help="time the tracked-state controllers (one table) instead")
     parser.add_argument("--steps", type=int, default=300, help="--controllers: frames per controller")
     parser.add_argument("--seed", type=int, default=7, help="--controllers: the env's seed")
+    parser.add_argument("--match", default="", metavar="TEXT",
+                        help="--controllers: only those whose name or env id contains TEXT")
     parser.add_argument("--compare-estimators", action="store_true",
                         help="--controllers: also run those on the linearised fit with Gauss-Newton")
     add_config_arguments(parser)
@@ -71,7 +73,7 @@ def main(argv: list[str] | None = None) -> int:
         if args.steps < 40:
             parser.error("--steps must be >= 40 (the first 20 frames are not timed)")
         torch.set_num_threads(args.threads)
-        return controller_table(args.steps, args.seed, args.compare_estimators)
+        return controller_table(args.steps, args.seed, args.compare_estimators, args.match)
 
     import gymnasium as gym
     import ncpa_gym  # noqa: F401
@@ -200,7 +202,7 @@ def _time_controller(controller, env, steps: int, seed: int) -> tuple[np.ndarray
     return np.array(times[20:]), dict(controller.stage_seconds)
 
 
-def controller_table(steps: int, seed: int, compare: bool) -> int:
+def controller_table(steps: int, seed: int, compare: bool, match: str = "") -> int:
     """Print the per-frame compute of every tracked-state controller (module docstring)."""
     import gymnasium as gym
     import ncpa_gym  # noqa: F401
@@ -210,11 +212,13 @@ def controller_table(steps: int, seed: int, compare: bool) -> int:
     print(f"Tracked-state controllers: predict per frame on {platform.processor() or platform.machine()},"
           f" torch {torch.__version__}, {torch.get_num_threads()} thread(s); {steps - 20} frames "
           f"after the first 20, seed {seed}")
-    head = (f"| controller | env | estimator | median ms | p99 ms | "
+    head = ("| controller | env | estimator | median ms | p99 ms | "
             + " | ".join(STAGES) + " | other | x median |")
     print(head)
     print("|" + "---|" * (head.count("|") - 1))
     for label, env_id, factory in _controllers():
+        if match not in label and match not in env_id:
+            continue
         # dynamic envs: one episode of all the frames; static ones: their 20-step episodes
         env = gym.make(env_id, **({"max_episode_steps": steps} if "Dynamic" in env_id else {}))
         own = factory(env)

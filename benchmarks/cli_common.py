@@ -194,6 +194,17 @@ def _summary_md(title: str, lines: Sequence[str], table: str, figs: dict[str, st
     return "\n".join(out)
 
 
+def _report(outdir: Path, title: str, lines: Sequence[str], table: str, figs: dict[str, str]) -> None:
+    """Write ``outdir/summary.md`` and print the same summary, then where the results are."""
+    (outdir / "summary.md").write_text(_summary_md(title, lines, table, figs), encoding="utf-8")
+    print(f"## {title}\n")
+    for line in lines:
+        print(line)
+    print()
+    print(table, flush=True)
+    print(f"\nresults: {outdir / 'results.json'}, {outdir / 'summary.md'}; figures in {outdir}", flush=True)
+
+
 def _make_outdir(outdir: Path) -> None:
     try:
         outdir.mkdir(parents=True, exist_ok=True)

@@ -13,7 +13,7 @@ from benchmarks.agents import AGENT_SPECS_HELP, DATA_DIR, agent_labels, build_ag
     parse_agent_specs, r0_sweep_agents, shipped_checkpoint
 from benchmarks.cli_common import DEFAULT_ENV, DEFAULT_OUT, CLIError, _add_run_options, _check_env, \
     _display_path, _figures, _Formatter, _listify, _log, _make_env, _make_outdir, _paper_json, \
-    _parse_env_kwargs, _run_header, _set_threads, _summary_md, _wrap, _write_json
+    _parse_env_kwargs, _report, _run_header, _set_threads, _summary_md, _wrap, _write_json
 
 __all__ = ["run_comparison", "cmd_compare", "cmd_paper", "add_parser"]
 
@@ -229,14 +229,7 @@ def _r0_sweep(args, exp, specs, env_kwargs, outdir: Path) -> int:
     for run in runs:
         for n, p in run["figures"].items():
             all_figs[f"r0={run['r0']:g} m/{n}"] = p
-    (outdir / "summary.md").write_text(_summary_md(f"r0-sweep: {exp.description}", lines, table, all_figs),
-                                       encoding="utf-8")
-    print(f"## r0-sweep: {exp.description}\n")
-    for line in lines:
-        print(line)
-    print()
-    print(table, flush=True)
-    print(f"\nresults: {outdir / 'results.json'}, {outdir / 'summary.md'}; figures in {outdir}", flush=True)
+    _report(outdir, f"r0-sweep: {exp.description}", lines, table, all_figs)
     return 0
 
 

@@ -15,7 +15,7 @@ from pathlib import Path
 
 from benchmarks.agents import AGENT_SPECS_HELP, agent_labels, default_agents, parse_agent_specs
 from benchmarks.cli_common import CLIError, _add_run_options, _check_env, _Formatter, _log, _make_outdir, \
-    _parse_env_kwargs, _run_header, _set_threads, _summary_md, _wrap, _write_json
+    _parse_env_kwargs, _report, _run_header, _set_threads, _wrap, _write_json
 
 __all__ = ["GRIDS", "cmd_robustness", "add_parser", "robustness_table"]
 
@@ -125,13 +125,7 @@ def cmd_robustness(args) -> int:
              f"{first.seed} (the same screens at every value).",
              f"Agents (calibrated from the nominal design): {', '.join(specs)}. Total wall time {wall:.1f} s."]
     title = f"robustness of {env_id} to {args.error}"
-    (outdir / "summary.md").write_text(_summary_md(title, lines, table, figs), encoding="utf-8")
-    print(f"## {title}\n")
-    for line in lines:
-        print(line)
-    print()
-    print(table, flush=True)
-    print(f"\nresults: {outdir / 'results.json'}, {outdir / 'summary.md'}; figures in {outdir}", flush=True)
+    _report(outdir, title, lines, table, figs)
     return 0
 
 
