@@ -109,11 +109,11 @@ from .optics_model import OpticsDynamics
 from .tracking import LinearisedFit
 
 ESTIMATORS = ("gauss-newton", "linearised")
-"""How a tracked state is fitted each frame: ``"gauss-newton"`` fits every sign candidate with
-:meth:`OpticsDynamics.infer` (exact Jacobian at every iteration) and keeps the one whose images fit
-the last frames best; ``"linearised"`` (:class:`~.tracking.LinearisedFit`) keeps the candidate
-whose prior fits them best and fits only that one, with the focal field's derivative fixed at the
-unaberrated pupil."""
+"""How a tracked state is fitted each frame; either way every sign candidate is fitted and the one
+whose images fit the last frames best is kept. ``"gauss-newton"``: :meth:`OpticsDynamics.infer`,
+the exact Jacobian at every iteration; ``"linearised"`` (:class:`~.tracking.LinearisedFit`): the
+candidates in one batch, with the focal field's derivative fixed at the unaberrated pupil and one
+curvature per frame (:func:`default_estimator` says where each is used)."""
 
 def default_estimator(coronagraph: str, forecast: bool, acquisition: bool) -> str:
     """The tracked fit of a controller: ``"linearised"`` (:class:`~.tracking.LinearisedFit`,
