@@ -88,6 +88,14 @@ class LinearisedFit:
         :meth:`OpticsDynamics.render`."""
         return cube_root(self.fields(x)[1] - self.ideal[2].flatten())
 
+    def _curvature(self, focal: torch.Tensor, weight: torch.Tensor, frames: int) -> torch.Tensor:
+        """The weighted curvature ``J^T W J`` (P, P) of ``frames`` frames, each taken as the one
+        of focal fields ``focal`` (C, m*m) with weights ``weight`` (m*m,), the focal field's
+        derivative fixed at the unaberrated pupil."""
+        jac = focal.real[..., None] * self.d_real + focal.imag[..., None] * self.d_imag
+        jac = jac.sum(0) * (self.scale * weight[:, None])
+        return (jac.T @ jac) * frames
+
     @torch.no_grad()
     def fit(self, frames: torch.Tensor, offsets: torch.Tensor, priors: torch.Tensor,
             prior_weight: float, starts: torch.Tensor) -> torch.Tensor:
@@ -114,10 +122,7 @@ class LinearisedFit:
         focal, residual, current = evaluate(z)
         # the image's Jacobian 2 Re(conj(F) dF/dz) / (peak C) of the newest frame at the first
         # prior, weighted; the curvature of all the frames is its own times their number
-        newest = focal[0, -1]
-        jac = newest.real[..., None] * self.d_real + newest.imag[..., None] * self.d_imag
-        jac = jac.sum(0) * (self.scale * weight[-1, :, None])
-        jtj = (jac.T @ jac) * len(frames)
+        jtj = self._curvature(focal[0, -1], weight[-1], len(frames))
         scale = jtj.diagonal().mean().clamp_min(1e-12)
         pull = prior_weight * scale
         eye = torch.eye(z.shape[1], dtype=z.dtype)
@@ -148,3 +153,4 @@ class LinearisedFit:
             residual = torch.where(better[:, None, None], t_residual, residual)
             current = torch.where(better, new, current)
         return z
+
