@@ -8,7 +8,7 @@
   PC and VVC): the classical focal-plane controllers, which use only what a bench has calibrated
   (:mod:`baselines.calibration`) and their own commands.
 - :mod:`baselines.evaluation`: the paper's static and dynamic evaluation protocols and the metrics
-  of SPEC section 3 (:func:`evaluate`, :class:`EvaluationResult`).
+  of docs/env_contract.md (:func:`evaluate`, :class:`EvaluationResult`).
 - :mod:`baselines.sb3`: a CNN features extractor for the NCPA Dict observation, hyper-parameters
   and training helpers for PPO, SAC, TD3, A2C, DDPG (CLI: ``ncpa-sb3``).
 """

@@ -1,4 +1,4 @@
-"""Evaluation harness: the paper's two protocols and the metrics of SPEC section 3.
+"""Evaluation harness: the paper's two protocols and the metrics of docs/env_contract.md.
 
 Protocols (chosen from ``env.unwrapped.dynamic`` unless given):
 
@@ -14,7 +14,7 @@ Protocols (chosen from ``env.unwrapped.dynamic`` unless given):
 
 Conventions. A trace of an episode of ``T`` steps has ``T + 1`` frames: frame 0 is the one
 observed at ``reset`` (flat DM), frame ``t`` the one observed after step ``t``; ``reward[t-1]`` is
-the reward of frame ``t``. Per-frame metrics are read from the env's ``info`` (SPEC section 3):
+the reward of frame ``t``. Per-frame metrics are read from the env's ``info`` (docs/env_contract.md, "Metrics"):
 ``strehl``, ``coronagraphic_light`` (PC/VVC only), ``residual_rms_nm``, ``residual_rms_control_nm``,
 ``ncpa_coeffs - dm_coeffs`` (the modal residual, nm), ``psf`` and ``image`` (normalised by the
 ideal non-coronagraphic peak). The modal RMS of mode ``j`` is ``sqrt(mean(residual_j**2))`` over
@@ -60,7 +60,7 @@ DEFAULT_DISCARD = 20
 class EvaluationResult:
     """Everything one evaluation run measured (JSON-serialisable, exact round trip).
 
-    Summary figures follow SPEC section 3: static protocol = last frame of each episode, then
+    Summary figures follow docs/env_contract.md ("Protocols"): static protocol = last frame of each episode, then
     mean/median over episodes; dynamic protocol = frames ``discard:`` of the long episode.
     Per-frame traces are lists of episodes (one episode under the dynamic protocol), each a list
     of ``n_steps + 1`` frames; ``reward`` has ``n_steps`` entries per episode.
@@ -296,7 +296,7 @@ def evaluate(
     progress: Optional[bool] = None,
     agent_name: Optional[str] = None,
 ) -> EvaluationResult:
-    """Run ``agent`` on ``env`` under the paper's protocol and measure SPEC section 3's metrics.
+    """Run ``agent`` on ``env`` under the paper's protocol and measure the metrics of docs/env_contract.md.
 
     Args:
         agent: anything with SB3's ``predict`` (:class:`baselines.interface.Agent`); agents with

@@ -1,4 +1,4 @@
-"""The agent protocol shared by every controller in the project (SPEC section 2).
+"""The agent protocol shared by every controller in the project (docs/agents.md).
 
 Any object with Stable-Baselines3's ``predict`` signature is an agent; SB3 models satisfy
 :class:`Agent` unchanged, and so do the references of :mod:`baselines.references` and

@@ -1,4 +1,4 @@
-"""Measure the three references on the paper's five cases (SPEC section 4) and tabulate them.
+"""Measure the three references on the paper's five cases (docs/env_contract.md, "The paper's numbers") and tabulate them.
 
     python -m baselines.paper_references --outdir runs/refs [--static-episodes 500] [--dynamic-steps 5000]
 
@@ -27,7 +27,7 @@ CASES = (
     ("NCPA-DynamicPC-v0", "coronagraphic_light"),
     ("NCPA-DynamicVVC-v0", "contrast_gain"),
 )
-#: SPEC section 4 (None: not given)
+#: the paper's numbers, Sect. 5 (None: not given)
 PAPER = {
     ("NCPA-StaticSI-v0", "open-loop"): "95.6 %", ("NCPA-StaticSI-v0", "fitting"): "99.6 %",
     ("NCPA-StaticPC-v0", "fitting"): "0.104 %",

@@ -9,6 +9,7 @@
     python benchmarks/agent_speed.py --controllers --compare-estimators --match forecast_dynamic_si
 
 Prints one table:
+
 - policy inference latency at batch 1 (median over many calls), both the raw network and the
   full ``predict`` (numpy in, numpy out);
 - the dynamics ensemble forward at batch 64: one batched computation (grouped convolutions and

@@ -1,4 +1,4 @@
-"""The paper's experiments (SPEC section 4) and the Markdown tables of ``ncpa-bench``.
+"""The paper's experiments (docs/env_contract.md, "The paper's numbers") and the Markdown tables of ``ncpa-bench``.
 
 Each :class:`Experiment` names the env, its keywords and protocol, the headline metric and the
 paper's reference numbers, so that a table can print them beside the measured ones.
@@ -88,7 +88,7 @@ def agent_kind(result: EvaluationResult) -> str:
 def contrast_gain(result: EvaluationResult, open_loop: EvaluationResult) -> tuple[float, float]:
     """Open-loop / agent raw residual contrast: at 1.5 lambda/D, and the mean ratio over 1.6-3 lambda/D.
 
-    Uses ``contrast_residual`` (|long-exposure image - unaberrated image|, the paper's VVC raw
+    Uses ``contrast_residual`` (``|long-exposure image - unaberrated image|``, the paper's VVC raw
     residual contrast) where present, else the post-coronagraph ``contrast_image``.
     """
     key = "contrast_residual" if result.contrast_residual is not None and open_loop.contrast_residual is not None \

@@ -13,7 +13,7 @@ the env), computed here from the pupil phase with a weighted least-squares fit o
   coronagraph (the field minus its projection on the aperture) / in-field light of the ideal PSF.
 
 The table gives medians of the RMS figures and the mean light, then the moving / static ratios
-(the SPEC asks for 1 within 5 %). Below it, the frozen flow: the displacement of the screen seen
+(the contract asks for 1 within 5 %). Below it, the frozen flow: the displacement of the screen seen
 ``k`` frames later, found by cross-correlating the raw screens' small scales (second differences along y) over
 x and y shifts with a parabolic peak, against ``k * wind_speed / frame_rate`` (Taylor); the
 correlation of frame t + k with frame t moved by that shift (cubic spline; 1 for a screen that

@@ -1,4 +1,4 @@
-"""Typed configuration of an NCPA environment and the six registered presets (SPEC section 1)."""
+"""Typed configuration of an NCPA environment and the six registered presets (the contract: docs/env_contract.md)."""
 
 from __future__ import annotations
 

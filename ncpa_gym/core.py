@@ -3,7 +3,7 @@
 Knows nothing of Gymnasium. :class:`ncpa_gym.env.NCPAEnv` is a view of a batch of one and
 :class:`ncpa_gym.vector.NCPAVectorEnv` drives a batch of many; both call the same methods.
 
-Per step, for every env of the batch (``a`` in [-1, 1]^K, ``c`` the DM command in nm):
+Per step, for every env of the batch (``a`` in [-1, 1]^K, ``c`` the DM command in nm)::
 
     c      <- clip(c + a * z_max, -z_max, z_max)
     phase  =  screen (piston[/tip/tilt] removed) - Z @ c        (radians at the science wavelength)

@@ -6,25 +6,28 @@ coordinates in metres, focal-plane coordinates in lambda/D (D = ``TELESCOPE_DIAM
 
 Focal plane types
 -----------------
-``"SI"``  standard imaging: ``F = M1 @ E @ M2`` (a separable matrix Fourier transform).
-``"PC"``  perfect coronagraph (HCIPy's ``PerfectCoronagraph`` of order 2): the projection of the
-          pupil field on the aperture is removed before imaging, ``E - A <A, E> / <A, A>``.
-``"VVC"`` charge-2 vector vortex with a Lyot stop, unpolarised light: the intensity is the mean of
-          the two circular polarisations, which see scalar vortices of charge +2 and -2.
-          The pupil-to-focal operator of each, ``F L V`` (HCIPy's multi-scale ``VortexCoronagraph``
-          at q = 32, the Lyot stop, the focal Fourier transform), is a dense (1089, P) matrix
-          built with HCIPy (``Optics.vortex_operator``, cached on disk, see ``cache_dir``; loaded
-          only on first use: the calibration and the exact-model policy read it). The env applies
-          it factored instead (``_vortex_factors``, also cached): its SVD truncated at
-          ``VORTEX_RANK_TOL`` of the largest singular value (rank 319 of 1089 at 48 pupil pixels),
-          the focal side expressed in the 24 x 24 subspace that the focal transform reaches.
-          That reads 40 % of the dense matrices' bytes per image (a single env's step is bound by
-          them) and is as close to plain HCIPy as the dense complex64 matrices are: both within
-          a few 1e-9 of the PSF peak, 1e-6 of the brightest pixel (``tests/test_physics.py``).
-          HCIPy's algorithm itself, batched as separable transforms (a 96 x 96 FFT level and two
-          128 x 128 MFT levels, forward once and back for each charge), needs about 6.7 M complex
-          multiply-adds and three FFTs per image, more than the dense product's 3.8 M, and timed
-          no faster than it on one thread, so it is not used.
+``"SI"``
+    standard imaging: ``F = M1 @ E @ M2`` (a separable matrix Fourier transform).
+``"PC"``
+    perfect coronagraph (HCIPy's ``PerfectCoronagraph`` of order 2): the projection of the
+    pupil field on the aperture is removed before imaging, ``E - A <A, E> / <A, A>``.
+``"VVC"``
+    charge-2 vector vortex with a Lyot stop, unpolarised light: the intensity is the mean of
+    the two circular polarisations, which see scalar vortices of charge +2 and -2.
+    The pupil-to-focal operator of each, ``F L V`` (HCIPy's multi-scale ``VortexCoronagraph``
+    at q = 32, the Lyot stop, the focal Fourier transform), is a dense (1089, P) matrix
+    built with HCIPy (``Optics.vortex_operator``, cached on disk, see ``cache_dir``; loaded
+    only on first use: the calibration and the exact-model policy read it). The env applies
+    it factored instead (``_vortex_factors``, also cached): its SVD truncated at
+    ``VORTEX_RANK_TOL`` of the largest singular value (rank 319 of 1089 at 48 pupil pixels),
+    the focal side expressed in the 24 x 24 subspace that the focal transform reaches.
+    That reads 40 % of the dense matrices' bytes per image (a single env's step is bound by
+    them) and is as close to plain HCIPy as the dense complex64 matrices are: both within
+    a few 1e-9 of the PSF peak, 1e-6 of the brightest pixel (``tests/test_physics.py``).
+    HCIPy's algorithm itself, batched as separable transforms (a 96 x 96 FFT level and two
+    128 x 128 MFT levels, forward once and back for each charge), needs about 6.7 M complex
+    multiply-adds and three FFTs per image, more than the dense product's 3.8 M, and timed
+    no faster than it on one thread, so it is not used.
 
 ELT pupil and Lyot stop
 -----------------------
