@@ -5,6 +5,7 @@ Build: ``python -m sphinx -W -b html docs docs/_build/html`` from the repository
 
 from __future__ import annotations
 
+import shutil
 import sys
 from pathlib import Path
 
@@ -33,6 +34,9 @@ html_theme = "furo"
 html_title = "po4ncpa"
 
 autosummary_generate = True
+# the API pages are generated afresh at every build, so that a module taken out of api.md leaves
+# no stale page behind
+shutil.rmtree(Path(__file__).resolve().parent / "generated", ignore_errors=True)
 # a package page documents its own docstring; its members are documented in their modules
 autodoc_default_options = {"members": True, "show-inheritance": True, "ignore-module-all": True}
 autodoc_member_order = "bysource"
