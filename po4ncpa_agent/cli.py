@@ -7,6 +7,7 @@ Examples::
     po4ncpa evaluate --checkpoint runs/si.pt --episodes 100
     po4ncpa info --checkpoint runs/si.pt
     po4ncpa train-latent --env NCPA-DynamicSI-v0 --time-limit 60 --checkpoint runs/latent.pt
+    po4ncpa convert old_latent.pt latent.pt --env-kwargs '{}'   # a latent-policy checkpoint of the old format
 
 ``--episodes`` is the TOTAL number of training episodes (warm-up included); with ``--resume`` the
 run continues from the checkpoint's episode count up to it.
@@ -206,6 +207,14 @@ def build_parser() -> argparse.ArgumentParser:
 
     info = sub.add_parser("info", help="print a checkpoint's config and counters")
     info.add_argument("--checkpoint", required=True)
+
+    cv = sub.add_parser("convert", help="rewrite a latent-policy checkpoint of the old format "
+                                        "(po4ncpa-latent-1) in the present schema")
+    cv.add_argument("old", help="the old checkpoint (read with full unpickling: only files you trust)")
+    cv.add_argument("new", help="where to write the converted checkpoint")
+    cv.add_argument("--env-kwargs", type=_env_kwargs, required=True,
+                    help="JSON object: the kwargs of the env it was trained on, which the old format "
+                         "did not record ('{}' for the registered defaults)")
 
     pl = sub.add_parser("plot", help="learning curve (PNG) from a checkpoint's training history")
     pl.add_argument("--checkpoint", required=True)
@@ -424,11 +433,34 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
     return 0
 
 
-def cmd_info(args: argparse.Namespace) -> int:
-    import torch
+def cmd_convert(args: argparse.Namespace) -> int:
+    from .latent_policy import convert_legacy_checkpoint
 
-    data = torch.load(args.checkpoint, map_location="cpu", weights_only=True)
-    out = {"env_id": data.get("env_id"), "env_kwargs": data.get("env_kwargs"),
+    if not Path(args.old).is_file():
+        raise SystemExit(f"po4ncpa convert: {args.old}: no such file")
+    if Path(args.new).resolve() == Path(args.old).resolve():
+        raise SystemExit("po4ncpa convert: NEW must differ from OLD (the old file is kept)")
+    try:
+        out = convert_legacy_checkpoint(args.old, args.new, args.env_kwargs)
+    except ValueError as exc:
+        raise SystemExit(f"po4ncpa convert: {exc}")
+    print(f"wrote {out}")
+    return 0
+
+
+def cmd_info(args: argparse.Namespace) -> int:
+    from .latent_policy import load_plain
+
+    if not Path(args.checkpoint).is_file():
+        raise SystemExit(f"po4ncpa info: --checkpoint {args.checkpoint}: no such file")
+    try:
+        data = load_plain(Path(args.checkpoint))
+    except ValueError as exc:
+        raise SystemExit(f"po4ncpa info: {exc}")
+    if not isinstance(data, dict):
+        raise SystemExit(f"po4ncpa info: {args.checkpoint} is not a PO4NCPA checkpoint")
+    out = {"format": data.get("format"), "version": data.get("version"),
+           "env_id": data.get("env_id"), "env_kwargs": data.get("env_kwargs"),
            "counters": data.get("counters"), "timings": data.get("timings"),
            "has_replay": data.get("buffer") is not None,
            "has_optimizers": data.get("optimizers") is not None, "config": data.get("config")}
@@ -452,10 +484,12 @@ def cmd_plot(args: argparse.Namespace) -> int:
                 out[name] = float(value)
             except ValueError:
                 raise SystemExit(f"po4ncpa plot: expected {flag}, got {item!r}")
-    from .latent_policy import LatentPolicyAgent
+    from .latent_policy import LatentPolicyAgent, LegacyCheckpointError
 
     try:  # either kind of checkpoint: the two histories share their keys
         agent = LatentPolicyAgent.load(args.checkpoint)
+    except LegacyCheckpointError as exc:
+        raise SystemExit(f"po4ncpa plot: {exc}")
     except ValueError:
         agent = PO4NCPA.load(args.checkpoint, verbose=0)
     if not agent.history:
@@ -483,6 +517,8 @@ def main(argv: Sequence[str] | None = None) -> int:
             return cmd_evaluate(args)
         if args.command == "plot":
             return cmd_plot(args)
+        if args.command == "convert":
+            return cmd_convert(args)
         return cmd_info(args)
     except KeyboardInterrupt:
         print("interrupted", file=sys.stderr)

@@ -19,6 +19,14 @@ state (``docs/reproduction.md``).
     agent.save("latent.pt")
     agent = LatentPolicyAgent.load("latent.pt")     # no env needed
     action, _ = agent.predict(obs)                  # SB3 signature, one env
+
+Checkpoints (schema ``FORMAT`` / ``VERSION`` 2) hold the resolved :class:`LatentPolicyConfig`, the
+controller's options (an acquisition's calibration as tensors), the env id and kwargs, the model
+and the actor: plain data and tensors, so they load with ``torch.load(weights_only=True)``. A
+checkpoint of the earlier format (``LEGACY_FORMAT``) is refused with a
+:class:`LegacyCheckpointError` that names the one-off conversion, ``po4ncpa convert OLD NEW
+--env-kwargs JSON`` (:func:`convert_legacy_checkpoint`; the old format did not record the env's
+kwargs, so the conversion is told them).
 """
 
 from __future__ import annotations
@@ -37,9 +45,15 @@ from .feedback import TrackedStateFeedback, calibration_model, with_calibration
 from .optics_model import OpticsDynamics
 
 __all__ = ["LatentActor", "LatentPolicyConfig", "LatentPolicyController", "LatentPolicyAgent",
-           "imagined_return"]
+           "LegacyCheckpointError", "convert_legacy_checkpoint", "imagined_return"]
 
-FORMAT = "po4ncpa-latent-1"
+#: the checkpoint schema of :meth:`LatentPolicyAgent.save`: ``format`` and ``version`` keys
+FORMAT = "po4ncpa-latent"
+VERSION = 2
+#: the format before version 2 (no version, no env kwargs, an acquisition's calibration pickled
+#: as numpy arrays): refused by :meth:`LatentPolicyAgent.load`, converted by
+#: :func:`convert_legacy_checkpoint` (``po4ncpa convert OLD NEW --env-kwargs JSON``)
+LEGACY_FORMAT = "po4ncpa-latent-1"
 
 
 class LatentActor(nn.Module):
@@ -135,7 +149,7 @@ class LatentPolicyAgent:
         self.controller = LatentPolicyController(self.model, self.actor, **self.controller_kwargs)
         self.action_dim = model.n_commands
         self.optimizer = torch.optim.Adam(self.actor.parameters(), lr=self.config.lr)
-        self.env_id = getattr(getattr(env, "spec", None), "id", None)
+        self.env_id, self.env_kwargs = _env_spec(env)
         self.image_shape = tuple(env.observation_space["images"].shape[1:]) if env is not None else None
         self.num_episodes = self.num_timesteps = 0
         self.train_seconds = 0.0
@@ -289,47 +303,139 @@ class LatentPolicyAgent:
 
     # ------------------------------------------------------------------------------- files
     def save(self, path: str | Path) -> None:
-        """Model, actor, controller options, config and history (a small inference file)."""
+        """Model, actor, controller options, config, env id and kwargs, and history (a small
+        inference file, schema ``FORMAT`` version ``VERSION``)."""
         path = Path(path)
         path.parent.mkdir(parents=True, exist_ok=True)
-        torch.save({"format": FORMAT, "config": dataclasses.asdict(self.config),
+        config = dataclasses.asdict(self.config)
+        config["horizon"] = list(config["horizon"])
+        torch.save({"format": FORMAT, "version": VERSION, "config": config,
                     "model_meta": self.model.meta, "model": self.model.state_dict(),
                     "actor": self.actor.state_dict(), "controller_kwargs": _plain_kwargs(self.controller_kwargs),
-                    "env_id": self.env_id, "image_shape": self.image_shape,
+                    "env_id": self.env_id, "env_kwargs": dict(self.env_kwargs),
+                    "image_shape": list(self.image_shape) if self.image_shape else None,
                     "num_episodes": self.num_episodes, "num_timesteps": self.num_timesteps,
                     "train_seconds": self.train_seconds, "history": self.history}, path)
 
     @classmethod
     def load(cls, path: str | Path, env: Any = None) -> "LatentPolicyAgent":
-        """An agent saved by :meth:`save` (``env`` only to train further)."""
-        data = torch.load(Path(path), map_location="cpu", weights_only=False)
-        if not isinstance(data, dict) or data.get("format") != FORMAT:
+        """An agent saved by :meth:`save` (``env`` only to train further); ``torch.load`` with
+        ``weights_only=True``. A checkpoint of the format before version 2 raises
+        :class:`LegacyCheckpointError` (convert it once: ``po4ncpa convert OLD NEW``)."""
+        data = load_plain(Path(path))
+        if not isinstance(data, dict) or data.get("format") not in (FORMAT, LEGACY_FORMAT):
             raise ValueError(f"{path} is not a latent-policy checkpoint ({FORMAT})")
-        cfg = data["config"]
+        if data["format"] == LEGACY_FORMAT:
+            raise LegacyCheckpointError(path)
+        if data.get("version") != VERSION:
+            raise ValueError(f"{path}: latent-policy checkpoint version {data.get('version')}, this "
+                             f"code reads version {VERSION}")
+        return cls._from_data(data, env)
+
+    @classmethod
+    def _from_data(cls, data: dict, env: Any) -> "LatentPolicyAgent":
+        """The agent of a checkpoint's contents (this version's, or a legacy one's being
+        converted: :func:`convert_legacy_checkpoint`)."""
+        cfg = dict(data["config"])
         cfg["horizon"] = tuple(cfg["horizon"])
-        # checkpoints before the vortex model saved the coronagraph alone
-        meta = data.get("model_meta") or {"coronagraph": data["coronagraph"]}
-        model = OpticsDynamics.from_state_dict(data["model"], **meta)
+        model = OpticsDynamics.from_state_dict(data["model"], **data["model_meta"])
         model.load_state_dict(data["model"])
         kwargs = dict(data["controller_kwargs"])
-        if isinstance(kwargs.get("calibration"), dict):  # an acquisition's, saved as arrays
+        if isinstance(kwargs.get("calibration"), dict):  # an acquisition's, saved as tensors
             from baselines.calibration import BenchCalibration
 
-            kwargs["calibration"] = BenchCalibration(**kwargs["calibration"])
+            kwargs["calibration"] = BenchCalibration(**{
+                k: v.numpy() if isinstance(v, torch.Tensor) else v
+                for k, v in kwargs["calibration"].items()})
         agent = cls(env, LatentPolicyConfig(**cfg), model=model, controller_kwargs=kwargs)
         agent.actor.load_state_dict(data["actor"])
         agent.actor.eval()
-        agent.env_id = data["env_id"] if env is None else agent.env_id
+        if env is None:
+            agent.env_id, agent.env_kwargs = data["env_id"], dict(data["env_kwargs"])
         agent.image_shape = tuple(data["image_shape"]) if data["image_shape"] else None
         for key in ("num_episodes", "num_timesteps", "train_seconds", "history"):
             setattr(agent, key, data[key])
         return agent
 
 
+class LegacyCheckpointError(ValueError):
+    """A latent-policy checkpoint of the format before version 2, with the command that converts it."""
+
+    def __init__(self, path: str | Path, what: str | None = None):
+        what = what or f"{path} is a latent-policy checkpoint of the old format ({LEGACY_FORMAT})"
+        super().__init__(f"{what}; convert it once with `po4ncpa convert {path} NEW.pt --env-kwargs "
+                         "JSON` (the env kwargs it was trained with, '{}' for the defaults)")
+
+
+def load_plain(path: Path) -> Any:
+    """``torch.load(weights_only=True)`` of ``path``. A file that needs full unpickling is refused
+    with :class:`LegacyCheckpointError`: the legacy format pickled an acquisition's numpy arrays."""
+    import pickle
+
+    try:
+        return torch.load(path, map_location="cpu", weights_only=True)
+    except pickle.UnpicklingError as exc:
+        if "weights only load failed" not in str(exc).lower():
+            raise
+        raise LegacyCheckpointError(path, f"{path} holds pickled Python objects (torch.load with "
+                                          f"weights_only=True refuses it): if it is a latent-policy "
+                                          f"checkpoint of the old format ({LEGACY_FORMAT})") from None
+
+
+def convert_legacy_checkpoint(src: str | Path, dst: str | Path, env_kwargs: dict) -> Path:
+    """Rewrite the legacy-format checkpoint ``src`` (``LEGACY_FORMAT``) as ``dst`` in the present
+    schema: ``env_kwargs`` (the kwargs of the env it was trained on; the old format did not record
+    them) added, the config resolved in full, an acquisition's calibration as tensors, the
+    model's metadata of the checkpoints that saved the coronagraph alone. The weights, options
+    and history are unchanged, so the agent's actions are the same bit for bit.
+
+    ``src`` is read with full unpickling (``weights_only=False``: only for files you trust).
+    """
+    src, dst = Path(src), Path(dst)
+    data = torch.load(src, map_location="cpu", weights_only=False)
+    if not isinstance(data, dict) or data.get("format") != LEGACY_FORMAT:
+        raise ValueError(f"{src} is not a legacy latent-policy checkpoint ({LEGACY_FORMAT})")
+    if not isinstance(env_kwargs, dict):
+        raise ValueError(f"env_kwargs must be a dict, got {type(env_kwargs).__name__}")
+    data = dict(data, env_kwargs=dict(env_kwargs))
+    data["config"] = dataclasses.asdict(LatentPolicyConfig(**{**data["config"],
+                                                              "horizon": tuple(data["config"]["horizon"])}))
+    # checkpoints before the vortex model saved the coronagraph alone
+    data["model_meta"] = data.get("model_meta") or {"coronagraph": data["coronagraph"]}
+    LatentPolicyAgent._from_data(data, None).save(dst)
+    return dst
+
+
+def _env_spec(env: Any) -> tuple[str | None, dict]:
+    """The env id of ``env``'s spec and the kwargs it was made with beyond the registered ones
+    (``gym.make(env_id, **kwargs)`` makes it again; ``max_episode_steps`` where it differs from
+    the registration's), or (None, {}) without a spec. Kwargs that are not plain data are
+    refused (ValueError): the checkpoint must be able to record them."""
+    import gymnasium as gym
+
+    from .agent import _json_like
+
+    spec = getattr(env, "spec", None)
+    if spec is None:
+        return None, {}
+    registered = gym.spec(spec.id)
+    kw = {k: v for k, v in (spec.kwargs or {}).items()
+          if k not in (registered.kwargs or {}) or registered.kwargs[k] != v}
+    if spec.max_episode_steps != registered.max_episode_steps:
+        kw["max_episode_steps"] = spec.max_episode_steps
+    odd = sorted(k for k, v in kw.items() if not _json_like(v))
+    if odd:
+        raise ValueError(f"env kwargs {', '.join(odd)} of {spec.id} are not plain data (numbers, "
+                         "strings, lists, dicts): a checkpoint could not record them")
+    return spec.id, kw
+
+
 def _plain_kwargs(kwargs: dict) -> dict:
     """Controller options as plain data for a checkpoint: an acquisition's calibration as a
-    dict of arrays (rebuilt by :meth:`LatentPolicyAgent.load`)."""
+    dict of tensors and plain values (rebuilt by :meth:`LatentPolicyAgent.load`)."""
     calibration = kwargs.get("calibration")
-    if calibration is None or isinstance(calibration, dict):
+    if calibration is None:
         return dict(kwargs)
-    return {**kwargs, "calibration": dataclasses.asdict(calibration)}
+    fields = calibration if isinstance(calibration, dict) else dataclasses.asdict(calibration)
+    return {**kwargs, "calibration": {k: torch.from_numpy(np.array(v, order="K")) if isinstance(v, np.ndarray)
+                                      else v for k, v in fields.items()}}
