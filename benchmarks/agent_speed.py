@@ -17,8 +17,9 @@ Prints one table:
   (8 and 5 through H in [2, 7] imagined steps in the paper's configuration), averaged over
   ``--episodes``.
 
-With ``--controllers``, one table of the tracked-state controllers instead (each shipped
-latent-state policy, and the state feedback with the frozen-flow forecast on each dynamic env):
+With ``--controllers``, one table of the tracked-state controllers instead (each latent-state
+policy of the manifest, ``benchmarks/data/models.toml``, and the state feedback with the
+frozen-flow forecast on each dynamic env):
 the per-frame compute of ``predict`` (median and p99 over ``--steps`` frames after the first 20,
 one env, seed ``--seed``) and each stage's share of it (``TrackedStateFeedback.stage_seconds``:
 the tracked fit, the sign candidates' comparison, the forecast, the control law; "other" is the
@@ -161,10 +162,12 @@ def main(argv: list[str] | None = None) -> int:
 
 
 def _controllers() -> list[tuple[str, str, object]]:
-    """(label, env id, factory of the controller given the env) of every shipped latent-state
-    policy and of the state feedback with the forecast on each dynamic env."""
+    """(label, env id, factory of the controller given the env) of every latent-state policy of
+    the manifest (``benchmarks/data/models.toml``; labelled by file stem) and of the state
+    feedback with the forecast on each dynamic env."""
     from pathlib import Path
 
+    from benchmarks.manifest import load_manifest
     from po4ncpa_agent.feedback import forecast_from_calibration
     from po4ncpa_agent.latent_policy import LatentPolicyAgent
 
@@ -172,16 +175,15 @@ def _controllers() -> list[tuple[str, str, object]]:
     for env_id in ("NCPA-DynamicSI-v0", "NCPA-DynamicPC-v0", "NCPA-DynamicVVC-v0"):
         out.append(("optics-feedback-forecast", env_id,
                     lambda env, **kw: forecast_from_calibration(env, **kw)))
-    data = Path(__file__).resolve().parent / "data"
-    for path in sorted(data.glob("po4ncpa_latent*.pt")):
-        agent = LatentPolicyAgent.load(path)
+    for model in load_manifest().find(kind="po4ncpa-latent"):
+        agent = LatentPolicyAgent.load(model.path)
 
         def factory(env, agent=agent, **kw):
             from po4ncpa_agent.latent_policy import LatentPolicyController
 
             return LatentPolicyController(agent.model, agent.actor,
                                           **{**agent.controller_kwargs, **kw})
-        out.append((path.stem, agent.env_id, factory))
+        out.append((Path(model.file).stem, agent.env_id, factory))
     return out
 
 

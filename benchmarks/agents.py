@@ -1,6 +1,7 @@
 """Which agents ``ncpa-bench`` runs: the default agent lists of ``compare`` / ``paper``
-(:func:`default_agents`), the PO4NCPA checkpoints shipped in ``benchmarks/data``
-(:func:`shipped_checkpoint`), agent-spec parsing and loading.
+(:func:`default_agents`), the PO4NCPA checkpoints shipped in ``benchmarks/data`` (read from its
+manifest, ``models.toml``: :func:`shipped_models`, :func:`shipped_checkpoint`), agent-spec
+parsing and loading.
 
 An agent spec is a reference name (``open-loop``) or ``algo:PATH`` (``po4ncpa:ckpt.pt``, ``ppo:model.zip``).
 """
@@ -15,8 +16,8 @@ from typing import Any, Optional, Sequence
 
 from benchmarks.cli_common import CLIError, _display_path, _first_line, _log
 
-__all__ = ["DATA_DIR", "REFERENCE_SPECS", "AGENT_SPECS_HELP", "shipped_checkpoint",
-           "shipped_latent_checkpoint", "default_agents",
+__all__ = ["DATA_DIR", "REFERENCE_SPECS", "AGENT_SPECS_HELP", "shipped_models", "shipped_checkpoint",
+           "shipped_r0_checkpoint", "r0_sweep_agents", "default_agents",
            "parse_agent_specs", "agent_labels", "build_agent"]
 
 DATA_DIR = Path(__file__).resolve().parent / "data"
@@ -27,29 +28,21 @@ CLASSICAL_BY_FOCAL = {"SI": "fast-and-furious", "PC": "efc", "VVC": "efc"}
 AGENT_SPECS_HELP = ", ".join(REFERENCE_SPECS) + ", fast-and-furious, efc, optics-feedback, optics-feedback-forecast, optics-feedback-acquired, po4ncpa:PATH, po4ncpa-feedback:PATH, po4ncpa-latent:PATH, ppo:PATH, sac:PATH, td3:PATH, a2c:PATH, ddpg:PATH"
 
 
-def shipped_checkpoint(env_id: str, prefix: str = "po4ncpa") -> Optional[Path]:
-    """The PO4NCPA checkpoint shipped for ``env_id`` (``benchmarks/data/po4ncpa_static_si.pt`` for
-    NCPA-StaticSI-v0, ...; ``prefix`` is the file name's start), or None when the file is not
-    there."""
-    m = re.fullmatch(r"NCPA-(Static|Dynamic)(SI|PC|VVC)-v\d+", env_id)
-    if not m:
-        return None
-    path = DATA_DIR / f"{prefix}_{m.group(1).lower()}_{m.group(2).lower()}.pt"
-    return path if path.is_file() else None
+def shipped_models(env_id: str) -> list:
+    """The manifest's entries (``benchmarks/data/models.toml``, :mod:`benchmarks.manifest`) for
+    ``env_id`` on its registered defaults (not the r0 sweep's), the paper's agent first."""
+    from benchmarks.manifest import load_manifest
+
+    found = load_manifest().find(env_id=env_id, env_kwargs={})
+    return sorted(found, key=lambda m: "paper" not in m.roles)
 
 
-def shipped_latent_checkpoint(env_id: str) -> Optional[Path]:
-    """The latent-state PO4NCPA checkpoint (beyond the paper, ``po4ncpa train-latent``) shipped for
-    ``env_id`` (``benchmarks/data/po4ncpa_latent_dynamic_si.pt`` for NCPA-DynamicSI-v0, ...), or
-    None."""
-    return shipped_checkpoint(env_id, "po4ncpa_latent")
-
-
-def shipped_latent_forecast_checkpoint(env_id: str) -> Optional[Path]:
-    """The latent-state PO4NCPA checkpoint trained with the frozen-flow forecast (beyond the
-    paper, ``po4ncpa train-latent --forecast``) shipped for ``env_id``
-    (``benchmarks/data/po4ncpa_latent_forecast_dynamic_si.pt``, ...), or None."""
-    return shipped_checkpoint(env_id, "po4ncpa_latent_forecast")
+def shipped_checkpoint(env_id: str) -> Optional[Path]:
+    """The checkpoint of the paper's agent kind (``po4ncpa:``) shipped for ``env_id`` (the
+    manifest's ``paper`` entry: ``benchmarks/data/po4ncpa_static_si.pt`` for NCPA-StaticSI-v0,
+    ...), or None where there is none (static PC)."""
+    paper = [m for m in shipped_models(env_id) if "paper" in m.roles]
+    return paper[0].path if paper else None
 
 
 #: the r0 at which the sweep's "transfer" policy was trained (paper Sect. 5.5: the 20 m policy
@@ -57,24 +50,23 @@ def shipped_latent_forecast_checkpoint(env_id: str) -> Optional[Path]:
 R0_TRANSFER_FROM = 20.0
 
 
-#: file-name prefixes of the r0-sweep policies shipped per r0, by agent kind: the paper's PO4NCPA
-#: (optics model) and the latent-state policy with the F&F acquisition (beyond the paper)
-R0_SWEEP_PREFIXES = {"po4ncpa": "po4ncpa_r0_sweep", "po4ncpa-latent": "po4ncpa_latent_acquired_r0_sweep"}
-
-
 def shipped_r0_checkpoint(r0: float, kind: str = "po4ncpa") -> Optional[Path]:
-    """The checkpoint of agent ``kind`` (``R0_SWEEP_PREFIXES``) shipped for the r0 sweep at ``r0``
-    m (``benchmarks/data/po4ncpa_r0_sweep_95m.pt``: dynamic SI, tip/tilt kept), or None."""
-    path = DATA_DIR / f"{R0_SWEEP_PREFIXES[kind]}_{float(r0):g}m.pt"
-    return path if path.is_file() else None
+    """The checkpoint of agent ``kind`` the manifest ships for the r0 sweep at ``r0`` m
+    (``benchmarks/data/po4ncpa_r0_sweep_95m.pt``: dynamic SI, tip/tilt kept), or None."""
+    from benchmarks.manifest import load_manifest
+
+    found = load_manifest().find(experiment="r0-sweep", r0=r0, kind=kind)
+    return found[0].path if found else None
 
 
 def r0_sweep_agents(r0: float) -> dict[str, str]:
-    """Label -> spec of the shipped r0-sweep policies to run at ``r0``, of each kind: the one
-    trained at this r0, and below ``R0_TRANSFER_FROM`` the one trained there (the paper's
-    transfer run)."""
+    """Label -> spec of the shipped r0-sweep policies to run at ``r0``, of each kind (the paper's
+    agent, then the best): the one trained at this r0, and below ``R0_TRANSFER_FROM`` the one
+    trained there (the paper's transfer run)."""
+    from benchmarks.manifest import KINDS
+
     out = {}
-    for kind in R0_SWEEP_PREFIXES:
+    for kind in KINDS:
         own = shipped_r0_checkpoint(r0, kind)
         if own is not None:
             out[f"{kind} (trained at this r0)"] = f"{kind}:{_display_path(own)}"
@@ -86,22 +78,21 @@ def r0_sweep_agents(r0: float) -> dict[str, str]:
 
 def default_agents(env_id: str, po4ncpa: Optional[str] = None, shipped: bool = True) -> list[str]:
     """The references, the classical controller of the env's focal plane (``fast-and-furious`` on
-    SI, ``efc`` on PC and VVC), plus ``po4ncpa:PATH`` (given, else the shipped checkpoint of
-    ``env_id`` if any and ``shipped``: an experiment that changes the env's physics, such as the
-    r0 sweep's kept tip/tilt, passes False, as the shipped policies were trained on the defaults)
-    and, with ``shipped``, ``po4ncpa-latent:PATH`` for the latent-state policies shipped for
-    ``env_id`` (beyond the paper: without, then with the frozen-flow forecast)."""
+    SI, ``efc`` on PC and VVC), then, with ``shipped``, the controllers the manifest ships for
+    ``env_id`` (the paper's agent, ``po4ncpa:PATH``, and the best PO4NCPA controller, beyond the
+    paper where it is ``po4ncpa-latent:PATH``). ``po4ncpa`` (a checkpoint) takes the place of the
+    paper's agent, with or without ``shipped``; an experiment that changes the env's physics,
+    such as the r0 sweep's kept tip/tilt, passes ``shipped=False``, as these were trained on
+    the defaults."""
     specs = list(REFERENCE_SPECS)
     m = re.fullmatch(r"NCPA-(?:Static|Dynamic)(SI|PC|VVC)-v\d+", env_id)
     if m:
         specs.append(CLASSICAL_BY_FOCAL[m.group(1)])
-    ckpt = po4ncpa if po4ncpa else (shipped_checkpoint(env_id) if shipped else None)
-    if ckpt:
-        specs.append(f"po4ncpa:{_display_path(ckpt)}")
-    for find in (shipped_latent_checkpoint, shipped_latent_forecast_checkpoint):
-        latent = find(env_id) if shipped else None
-        if latent:
-            specs.append(f"po4ncpa-latent:{_display_path(latent)}")
+    models = shipped_models(env_id) if shipped else []
+    if po4ncpa:
+        specs.append(f"po4ncpa:{_display_path(po4ncpa)}")
+        models = [model for model in models if "paper" not in model.roles]
+    specs.extend(model.spec for model in models)
     return specs
 
 def parse_agent_specs(text: str | Sequence[str]) -> list[str]:

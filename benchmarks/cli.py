@@ -7,14 +7,16 @@
     ncpa-bench robustness --error dm_gain_error       # agents on benches that are not their model
     ncpa-bench speed --quick                          # env and agent throughput, one table
     ncpa-bench envs                                   # the registered envs and their parameters
+    ncpa-bench models                                 # the shipped PO4NCPA controllers (benchmarks/data/models.toml)
     ncpa-bench sweep benchmarks/sweeps/smoke.toml     # a grid of trainings on Ray (local or --address auto)
 
 Every run writes ``OUT/results.json`` (per agent the full :class:`baselines.evaluation.EvaluationResult`),
 ``OUT/summary.md`` (the table printed on stdout) and PNG figures into ``OUT`` (default ``results/``).
 
 The subcommands live in their own modules: ``benchmarks.cli_compare`` (compare, paper),
-``benchmarks.cli_speed``, ``benchmarks.cli_plot``, ``benchmarks.cli_envs``, ``benchmarks.sweep_cli``; the agent lists and the
-shipped checkpoints in ``benchmarks.agents``; shared helpers in ``benchmarks.cli_common``. This
+``benchmarks.cli_speed``, ``benchmarks.cli_plot``, ``benchmarks.cli_envs``, ``benchmarks.cli_models``,
+``benchmarks.sweep_cli``; the agent lists in ``benchmarks.agents``, the shipped checkpoints' manifest in
+``benchmarks.manifest``; shared helpers in ``benchmarks.cli_common``. This
 module builds the parser and runs a subcommand, and re-exports the public names it always had.
 """
 
@@ -24,7 +26,7 @@ import argparse
 import sys
 from typing import Optional, Sequence
 
-from benchmarks import cli_compare, cli_envs, cli_plot, cli_robustness, cli_speed, sweep_cli
+from benchmarks import cli_compare, cli_envs, cli_models, cli_plot, cli_robustness, cli_speed, sweep_cli
 from benchmarks.agents import DATA_DIR, REFERENCE_SPECS, agent_labels, default_agents, parse_agent_specs, \
     shipped_checkpoint
 from benchmarks.cli_common import DEFAULT_ENV, DEFAULT_OUT, RESULTS_SCHEMA, RESULTS_SCHEMA_VERSION, CLIError, \
@@ -43,16 +45,16 @@ __all__ = ["main", "build_parser", "parse_agent_specs", "default_agents", "shipp
            "run_comparison", "CLIError"]
 
 #: the subcommand modules, in the order of ``ncpa-bench --help``; each adds its subcommand(s) with ``add_parser(sub)``
-SUBCOMMAND_MODULES = (cli_compare, cli_robustness, cli_speed, cli_plot, cli_envs, sweep_cli)
+SUBCOMMAND_MODULES = (cli_compare, cli_robustness, cli_speed, cli_plot, cli_envs, cli_models, sweep_cli)
 
 
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="ncpa-bench", formatter_class=argparse.RawDescriptionHelpFormatter,
         description="Compare NCPA controllers on the ncpa_gym envs, run the paper's experiments, time "
-                    "envs and agents, list the envs, run sweeps of trainings on Ray.",
+                    "envs and agents, list the envs and the shipped models, run sweeps of trainings on Ray.",
         epilog="Run `ncpa-bench SUBCOMMAND --help` for the options of each. The default job: "
-               "`ncpa-bench compare` (NCPA-StaticSI-v0, the references and the shipped PO4NCPA checkpoint).")
+               "`ncpa-bench compare` (NCPA-StaticSI-v0, the references and the shipped PO4NCPA controllers).")
     sub = parser.add_subparsers(dest="command", metavar="SUBCOMMAND")
     for module in SUBCOMMAND_MODULES:
         module.add_parser(sub)

@@ -9,10 +9,10 @@ import warnings
 from pathlib import Path
 from typing import Optional, Sequence
 
-from benchmarks.agents import AGENT_SPECS_HELP, DATA_DIR, agent_labels, build_agent, default_agents, \
-    parse_agent_specs, r0_sweep_agents, shipped_checkpoint
+from benchmarks.agents import AGENT_SPECS_HELP, agent_labels, build_agent, default_agents, \
+    parse_agent_specs, r0_sweep_agents, shipped_models
 from benchmarks.cli_common import DEFAULT_ENV, DEFAULT_OUT, CLIError, _add_run_options, _check_env, \
-    _display_path, _figures, _Formatter, _listify, _log, _make_env, _make_outdir, _paper_json, \
+    _figures, _Formatter, _listify, _log, _make_env, _make_outdir, _paper_json, \
     _parse_env_kwargs, _report, _run_header, _set_threads, _summary_md, _wrap, _write_json
 
 __all__ = ["run_comparison", "cmd_compare", "cmd_paper", "add_parser"]
@@ -139,8 +139,9 @@ def cmd_compare(args) -> int:
         raise CLIError("--episodes and --steps must be >= 1")
     _set_threads(args.threads)
     _check_env(env_id)
-    if not args.agents and not args.env and shipped_checkpoint(env_id) is None:
-        _log(f"ncpa-bench: note: no shipped PO4NCPA checkpoint in {DATA_DIR}; comparing the references only")
+    if not args.agents and not shipped_models(env_id):
+        _log(f"ncpa-bench: note: the manifest ships no PO4NCPA controller for {env_id} "
+             "(`ncpa-bench models`); comparing the references and the classical controller only")
     return _compare_and_write("compare", args.argv, env_id, env_kwargs, specs, args, Path(args.out))
 
 
@@ -247,16 +248,15 @@ def add_parser(sub) -> None:
             "OUT/results.json, OUT/summary.md (the table printed here) and the figures "
             "traces.png, long_exposure.png, contrast.png, modal_rms.png.",
             f"Without --env/--agents (the default job): {DEFAULT_ENV} with open-loop, fitting, "
-            f"fitting-delay and the shipped PO4NCPA checkpoint "
-            f"({_display_path(DATA_DIR / 'po4ncpa_static_si.pt')}, when present), 500 episodes "
-            "(the paper's protocol).",
+            "fitting-delay, fast-and-furious and the PO4NCPA controllers the manifest ships for it "
+            "(benchmarks/data/models.toml, `ncpa-bench models`), 500 episodes (the paper's protocol).",
             "  ncpa-bench compare\n"
             "  ncpa-bench compare --env NCPA-StaticPC-v0 --agents open-loop,fitting,po4ncpa:ckpt.pt --episodes 50\n"
             "  ncpa-bench compare --env NCPA-DynamicSI-v0 --set r0=30 --steps 1000 --out results/r0_30"))
     p.add_argument("--env", default=None, metavar="ID", help=f"env id (default {DEFAULT_ENV}); see `ncpa-bench envs`")
     p.add_argument("--agents", default=None, metavar="LIST",
-                   help=f"comma-separated agent specs: {ref_list} (default: the references + the shipped "
-                        "PO4NCPA checkpoint of the env, if any)")
+                   help=f"comma-separated agent specs: {ref_list} (default: the references, the classical "
+                        "controller and the PO4NCPA controllers the manifest ships for the env)")
     _add_run_options(p, DEFAULT_OUT)
     p.set_defaults(func=cmd_compare)
 
@@ -273,9 +273,10 @@ def add_parser(sub) -> None:
     p.add_argument("experiment", choices=list(EXPERIMENTS), metavar="EXPERIMENT",
                    help=f"one of {', '.join(EXPERIMENTS)}")
     p.add_argument("--agents", default=None, metavar="LIST",
-                   help=f"comma-separated agent specs ({ref_list}); default: the references, plus "
-                        "--po4ncpa PATH if given (else the shipped checkpoint of the env, if any; "
-                        "r0-sweep: the one shipped for each r0, benchmarks/data/po4ncpa_r0_sweep_R0m.pt)")
+                   help=f"comma-separated agent specs ({ref_list}); default: the references, the classical "
+                        "controller and the manifest's controllers for the experiment (the paper's agent, "
+                        "replaced by --po4ncpa PATH if given, and the best PO4NCPA controller; r0-sweep: "
+                        "those shipped for each r0; `ncpa-bench models`)")
     p.add_argument("--po4ncpa", default=None, metavar="PATH", help="a PO4NCPA checkpoint to add to the agents")
     p.add_argument("--r0", default=None, metavar="LIST", help="r0-sweep only: r0 values in m (default 95,30,20,15,10)")
     _add_run_options(p, None)
