@@ -369,14 +369,15 @@ class LegacyCheckpointError(ValueError):
 
 def load_plain(path: Path) -> Any:
     """``torch.load(weights_only=True)`` of ``path``. A file that needs full unpickling is refused
-    with :class:`LegacyCheckpointError`: the legacy format pickled an acquisition's numpy arrays."""
+    with :class:`LegacyCheckpointError` (the legacy format pickled an acquisition's numpy
+    arrays), one torch cannot read with a ValueError."""
     import pickle
 
     try:
         return torch.load(path, map_location="cpu", weights_only=True)
     except pickle.UnpicklingError as exc:
-        if "weights only load failed" not in str(exc).lower():
-            raise
+        if "unsupported global" not in str(exc).lower():
+            raise ValueError(f"{path} is not a checkpoint torch.load can read") from None
         raise LegacyCheckpointError(path, f"{path} holds pickled Python objects (torch.load with "
                                           f"weights_only=True refuses it): if it is a latent-policy "
                                           f"checkpoint of the old format ({LEGACY_FORMAT})") from None

@@ -189,8 +189,8 @@ def test_bad_input_is_refused(env, model, tmp_path):
 
 
 def test_with_an_acquisition_the_checkpoint_keeps_its_calibration(tmp_path):
-    """``--acquisition fast-and-furious``: the controller's calibration is saved as arrays and
-    rebuilt at load, without the env; the loaded agent hands the start to F&F and then acts as
+    """``--acquisition fast-and-furious``: the controller's calibration is saved as tensors (the
+    checkpoint loads with ``weights_only=True``) and rebuilt at load, without the env; the loaded agent hands the start to F&F and then acts as
     the trained one, command for command (r0 = 30 m, tip/tilt kept)."""
     env = gym.make("NCPA-DynamicSI-v0", remove_tip_tilt=False, r0=30.0, max_episode_steps=24)
     model = OpticsDynamics.from_env(env, extra_modes=4)
@@ -199,8 +199,12 @@ def test_with_an_acquisition_the_checkpoint_keeps_its_calibration(tmp_path):
                                                               "probe_steps": 20})
     agent.learn(1, progress_bar=False, checkpoint_path=tmp_path / "acq.pt")
     assert len(agent._states) == 4  # the tracked steps after the 20 of the acquisition
-    saved = torch.load(tmp_path / "acq.pt", weights_only=False)["controller_kwargs"]
-    assert isinstance(saved["calibration"], dict) and saved["acquisition"] == "fast-and-furious"
+    saved = torch.load(tmp_path / "acq.pt", weights_only=True)  # tensors and plain data only
+    assert saved["format"] == "po4ncpa-latent" and saved["version"] == 2
+    assert saved["env_kwargs"] == {"remove_tip_tilt": False, "r0": 30.0, "max_episode_steps": 24}
+    calibration = saved["controller_kwargs"]["calibration"]
+    assert isinstance(calibration["m1"], torch.Tensor) and calibration["m1"].dtype == torch.complex128
+    assert saved["controller_kwargs"]["acquisition"] == "fast-and-furious"
     loaded = LatentPolicyAgent.load(tmp_path / "acq.pt")
     np.testing.assert_array_equal(loaded.controller.calibration.z_max, agent.controller.calibration.z_max)
     obs, _ = env.reset(seed=3)

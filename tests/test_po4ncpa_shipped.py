@@ -1,5 +1,6 @@
 """The shipped dynamic-env PO4NCPA checkpoints (docs/reproduction.md): small, predict-only,
-picked by ``ncpa-bench`` by default, trained with the paper's continuing schedule."""
+picked by ``ncpa-bench`` by default from the manifest (``benchmarks/data/models.toml``), trained
+with the paper's continuing schedule."""
 
 from __future__ import annotations
 
@@ -64,9 +65,7 @@ def test_shipped_r0_sweep_checkpoint(r0):
 
 
 #: the latent-state policies shipped beside them (beyond the paper, ``po4ncpa train-latent``)
-SHIPPED_LATENT = {"NCPA-DynamicSI-v0": "po4ncpa_latent_dynamic_si.pt",
-                  "NCPA-StaticPC-v0": "po4ncpa_latent_static_pc.pt",
-                  "NCPA-DynamicPC-v0": "po4ncpa_latent_dynamic_pc.pt"}
+SHIPPED_LATENT = {"NCPA-StaticPC-v0": "po4ncpa_latent_static_pc.pt"}
 #: and those trained with the frozen-flow forecast (``po4ncpa train-latent --forecast``)
 SHIPPED_LATENT_FORECAST = {"NCPA-DynamicSI-v0": "po4ncpa_latent_forecast_dynamic_si.pt",
                            "NCPA-DynamicPC-v0": "po4ncpa_latent_forecast_dynamic_pc.pt",
@@ -79,14 +78,14 @@ def test_shipped_latent_checkpoint(env_id, forecast):
     """Small, picked by default, trained on its env (dynamic: flat resets for the first 80 % of
     the training time, then continuing episodes), with the forecast at the env's wind where it
     was trained with one, and it acts in the env."""
-    from benchmarks.agents import shipped_latent_checkpoint, shipped_latent_forecast_checkpoint
+    from benchmarks.agents import shipped_models
     from po4ncpa_agent import LatentPolicyAgent
     from po4ncpa_agent.frozen_flow import env_wind
 
     name = (SHIPPED_LATENT_FORECAST if forecast else SHIPPED_LATENT)[env_id]
     path = DATA_DIR / name
-    find = shipped_latent_forecast_checkpoint if forecast else shipped_latent_checkpoint
-    assert find(env_id) == path and path.stat().st_size < 5e6
+    best = [m for m in shipped_models(env_id) if "best" in m.roles]  # the manifest's
+    assert [m.path for m in best] == [path] and path.stat().st_size < 5e6
     assert any(spec.startswith("po4ncpa-latent:") and spec.endswith(name)
                for spec in default_agents(env_id))
     agent = LatentPolicyAgent.load(path)
