@@ -205,7 +205,7 @@ def test_bad_arguments_exit_nonzero_with_a_message(runs, case, needle):
     assert "usage: ncpa-bench compare" in err
 
 
-@pytest.mark.parametrize("sub", ["compare", "paper", "speed", "envs", "plot", "sweep"])
+@pytest.mark.parametrize("sub", ["compare", "paper", "speed", "envs", "models", "plot", "sweep"])
 def test_help_of_each_subcommand(sub, capsys):
     from benchmarks.cli import main
 

@@ -40,7 +40,6 @@ def test_the_manifest_names_two_controllers_per_experiment():
     assert all(m.budget_minutes <= 120 for m in MANIFEST.models)
 
 
-@pytest.mark.slow
 @pytest.mark.parametrize("name", [m.name for m in MANIFEST.models])
 def test_every_entry_loads_matches_builds_its_env_and_acts(name):
     model = MANIFEST.get(name)
