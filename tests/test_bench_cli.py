@@ -205,7 +205,7 @@ def test_bad_arguments_exit_nonzero_with_a_message(runs, case, needle):
     assert "usage: ncpa-bench compare" in err
 
 
-@pytest.mark.parametrize("sub", ["compare", "paper", "speed", "envs", "plot", "sweep"])
+@pytest.mark.parametrize("sub", ["compare", "paper", "speed", "envs", "models", "plot", "sweep"])
 def test_help_of_each_subcommand(sub, capsys):
     from benchmarks.cli import main
 
@@ -281,6 +281,9 @@ def test_r0_sweep_loads_no_shipped_policy_of_the_registered_physics():
 
     assert not any(s.startswith("po4ncpa") for s in default_agents("NCPA-DynamicSI-v0", shipped=False))
     assert default_agents("NCPA-DynamicSI-v0", "x.pt", shipped=False)[-1] == "po4ncpa:x.pt"
+    # with the shipped ones, a given checkpoint takes the place of the paper's agent only
+    assert default_agents("NCPA-DynamicSI-v0", "x.pt")[-2:] == [
+        "po4ncpa:x.pt", "po4ncpa-latent:benchmarks/data/po4ncpa_latent_forecast_dynamic_si.pt"]
 
 
 def test_r0_sweep_runs_the_policy_shipped_for_each_r0(runs):
