@@ -122,8 +122,8 @@ def default_estimator(coronagraph: str, forecast: bool, acquisition: bool) -> st
     lose: behind the perfect coronagraph (7-11 % coronagraphic light over 300 steps against
     0.21 %, ``docs/research_notes.md``), with an acquisition's large aberrations (r0 = 20 m,
     tip/tilt kept, seed 0: 82.7 % mean Strehl over steps 25-60 against more than 92 %) and
-    without the forecast, whose priors lag the moving screen (the shipped latent-state policy
-    (no longer shipped), 5000 steps of seed 100: 97.37 % against 99.21 %)."""
+    without the forecast, whose priors lag the moving screen (a latent-state policy trained
+    without it, 5000 steps of seed 100: 97.37 % against 99.21 %)."""
     if coronagraph not in DEFAULTS:
         raise ValueError(f"coronagraph must be one of {sorted(DEFAULTS)}, got {coronagraph!r}")
     return "linearised" if coronagraph == "none" and forecast and not acquisition else "gauss-newton"
