@@ -17,7 +17,10 @@ observed at ``reset`` (flat DM), frame ``t`` the one observed after step ``t``; 
 the reward of frame ``t``. Per-frame metrics are read from the env's ``info`` (SPEC section 3):
 ``strehl``, ``coronagraphic_light`` (PC/VVC only), ``residual_rms_nm``, ``residual_rms_control_nm``,
 ``ncpa_coeffs - dm_coeffs`` (the modal residual, nm), ``psf`` and ``image`` (normalised by the
-ideal non-coronagraphic peak). The modal RMS of mode ``j`` is ``sqrt(mean(residual_j**2))`` over
+ideal non-coronagraphic peak). A summary frame is *at the DM stroke* when the DM command of at
+least one mode sits at its limit ``|dm_coeffs_j| = z_max_j`` (``env.unwrapped.z_max``): there even
+the fitting oracle leaves a residual; ``metadata["stroke_clipped_frames"]`` counts them (static: the
+episodes whose last frame is clipped) and ``metadata["stroke_clipped_modes"]`` counts them per mode. The modal RMS of mode ``j`` is ``sqrt(mean(residual_j**2))`` over
 the summary frames. The raw contrast curve is the azimuthal average of a long-exposure image
 (already divided by the ideal peak) in annuli one pixel wide around the optical axis, versus the
 separation in lambda/D from ``env.unwrapped.focal_grid_lambda_d``; ``contrast_residual`` is the
@@ -262,14 +265,16 @@ def _floats(a: np.ndarray) -> list:
 class _FrameRecorder:
     """Accumulates per-frame metrics of one episode."""
 
-    def __init__(self, has_cl: bool):
+    def __init__(self, has_cl: bool, z_max: Optional[np.ndarray]):
         self.has_cl = has_cl
+        self.z_max = z_max
         self.strehl: list[float] = []
         self.cl: list[float] = []
         self.rms: list[float] = []
         self.rms_c: list[float] = []
         self.modal: list[np.ndarray] = []
         self.reward: list[float] = []
+        self.at_stroke: list[np.ndarray] = []  # per frame, per mode: |dm_j| at z_max_j
 
     def frame(self, info: Mapping[str, Any]) -> None:
         self.strehl.append(float(info["strehl"]))
@@ -277,9 +282,10 @@ class _FrameRecorder:
             self.cl.append(float(info["coronagraphic_light"]))
         self.rms.append(float(info["residual_rms_nm"]))
         self.rms_c.append(float(info["residual_rms_control_nm"]))
-        self.modal.append(
-            np.asarray(info["ncpa_coeffs"], dtype=np.float64) - np.asarray(info["dm_coeffs"], dtype=np.float64)
-        )
+        dm = np.asarray(info["dm_coeffs"], dtype=np.float64)
+        self.modal.append(np.asarray(info["ncpa_coeffs"], dtype=np.float64) - dm)
+        if self.z_max is not None:  # the DM clips its command at exactly z_max
+            self.at_stroke.append(np.abs(dm) >= self.z_max * (1.0 - 1e-9))
 
 
 # ---------------------------------------------------------------------------- the harness
@@ -310,7 +316,8 @@ def evaluate(
         discard: dynamic protocol: frames excluded from the summaries (default 20).
         seed: episode ``k`` is reset with ``seed + k`` (``None``: unseeded).
         deterministic: passed to ``predict``.
-        progress: tqdm progress bar; default on when the run has 1000 steps or more.
+        progress: tqdm progress bar; default on when the run has 1000 steps or more (never
+            when stderr is not a terminal).
         agent_name: label stored in the result (default: the agent's ``name`` or class name).
     """
     if isinstance(env, str):
@@ -347,6 +354,8 @@ def evaluate(
     observe = getattr(agent, "observe_info", None)
     action_shape = tuple(env.action_space.shape)
     grid = np.asarray(env.unwrapped.focal_grid_lambda_d, dtype=np.float64)
+    z_max = getattr(env.unwrapped, "z_max", None)
+    z_max = None if z_max is None else np.asarray(z_max, dtype=np.float64)
 
     total = n_episodes * n_steps
     show = (total >= 1000) if progress is None else bool(progress)
@@ -354,7 +363,8 @@ def evaluate(
     if show:
         from tqdm.auto import tqdm
 
-        bar = tqdm(total=total, desc=f"{name} on {_env_id(env)}", unit="step", leave=False)
+        bar = tqdm(total=total, desc=f"{name} on {_env_id(env)}", unit="step", leave=False,
+                   disable=None)  # None: no bar when stderr is not a terminal (a log)
 
     episodes: list[_FrameRecorder] = []
     sum_psf = None
@@ -371,7 +381,7 @@ def evaluate(
             obs, info = env.reset(seed=ep_seed)
             if has_cl is None:
                 has_cl = "coronagraphic_light" in info
-            rec = _FrameRecorder(has_cl)
+            rec = _FrameRecorder(has_cl, z_max)
             rec.frame(info)
             if observe is not None:
                 observe(info)
@@ -444,6 +454,10 @@ def evaluate(
     if ideal is not None:
         _, prof_res = radial_profile(np.abs(le_img - np.asarray(ideal, dtype=np.float64)), grid)
     modal_sel = modal[sel[0], sel[1], :].reshape(-1, modal.shape[-1])
+    stroke_sel = None
+    if z_max is not None:
+        stroke = np.array([np.stack(e.at_stroke) for e in episodes])  # (episodes, frames, modes)
+        stroke_sel = stroke[sel[0], sel[1], :].reshape(-1, stroke.shape[-1])
     mode_indices = [int(i) for i in np.asarray(getattr(env.unwrapped, "mode_indices", range(modal.shape[-1])))]
 
     spec = getattr(env, "spec", None)
@@ -456,6 +470,9 @@ def evaluate(
         "n_summary_frames": int(n_summed),
         "continued_after_truncation": int(n_continued),
     }
+    if stroke_sel is not None:
+        metadata["stroke_clipped_frames"] = int(np.count_nonzero(stroke_sel.any(axis=1)))
+        metadata["stroke_clipped_modes"] = [int(v) for v in np.count_nonzero(stroke_sel, axis=0)]
 
     return EvaluationResult(
         env_id=_env_id(env),

@@ -200,15 +200,15 @@ AGENT_LOADERS: dict[str, Callable[[str, Any], Any]] = {
     "ddpg": _sb3_loader("DDPG"),
     "po4ncpa": _lazy_loader("po4ncpa_agent", "PO4NCPA"),
     # beyond the paper: the checkpoint's optics model with state feedback in place of its policy
-    "po4ncpafeedback": _lazy_loader("po4ncpa_agent.feedback", "TrackedStateFeedback"),
+    "po4ncpa-feedback": _lazy_loader("po4ncpa_agent.feedback", "TrackedStateFeedback"),
     # beyond the paper: a PO4NCPA policy on the optics model's tracked state (po4ncpa train-latent)
-    "po4ncpalatent": _lazy_loader("po4ncpa_agent.latent_policy", "LatentPolicyAgent"),
+    "po4ncpa-latent": _lazy_loader("po4ncpa_agent.latent_policy", "LatentPolicyAgent"),
 }
 
 
 def register_agent_loader(name: str, loader: Callable[[str, Any], Any], overwrite: bool = False) -> None:
-    """Add a loader so that ``make_agent(f"{name}:PATH", env)`` works."""
-    key = name.lower()
+    """Add a loader so that ``make_agent(f"{name}:PATH", env)`` works (``_`` in ``name`` reads as ``-``)."""
+    key = name.strip().lower().replace("_", "-")
     if key in REFERENCES or key in CLASSICAL or (key in AGENT_LOADERS and not overwrite):
         raise ValueError(f"agent name {name!r} is already registered")
     AGENT_LOADERS[key] = loader
@@ -226,8 +226,8 @@ def make_agent(spec: str, env: Any = None, **kwargs: Any) -> Any:
     ``kwargs`` go to the constructor, e.g. ``gain=0.5``), ``"fast-and-furious"`` (SI envs) and
     ``"efc"`` (PC, VVC envs) (classical controllers, bound to ``env`` the same way; they raise a
     ``ValueError`` on an env they do not apply to), or ``"ALGO:PATH"`` with ALGO one of
-    :data:`AGENT_LOADERS` (``ppo``, ``sac``, ``td3``, ``a2c``, ``ddpg``, ``po4ncpa``) to load saved
-    parameters.
+    :data:`AGENT_LOADERS` (``ppo``, ``sac``, ``td3``, ``a2c``, ``ddpg``, ``po4ncpa``,
+    ``po4ncpa-feedback``, ``po4ncpa-latent``; ``_`` reads as ``-``) to load saved parameters.
 
     Raises:
         ValueError: unknown name, or a reference given a path / a learned agent given none.
@@ -250,7 +250,6 @@ def make_agent(spec: str, env: Any = None, **kwargs: Any) -> Any:
             raise ValueError(f"{key!r} needs the env it controls (it reads the env's calibration)")
         module, _, attr = CLASSICAL[key].partition(":")
         return getattr(importlib.import_module(module), attr)(env, **kwargs)
-    key = key.replace("-", "")
     if key in AGENT_LOADERS:
         if not sep or not path:
             raise ValueError(f"agent {key!r} needs saved parameters: {key}:PATH (got {spec!r})")

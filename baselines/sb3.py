@@ -279,7 +279,8 @@ class TqdmCallback(BaseCallback):
     def _on_training_start(self) -> None:
         from tqdm.auto import tqdm
 
-        self.bar = tqdm(total=self.total, unit="step", desc="training", dynamic_ncols=True)
+        self.bar = tqdm(total=self.total, unit="step", desc="training", dynamic_ncols=True,
+                        disable=None)  # None: no bar when stderr is not a terminal (a log)
 
     def _on_step(self) -> bool:
         self.bar.update(self.training_env.num_envs)

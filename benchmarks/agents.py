@@ -126,15 +126,14 @@ def parse_agent_specs(text: str | Sequence[str]) -> list[str]:
                 raise CLIError(f"{kind} agent {key!r} takes no checkpoint (got {spec!r})")
             out.append(key)
             continue
-        algo = key.replace("-", "")
-        if algo not in AGENT_LOADERS:
+        if key not in AGENT_LOADERS:
             raise CLIError(f"unknown agent {name!r} (in {spec!r}); known agents: {', '.join(agent_names())}")
         path = path.strip()
         if not sep or not path:
-            raise CLIError(f"agent {algo!r} needs a checkpoint: {algo}:PATH (got {spec!r})")
+            raise CLIError(f"agent {key!r} needs a checkpoint: {key}:PATH (got {spec!r})")
         if not (os.path.isfile(path) or os.path.isfile(path + ".zip")):
             raise CLIError(f"checkpoint file not found: {path!r} (agent {spec!r})")
-        out.append(f"{algo}:{path}")
+        out.append(f"{key}:{path}")
     return out
 
 

@@ -20,7 +20,7 @@ def cmd_envs(args) -> int:
     from tqdm.auto import tqdm
 
     info: dict[str, dict[str, Any]] = {}
-    for env_id in tqdm(ids, desc="making envs", unit="env", leave=False, disable=args.no_progress):
+    for env_id in tqdm(ids, desc="making envs", unit="env", leave=False, disable=True if args.no_progress else None):
         env = gym.make(env_id)
         u = env.unwrapped
         cfg = u.config.to_dict()

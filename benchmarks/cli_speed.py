@@ -75,7 +75,7 @@ def cmd_speed(args) -> int:
         from tqdm.auto import tqdm
 
         bar = tqdm(total=len(_env_ids()), desc="env speed", unit="env", leave=False,
-                   disable=args.no_progress)
+                   disable=True if args.no_progress else None)
         for line in gen:
             if not line.startswith("|"):
                 if line.strip():

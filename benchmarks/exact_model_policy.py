@@ -200,7 +200,7 @@ def main(argv: list[str] | None = None) -> int:
     print("| policy steps | wall time | loss per step | last-step Strehl | last-step reward |")
     print("|---|---|---|---|---|")
     start, losses = time.perf_counter(), []
-    for k in tqdm(range(1, args.steps + 1), disable=args.no_progress, unit="step"):
+    for k in tqdm(range(1, args.steps + 1), disable=True if args.no_progress else None, unit="step"):
         losses.append(trainer.update())
         if k % args.eval_every == 0 or k == args.steps:
             strehl, reward = trainer.evaluate(screens)

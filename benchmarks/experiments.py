@@ -121,7 +121,14 @@ def _gain(x: Optional[float]) -> str:
 
 
 def _bmw(values) -> str:
-    return " / ".join(f"{v:.1f}" if v else "0" for v in values)
+    return " / ".join(f"{float(v):.1f}" for v in values)
+
+
+def _stroke(r: EvaluationResult) -> str:
+    """``k / n``: summary frames (static: episodes, by their last frame) with the DM command of some
+    mode at its stroke limit (``metadata["stroke_clipped_frames"]``), of ``n``; ``-`` if not measured."""
+    k = r.metadata.get("stroke_clipped_frames")
+    return "-" if k is None else f"{k} / {r.metadata.get('n_summary_frames', '?')}"
 
 
 def comparison_table(results: Sequence[EvaluationResult], experiment: Optional[Experiment] = None) -> str:
@@ -148,7 +155,7 @@ def comparison_table(results: Sequence[EvaluationResult], experiment: Optional[E
         cols.append("control-space RMS best / median / worst (nm)")
         if experiment is not None and any("rms_control_bmw" in v for v in paper.values()):
             cols.append("paper control RMS b / m / w (nm)")
-    cols += ["reward mean", "predict (ms)", "wall (s)"]
+    cols += [f"{'episodes' if static else 'frames'} at DM stroke", "reward mean", "predict (ms)", "wall (s)"]
     lines = ["| " + " | ".join(cols) + " |", "|" + "|".join(["---"] + ["---:"] * (len(cols) - 1)) + "|"]
     for r in results:
         kind = agent_kind(r)
@@ -174,7 +181,7 @@ def comparison_table(results: Sequence[EvaluationResult], experiment: Optional[E
             cells.append(_bmw(r.best_median_worst("residual_rms_control_nm")))
             if "paper control RMS b / m / w (nm)" in cols:
                 cells.append(_bmw(ref["rms_control_bmw"]) if "rms_control_bmw" in ref else "-")
-        cells += [f"{r.reward_mean:.4g}", f"{r.metadata.get('predict_time_ms_mean', float('nan')):.3f}",
+        cells += [_stroke(r), f"{r.reward_mean:.4g}", f"{r.metadata.get('predict_time_ms_mean', float('nan')):.3f}",
                   f"{r.metadata.get('wall_time_s', float('nan')):.2f}"]
         lines.append("| " + " | ".join(cells) + " |")
     return "\n".join(lines)

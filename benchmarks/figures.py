@@ -7,10 +7,16 @@ naming the agents, so that it reads without the code:
   and in the DM control space). Static protocol: the best / median / worst episode of each
   agent (ranked by last-step reward). Dynamic protocol: the whole long episode.
 - :func:`plot_long_exposure`: the long-exposure PSFs (and post-coronagraph images) side by side,
-  log colour scale shared per row, axes in lambda/D.
+  log colour scale shared per row, axes in lambda/D; below them the residual against the
+  unaberrated image (``|long exposure - ideal|``), where the agents differ (near the diffraction
+  limit the PSFs themselves look alike).
 - :func:`plot_contrast`: raw contrast curves (azimuthal average / ideal peak) versus separation in
-  lambda/D, log y; the diffraction-limited (unaberrated) curve for comparison.
-- :func:`plot_modal_rms`: residual RMS of each DM mode, x = Noll index.
+  lambda/D, log y; the diffraction-limited (unaberrated) curve for comparison, and the azimuthal
+  profile of the residual ``|long exposure - ideal|``. Each agent has its own line style and
+  marker, and the agents drawn first are drawn wider, so that coinciding curves stay visible.
+- :func:`plot_modal_rms`: residual RMS of each DM mode, x = Noll index; the legend says how many
+  summary frames (static: episodes) had the DM at its stroke limit, where even the fitting oracle
+  leaves a residual.
 - :func:`plot_sweep`: Strehl and residual RMS versus a swept env parameter (the r0 sweep).
 """
 
@@ -44,6 +50,28 @@ _FIXED = {"open-loop": "tab:gray", "fitting": "tab:green", "fitting-delay": "tab
 _CYCLE = ["tab:blue", "tab:red", "tab:purple", "tab:brown", "tab:pink", "tab:olive", "tab:cyan"]
 DPI = 110
 RMS_FLOOR_NM = 0.01  # residuals below this (an oracle's numerical zero) are drawn at it on log axes
+
+
+_LINESTYLES = ("-", "--", "-.", ":", (0, (5, 1, 1, 1, 1, 1)))
+_MARKERS = "osD^vP*X"
+
+
+def _line_style(k: int, n: int) -> dict:
+    """Line style, marker and width of the ``k``-th of ``n`` agents: each its own dash and marker,
+    the first drawn widest and lowest, so that the later ones show on top of coinciding curves."""
+    widen = (n - 1 - k) / max(n - 1, 1)
+    return {"ls": _LINESTYLES[k % len(_LINESTYLES)], "marker": _MARKERS[k % len(_MARKERS)],
+            "lw": 1.2 + 2.2 * widen, "ms": 3.5 + 4.0 * widen, "zorder": 2 + k, "alpha": 0.9}
+
+
+def _stroke_text(r: EvaluationResult) -> Optional[str]:
+    """``"52 of 500 episodes at the DM stroke"`` (static) / ``"... frames ..."``, from the result's
+    metadata; None when the evaluation did not measure it."""
+    k = r.metadata.get("stroke_clipped_frames")
+    if k is None:
+        return None
+    what = "episodes" if r.protocol == "static" else "summary frames"
+    return f"{k} of {r.metadata.get('n_summary_frames', '?')} {what} at the DM stroke"
 
 
 def agent_colors(labels: Sequence[str]) -> dict[str, str]:
@@ -164,15 +192,27 @@ def _default_grid(n: int) -> np.ndarray:
     return (np.arange(n) - (n - 1) / 2) / 3.0
 
 
+def _has_ideal(ideal) -> bool:
+    """Whether the unaberrated image is worth subtracting (a perfect coronagraph leaves nothing)."""
+    return ideal is not None and float(np.max(ideal)) > 1e-9
+
+
 def plot_long_exposure(results: Sequence[EvaluationResult], path: str, grid_lambda_d=None,
-                       title: Optional[str] = None) -> str:
-    """Long-exposure PSFs side by side (one column per agent); a second row of post-coronagraph
-    images on coronagraphic envs. Log colour scale shared along each row."""
+                       title: Optional[str] = None, ideal_image=None) -> str:
+    """Long-exposure PSFs side by side (one column per agent); a row of post-coronagraph images on
+    coronagraphic envs; and, given the env's unaberrated image ``ideal_image``
+    (``env.unwrapped.ideal_image``: the ideal PSF on SI, the unaberrated coronagraphic image on
+    VVC), a row of the residual ``|long exposure - ideal_image|``, where the agents' differences
+    show. Log colour scale shared along each row."""
     results = list(results)
     coronagraphic = any(r.coronagraphic_light is not None for r in results)
-    rows = [("long_exposure_psf", "non-coronagraphic PSF")]
+    ideal = None if ideal_image is None else np.asarray(ideal_image, dtype=np.float64)
+    rows = [("long_exposure_psf", "non-coronagraphic PSF", None)]
     if coronagraphic:
-        rows.append(("long_exposure_image", "post-coronagraph image"))
+        rows.append(("long_exposure_image", "post-coronagraph image", None))
+    if _has_ideal(ideal):
+        rows.append(("long_exposure_image" if coronagraphic else "long_exposure_psf",
+                     "|image - unaberrated image|" if coronagraphic else "|PSF - unaberrated PSF|", ideal))
     n = len(results)
     psf0 = np.asarray(results[0].long_exposure_psf)
     grid = np.asarray(grid_lambda_d if grid_lambda_d is not None else _default_grid(psf0.shape[0]))
@@ -180,17 +220,22 @@ def plot_long_exposure(results: Sequence[EvaluationResult], path: str, grid_lamb
     extent = (grid[0] - half, grid[-1] + half, grid[0] - half, grid[-1] + half)
     fig, axes = plt.subplots(len(rows), n, figsize=(3.4 * n + 1.6, 3.9 * len(rows) + 0.9), squeeze=False,
                              layout="constrained")
-    for i, (key, row_name) in enumerate(rows):
+    for i, (key, row_name, subtract) in enumerate(rows):
         imgs = [np.asarray(getattr(r, key), dtype=np.float64) for r in results]
+        if subtract is not None:
+            imgs = [np.abs(im - subtract) for im in imgs]
         vmax = max(float(np.max(im)) for im in imgs)
-        vmin = max(_positive_floor(np.concatenate([im.ravel() for im in imgs]), vmax * 1e-7), vmax * 1e-7)
+        depth = 1e-4 if subtract is not None else 1e-7  # residuals: four decades, not the pixels' noise
+        vmin = max(_positive_floor(np.concatenate([im.ravel() for im in imgs]), vmax * depth), vmax * depth)
         norm = LogNorm(vmin=vmin, vmax=vmax)
         im_handle = None
         for j, (r, im) in enumerate(zip(results, imgs)):
             ax = axes[i, j]
             im_handle = ax.imshow(np.clip(im, vmin, None), origin="lower", extent=extent, norm=norm,
                                   cmap="inferno", interpolation="nearest")
-            if i == 0:
+            if subtract is not None:
+                sub = f"residual: sum {np.sum(im):.3g}, max {np.max(im):.3g}"
+            elif key == "long_exposure_psf":
                 sub = f"long-exposure Strehl {100 * r.strehl_long_exposure:.2f} %"
             else:
                 cl = r.coronagraphic_light_mean
@@ -202,6 +247,8 @@ def plot_long_exposure(results: Sequence[EvaluationResult], path: str, grid_lamb
         cb = fig.colorbar(im_handle, ax=list(axes[i]), fraction=0.04, pad=0.02, shrink=0.9)
         cb.set_label("intensity / ideal PSF peak")
     what = "long-exposure PSF" + (" and post-coronagraph image" if coronagraphic else "")
+    if _has_ideal(ideal):
+        what += ", and the residual against the unaberrated one"
     fig.suptitle(title or f"{results[0].env_id}: {what} (log scale)\n{_run_text(results[0])}", fontsize=11)
     return _save(fig, path)
 
@@ -211,40 +258,47 @@ def plot_contrast(results: Sequence[EvaluationResult], path: str, ideal_image=No
                   title: Optional[str] = None) -> str:
     """Raw contrast (azimuthal average / ideal peak) versus separation, log y.
 
-    Panels: the non-coronagraphic PSF; on coronagraphic envs the post-coronagraph image too; where
-    the results carry ``contrast_residual`` and the env has a non-zero diffraction residual (VVC),
-    the residual ``|image - unaberrated image|`` (the paper's raw residual contrast).
-    ``ideal_image``: the env's unaberrated image (``env.unwrapped.ideal_image``), drawn in black.
+    Panels: the non-coronagraphic PSF; on coronagraphic envs the post-coronagraph image too; the
+    residual against the unaberrated image where there is one (``ideal_image``, the env's
+    ``env.unwrapped.ideal_image``): on SI ``|PSF - ideal PSF|``, which shows the agents apart where
+    the PSFs themselves all follow the diffraction pattern; on VVC the results' ``contrast_residual``
+    ``|image - unaberrated image|`` (the paper's raw residual contrast). The unaberrated curve is
+    drawn in black. Each agent has its own line style and marker (the first drawn widest).
     """
     results = list(results)
     colors = agent_colors([r.agent for r in results])
     coronagraphic = any(r.coronagraphic_light is not None for r in results)
     ideal = None if ideal_image is None else np.asarray(ideal_image, dtype=np.float64)
+    grid = None
+    if ideal is not None:
+        grid = np.asarray(grid_lambda_d if grid_lambda_d is not None else _default_grid(ideal.shape[0]))
     panels = [("contrast_psf", "non-coronagraphic PSF")]
     if coronagraphic:
         panels.append(("contrast_image", "post-coronagraph image"))
         residual_ok = all(r.contrast_residual is not None for r in results)
-        if residual_ok and ideal is not None and np.max(ideal) > 1e-9:
+        if residual_ok and _has_ideal(ideal):
             panels.append(("contrast_residual", "|image - unaberrated image| (raw residual)"))
+    elif _has_ideal(ideal):
+        panels.append(("psf_residual", "|PSF - unaberrated PSF| (raw residual)"))
+
+    def curve(r: EvaluationResult, key: str) -> tuple[np.ndarray, np.ndarray]:
+        if key == "psf_residual":
+            return radial_profile(np.abs(np.asarray(r.long_exposure_psf, dtype=np.float64) - ideal), grid)
+        return np.asarray(r.separation_lambda_d), np.asarray(getattr(r, key), dtype=np.float64)
+
     fig, axes = plt.subplots(1, len(panels), figsize=(6.0 * len(panels), 4.8), squeeze=False)
-    grid = None
-    if ideal is not None:
-        grid = np.asarray(grid_lambda_d if grid_lambda_d is not None else _default_grid(ideal.shape[0]))
+    n = len(results)
     for ax, (key, name) in zip(axes[0], panels):
-        floor_vals = []
-        for r in results:
-            y = np.asarray(getattr(r, key), dtype=np.float64)
-            sep = np.asarray(r.separation_lambda_d)
-            floor_vals.append(y)
-            ax.plot(sep, np.where(y > 0, y, np.nan), color=colors[r.agent], lw=1.8, marker="o", ms=3,
-                    label=r.agent)
+        for k, r in enumerate(results):
+            sep, y = curve(r, key)
+            ax.plot(sep, np.where(y > 0, y, np.nan), color=colors[r.agent], label=r.agent, **_line_style(k, n))
         # the unaberrated reference: the ideal PSF is the SI ideal image; the ideal coronagraphic
         # image only on the image panel
         if ideal is not None and grid is not None:
             draw = (key == "contrast_image") or (key == "contrast_psf" and not coronagraphic)
-            if draw and np.max(ideal) > 1e-9:  # a perfect coronagraph leaves (numerically) nothing
+            if draw and _has_ideal(ideal):
                 s, prof = radial_profile(ideal, grid)
-                ax.plot(s, np.where(prof > 0, prof, np.nan), color="k", lw=1.2, ls="--",
+                ax.plot(s, np.where(prof > 0, prof, np.nan), color="k", lw=1.2, ls="--", zorder=2 + n,
                         label="unaberrated (diffraction only)")
         ax.set_yscale("log")
         ax.set_xlabel("separation (lambda/D)")
@@ -260,11 +314,14 @@ def plot_contrast(results: Sequence[EvaluationResult], path: str, ideal_image=No
 
 # ---------------------------------------------------------------------------- modal RMS
 def plot_modal_rms(results: Sequence[EvaluationResult], path: str, title: Optional[str] = None) -> str:
-    """Residual RMS of each DM mode over the summary frames (x = Noll index, log y)."""
+    """Residual RMS of each DM mode over the summary frames (x = Noll index, log y).
+
+    The legend gives, per agent, the summary frames (static: episodes) with the DM command of some
+    mode at its stroke limit (``metadata["stroke_clipped_frames"]``): an oracle's residual comes
+    from those alone."""
     results = list(results)
     colors = agent_colors([r.agent for r in results])
     fig, ax = plt.subplots(figsize=(11, 4.8))
-    markers = "osD^vP*X"
     allv = np.concatenate([np.asarray(r.modal_rms_nm, dtype=np.float64) for r in results])
     floor = 2 * RMS_FLOOR_NM
     any_zero = np.any(allv < RMS_FLOOR_NM)
@@ -273,16 +330,25 @@ def plot_modal_rms(results: Sequence[EvaluationResult], path: str, title: Option
         # a small horizontal dodge and shrinking markers keep coinciding agents visible
         noll = np.asarray(r.mode_indices, dtype=np.float64) + 0.12 * (k - (n - 1) / 2)
         y = np.asarray(r.modal_rms_nm, dtype=np.float64)
+        stroke = _stroke_text(r)
         ax.plot(noll, np.maximum(y, floor * 0.5) if any_zero else y, color=colors[r.agent],
-                marker=markers[k % len(markers)], ms=6 - 3 * k / max(n - 1, 1), lw=1.2, label=r.agent)
+                marker=_MARKERS[k % len(_MARKERS)], ms=6 - 3 * k / max(n - 1, 1), lw=1.2,
+                label=r.agent if stroke is None else f"{r.agent} ({stroke})")
     ax.set_yscale("log")
     ax.set_xlabel("Zernike mode (Noll index)")
     ax.set_ylabel("residual modal RMS (nm of wavefront)")
+    notes = []
     if any_zero:
-        ax.text(0.01, 0.02, f"values < {RMS_FLOOR_NM:g} nm drawn at {RMS_FLOOR_NM:g} nm", transform=ax.transAxes,
-                fontsize=8, alpha=0.7)
+        notes.append(f"values < {RMS_FLOOR_NM:g} nm drawn at {RMS_FLOOR_NM:g} nm")
+    if any(r.metadata.get("stroke_clipped_frames") for r in results):
+        notes.append("at the DM stroke: the command of some mode at its limit z_max = 3 std of its NCPA, "
+                     "where even the fitting oracle leaves a residual")
     ax.grid(True, which="both", alpha=0.3)
-    ax.legend(fontsize=9, ncol=min(len(results), 4))
+    leg = ax.legend(fontsize=8, ncol=min(len(results), 2), loc="upper center", bbox_to_anchor=(0.5, -0.13),
+                    frameon=False)
+    if notes:
+        ax.annotate("\n".join(notes), xy=(0.0, 0.0), xycoords=leg, xytext=(0, -4), textcoords="offset points",
+                    va="top", fontsize=8, alpha=0.8, annotation_clip=False)
     frames = "last frame of each episode" if results[0].protocol == "static" else \
         f"frames {results[0].discard}-{results[0].n_steps}"
     ax.set_title(title or f"{results[0].env_id}: residual RMS per DM mode (over the {frames})\n"
@@ -380,7 +446,8 @@ def plot_all(results: Sequence[EvaluationResult], outdir: str, ideal_image=None,
     results = list(results)
     return [
         plot_traces(results, os.path.join(outdir, f"{prefix}traces.png")),
-        plot_long_exposure(results, os.path.join(outdir, f"{prefix}long_exposure.png"), grid_lambda_d),
+        plot_long_exposure(results, os.path.join(outdir, f"{prefix}long_exposure.png"), grid_lambda_d,
+                           ideal_image=ideal_image),
         plot_contrast(results, os.path.join(outdir, f"{prefix}contrast.png"), ideal_image, grid_lambda_d),
         plot_modal_rms(results, os.path.join(outdir, f"{prefix}modal_rms.png")),
     ]

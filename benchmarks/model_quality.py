@@ -343,7 +343,7 @@ def train(env, config, data: Dataset, minutes: float, max_steps: int | None = No
             agent.dynamics.command_maps.mul_(gain[:, None, None])
     start = time.perf_counter()
     empty = np.zeros_like(data.actions[0, :1])
-    bar = tqdm(total=len(data), desc="store", unit="ep", disable=not progress, leave=False)
+    bar = tqdm(total=len(data), desc="store", unit="ep", disable=None if progress else True, leave=False)
     limit, stored = 60.0 * minutes, 0
     for e in range(len(data)):
         if time.perf_counter() - start > limit / 2:  # the optics model's state fits take time:
@@ -357,7 +357,7 @@ def train(env, config, data: Dataset, minutes: float, max_steps: int | None = No
         bar.update(1)
     bar.close()
     steps, chunk = 0, 25
-    bar = tqdm(desc="train", unit="step", disable=not progress, leave=False)
+    bar = tqdm(desc="train", unit="step", disable=None if progress else True, leave=False)
     while time.perf_counter() - start < limit and (max_steps is None or steps < max_steps):
         n = chunk if max_steps is None else min(chunk, max_steps - steps)
         agent.train_dynamics(n)

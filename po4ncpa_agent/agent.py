@@ -293,7 +293,8 @@ class PO4NCPA:
         bar = None
         if show_bar:
             from tqdm.auto import tqdm
-            bar = tqdm(total=int(total_episodes), desc="PO4NCPA", unit="ep", dynamic_ncols=True)
+            bar = tqdm(total=int(total_episodes), desc="PO4NCPA", unit="ep", dynamic_ncols=True,
+                       disable=None)  # None: no bar when stderr is not a terminal (a log)
 
         if cfg.pretrain_episodes and self.num_episodes == 0 and len(self.buffer) == 0:
             t0 = time.perf_counter()

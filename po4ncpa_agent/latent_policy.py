@@ -181,7 +181,8 @@ class LatentPolicyAgent:
         bar = None
         if progress_bar:
             from tqdm.auto import tqdm
-            bar = tqdm(total=int(total_episodes), desc="PO4NCPA-latent", unit="ep", dynamic_ncols=True)
+            bar = tqdm(total=int(total_episodes), desc="PO4NCPA-latent", unit="ep", dynamic_ncols=True,
+                       disable=None)  # None: no bar when stderr is not a terminal (a log)
         try:
             while self.num_episodes < target:
                 if time_limit is not None and self.train_seconds - call_start >= time_limit:

@@ -36,7 +36,7 @@ def controller():
 
 
 def test_the_spec_loads_the_checkpoints_model(controller):
-    assert parse_agent_specs(f"po4ncpa-feedback:{CHECKPOINT}") == [f"po4ncpafeedback:{CHECKPOINT}"]
+    assert parse_agent_specs(f"po4ncpa-feedback:{CHECKPOINT}") == [f"po4ncpa-feedback:{CHECKPOINT}"]
     assert isinstance(controller, TrackedStateFeedback)
     assert isinstance(controller.model, OpticsDynamics) and controller.action_dim == 55
     assert controller.env_id == "NCPA-DynamicSI-v0"

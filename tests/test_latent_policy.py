@@ -134,8 +134,8 @@ def test_the_cli_the_spec_and_the_learning_curve(tmp_path):
                          "--policy-iterations", "1", "--checkpoint", str(path), "--no-progress",
                          "--threads", "1", "--forecast", "--extra-modes", "4",
                          "--dither", "0.03"]) == 0
-    assert parse_agent_specs(f"po4ncpa-latent:{path}") == [f"po4ncpalatent:{path}"]
-    agent = make_agent(f"po4ncpalatent:{path}")
+    assert parse_agent_specs(f"po4ncpa-latent:{path}") == [f"po4ncpa-latent:{path}"]
+    agent = make_agent(f"po4ncpa_latent:{path}")
     assert isinstance(agent, LatentPolicyAgent) and agent.action_dim == 55
     assert agent.env_id == "NCPA-StaticPC-v0" and agent.image_shape == (33, 33)
     assert agent.figure_key == "coronagraphic_light_last"
