@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+from collections.abc import Mapping
 from typing import Any
 
 import gymnasium as gym
@@ -15,6 +16,8 @@ from .core import PhysicsCore
 from .render import render_frame
 from .reward import reward_fn as _reward_fn
 
+#: config fields that the env id names (NCPA-{Static|Dynamic}{SI|PC|VVC}-v0): not changeable by keyword
+FIXED_BY_ID = ("dynamic", "focal_plane")
 OBSERVATION_BOUND = 2.0  # |o| <= cbrt(max normalised intensity) ~ 1; the bound leaves room for noise
 
 
@@ -24,6 +27,13 @@ def make_config(preset: str, overrides: dict[str, Any],
     keywords raise a TypeError, bad values a ValueError)."""
     if preset not in PRESETS:
         raise ValueError(f"unknown NCPA preset {preset!r}; expected one of {sorted(PRESETS)}")
+    for key in FIXED_BY_ID:  # the id names them: a keyword may repeat them, never contradict them
+        if key in overrides and overrides[key] != getattr(PRESETS[preset], key):
+            matching = [name for name, cfg in PRESETS.items()
+                        if all(getattr(cfg, k) == overrides.get(k, getattr(PRESETS[preset], k)) for k in FIXED_BY_ID)]
+            hint = f"; make NCPA-{matching[0]}-v0 instead" if matching else ""
+            raise ValueError(f"{key}={overrides[key]!r} contradicts NCPA-{preset}-v0 (its {key} is "
+                             f"{getattr(PRESETS[preset], key)!r}){hint}")
     names = BenchErrors.field_names()
     config = PRESETS[preset].replace(caller, names, **{k: v for k, v in overrides.items() if k not in names})
     return config, BenchErrors(**{k: v for k, v in overrides.items() if k in names})
@@ -68,13 +78,22 @@ def validate_actions(actions, shape: tuple[int, ...]) -> np.ndarray:
     return np.clip(array, -1.0, 1.0).astype(np.float32)
 
 
-def parse_reset_options(options: dict | None, dynamic: bool) -> bool:
-    """``flatten_dm`` from reset options (default True); unknown options raise a ValueError."""
+def parse_reset_options(options: dict | None, dynamic: bool, vector: bool = False) -> bool:
+    """``flatten_dm`` from reset options (default True); options that are not a dict raise a
+    TypeError, unknown options a ValueError (``reset_mask`` is known to the vector env only)."""
+    supported = "'flatten_dm', 'reset_mask'" if vector else "'flatten_dm'"
+    if options is not None and not isinstance(options, Mapping):
+        raise TypeError(f"reset options must be a dict (supported keys: {supported}), e.g. "
+                        f"options={{'flatten_dm': False}}; got {type(options).__name__} {options!r}")
     options = dict(options or {})
     flatten = options.pop("flatten_dm", True)
-    options.pop("reset_mask", None)  # Gymnasium's vector-env partial reset, handled by the caller
+    if vector:
+        options.pop("reset_mask", None)  # Gymnasium's vector-env partial reset, handled by the caller
+    elif "reset_mask" in options:
+        raise ValueError("reset_mask is an option of the vector env (gymnasium.make_vec); a single env "
+                         "resets its one episode: supported option: 'flatten_dm'")
     if options:
-        raise ValueError(f"unknown reset option(s) {sorted(options)}; supported: 'flatten_dm'")
+        raise ValueError(f"unknown reset option(s) {sorted(options)}; supported: {supported}")
     if not isinstance(flatten, (bool, np.bool_)):
         raise ValueError(f"flatten_dm must be a bool, got {flatten!r}")
     if not flatten and not dynamic:
@@ -144,7 +163,9 @@ class NCPAEnv(PhysicsFacts, gym.Env):
     ## Arguments
     Every field of :class:`ncpa_gym.config.NCPAConfig` is a keyword of ``gymnasium.make``:
     ``r0``, ``outer_scale``, ``wind_speed``, ``num_modes``, ``noise``, ``remove_tip_tilt``,
-    ``pupil_pixels``, ... ; plus ``render_mode="rgb_array"``. So is every field of
+    ``pupil_pixels``, ... ; plus ``render_mode="rgb_array"``. The id fixes ``dynamic`` and
+    ``focal_plane`` (``FIXED_BY_ID``): a value that contradicts it raises ``ValueError``
+    (``gymnasium.make("NCPA-StaticSI-v0", dynamic=True)``: make ``NCPA-DynamicSI-v0`` instead). So is every field of
     :class:`ncpa_gym.bench_errors.BenchErrors` (``dm_gain_error``, ``dm_shift``, ``bandwidth``,
     ``extra_delay``, ...: an instrument that differs from its design, all off by default; the
     env's ``config``, ``core.optics`` and ``core.dm_modes_rad`` stay the design, the errors are

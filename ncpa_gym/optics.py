@@ -39,6 +39,7 @@ from __future__ import annotations
 import functools
 import hashlib
 import os
+import sys
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -231,10 +232,15 @@ def _vortex_factors(operator: np.ndarray, m1: np.ndarray, m2: np.ndarray):
     return tuple(a.astype(np.complex64) for a in (left, right, basis_v, basis_u))
 
 
+_build_reported = False  # the one line of a process that builds cached operators is printed
+
+
 def _disk_cached(name: str, key_parts, compute):
     """``compute()``, saved under ``cache_dir()`` by a hash of ``key_parts`` (arrays and strings).
 
-    ``compute`` returns an array (saved as ``.npy``) or a tuple of arrays (``.npz``)."""
+    ``compute`` returns an array (saved as ``.npy``) or a tuple of arrays (``.npz``). The first
+    build in a process prints one line on stderr (the VVC envs' first use on a machine takes up to a
+    minute)."""
     key = hashlib.sha256(f"{hcipy.__version__}-q{VORTEX_Q}-ss{SUPERSAMPLING}".encode())
     for part in key_parts:
         key.update(np.ascontiguousarray(part).tobytes() if isinstance(part, np.ndarray) else str(part).encode())
@@ -246,6 +252,11 @@ def _disk_cached(name: str, key_parts, compute):
                 return np.load(path)
             with np.load(path) as archive:
                 return tuple(archive[f"arr_{i}"] for i in range(len(archive.files)))
+    global _build_reported
+    if not _build_reported:
+        _build_reported = True
+        print(f"ncpa_gym: building the ELT pupil and vector vortex operators of the VVC envs, once per machine "
+              f"(up to a minute on one core); cached in {cache_dir()}", file=sys.stderr, flush=True)
     value = compute()
     suffix = ".npz" if isinstance(value, tuple) else ".npy"
     path = cache_dir() / (stem + suffix)

@@ -134,8 +134,34 @@ class NCPAVectorEnv(PhysicsFacts, VectorEnv):
         self._elapsed[index] = 0
         self._needs_reset[index] = False
 
+    def _parse_seeds(self, seed) -> list[int | None]:
+        """One seed (or None) per sub-env from ``reset``'s ``seed`` (Gymnasium's convention: None,
+        an int ``s`` for ``s, s + 1, ...``, or a list of ``num_envs`` ints or None); a TypeError or
+        ValueError for anything else."""
+        def is_int(value) -> bool:
+            return isinstance(value, (int, np.integer)) and not isinstance(value, (bool, np.bool_))
+
+        accepted = f"None, an int >= 0, or a list of {self.num_envs} ints >= 0 (or None)"
+        if seed is None:
+            return [None] * self.num_envs
+        if is_int(seed):
+            if seed < 0:
+                raise ValueError(f"seed must be {accepted}; got {seed!r}")
+            return [int(seed) + i for i in range(self.num_envs)]
+        if not isinstance(seed, (list, tuple, np.ndarray)):
+            raise TypeError(f"seed must be {accepted}; got {type(seed).__name__} {seed!r}")
+        seeds = list(seed)
+        if len(seeds) != self.num_envs:
+            raise ValueError(f"seed must be {accepted}; got a list of {len(seeds)}")
+        bad = [s for s in seeds if s is not None and not is_int(s)]
+        if bad:
+            raise TypeError(f"seed must be {accepted}; got {type(bad[0]).__name__} {bad[0]!r} in the list")
+        if any(s is not None and s < 0 for s in seeds):
+            raise ValueError(f"seed must be {accepted}; got {min(s for s in seeds if s is not None)!r} in the list")
+        return [None if s is None else int(s) for s in seeds]
+
     def reset(self, *, seed: int | list[int | None] | None = None, options: dict | None = None):
-        flatten = parse_reset_options(options, self.config.dynamic)
+        flatten = parse_reset_options(options, self.config.dynamic, vector=True)
         if options is None or options.get("reset_mask") is None:
             mask = self._all
         else:
@@ -144,15 +170,15 @@ class NCPAVectorEnv(PhysicsFacts, VectorEnv):
                 raise ValueError(f"reset_mask must be a bool array, got dtype {mask.dtype}")
         if mask.shape != (self.num_envs,):
             raise ValueError(f"reset_mask must have shape ({self.num_envs},), got {mask.shape}")
+        if not mask.any():  # as Gymnasium's SyncVectorEnv: a reset resets at least one sub-env
+            raise ValueError(f"reset_mask selects no sub-env (all False); give at least one True of "
+                             f"{self.num_envs}, or reset without a mask to reset them all")
         if not flatten and not self._has_reset:
             raise ValueError("flatten_dm=False continues the previous episodes; call reset() first")
-        if seed is not None:
-            seeds = [seed + i for i in range(self.num_envs)] if isinstance(seed, (int, np.integer)) else list(seed)
-            if len(seeds) != self.num_envs:
-                raise ValueError(f"expected {self.num_envs} seeds, got {len(seeds)}")
-            for i in np.flatnonzero(mask):
-                if seeds[i] is not None:
-                    self._rngs[i] = seeding.np_random(int(seeds[i]))[0]
+        seeds = self._parse_seeds(seed)
+        for i in np.flatnonzero(mask):  # every argument checked: only now does anything change
+            if seeds[i] is not None:
+                self._rngs[i] = seeding.np_random(seeds[i])[0]
         self._reset_envs(np.flatnonzero(mask), flatten)
         self._has_reset = True
         return self._observations(), self._infos(mask.copy())

@@ -12,9 +12,10 @@ if ! "$PY" -c "import torch" 2>/dev/null; then
     "$PY" -m pip install -q "torch==2.13.0" --extra-index-url https://download.pytorch.org/whl/cpu
 fi
 # the project with its test extras and the optional Ray Tune of `ncpa-bench sweep` (its tests use it);
-# the torch in .venv is pinned, so that no dependency (torchrl, tianshou, ...) moves it
+# the torch in .venv is pinned, so that no dependency (torchrl, tianshou, ...) moves it; its version
+# is read from the package metadata, as importing torch before numpy is installed warns
 CONSTRAINTS="$(mktemp)"
 trap 'rm -f "$CONSTRAINTS"' EXIT
-"$PY" -c 'import torch; print("torch==" + torch.__version__)' > "$CONSTRAINTS"
+"$PY" -c 'from importlib.metadata import version; print("torch==" + version("torch"))' > "$CONSTRAINTS"
 "$PY" -m pip install -q -c "$CONSTRAINTS" -e ".[test,sweep]"
 echo "setup: ready ($("$PY" -c 'import torch, ncpa_gym; print("torch", torch.__version__, "| ncpa_gym", ncpa_gym.__version__)'))"
