@@ -58,6 +58,13 @@ class NCPAVectorEnv(PhysicsFacts, VectorEnv):
     ``close()`` stops them.
 
     Infos are dicts of arrays with ``_key`` masks.
+
+    Sub-env ``i`` and a single env reset with the same seed and given the same actions agree up
+    to float32 rounding, not bit for bit (batched matrix products round differently from single
+    ones): the intensities to 5e-7 of the ideal PSF peak, rewards to 3e-6 relative, the Strehl to
+    5e-7. The observations ``o = cbrt(I - I_ideal)`` magnify that where ``I`` is close to
+    ``I_ideal`` (the cube root is steep at 0): measured up to 1e-4 on SI and PC, 5e-3 on VVC
+    (the largest difference over 20 steps of 4 sub-envs and 10 steps of 16, on every id).
     """
 
     metadata = {"render_modes": ["rgb_array"], "autoreset_mode": AutoresetMode.NEXT_STEP}

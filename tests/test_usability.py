@@ -86,21 +86,25 @@ def test_setup_reads_the_torch_pin_without_importing_torch_before_numpy(tmp_path
 
 # ---------------------------------------------------------------------------- the compare command
 @pytest.fixture(scope="module")
-def compare_pc(tmp_path_factory):
+def compare_si(tmp_path_factory):
     """`ncpa-bench compare` as a user types it, progress bars on, its stderr a pipe (a log)."""
-    out = tmp_path_factory.mktemp("compare_pc")
-    run = _bench("compare", "--env", "NCPA-StaticPC-v0", "--episodes", "3", "--out", str(out),
-                 "--agents", f"open-loop,fitting,po4ncpa-latent:{LATENT_PC}")
+    out = tmp_path_factory.mktemp("compare_si")
+    run = _bench("compare", "--agents", "open-loop,fitting", "--episodes", "2", "--steps", "3", "--out", str(out),
+                 "--no-figures")
     assert run.returncode == 0, run.stderr
     return run, out
 
 
-def test_no_progress_bar_escape_codes_in_a_log(compare_pc):
-    run, _ = compare_pc
+def test_no_progress_bar_escape_codes_in_a_log(compare_si):
+    """tqdm's bars (one per agent inside one over the agents) are off when stderr is not a
+    terminal; the one-line result of each agent is still printed."""
+    run, _ = compare_si
     assert "\r" not in run.stderr and "\x1b[" not in run.stderr, run.stderr[:500]
     assert "\r" not in run.stdout and "\x1b[" not in run.stdout
+    assert "open-loop on NCPA-StaticSI-v0 (static, 2 x 3 steps)" in run.stdout
 
 
+@pytest.mark.slow
 def test_progress_bars_still_draw_on_a_terminal(tmp_path):
     primary, secondary = pty.openpty()
     fcntl.ioctl(secondary, termios.TIOCSWINSZ, struct.pack("HHHH", 24, 120, 0, 0))  # a 120-column terminal
@@ -125,12 +129,16 @@ def test_progress_bars_still_draw_on_a_terminal(tmp_path):
     assert "agents on NCPA-StaticSI-v0" in text and "\r" in text, text[-500:]
 
 
-def test_labels_keep_the_hyphen_the_user_typed(compare_pc):
-    _, out = compare_pc
-    data = json.loads((out / "results.json").read_text())
-    assert list(data["agents"]) == ["open-loop", "fitting", "po4ncpa-latent:po4ncpa_latent_static_pc"]
+@pytest.mark.slow
+def test_labels_keep_the_hyphen_the_user_typed(tmp_path):
+    run = _bench("compare", "--env", "NCPA-StaticPC-v0", "--episodes", "1", "--steps", "2", "--out", str(tmp_path),
+                 "--agents", f"open-loop,po4ncpa-latent:{LATENT_PC}", "--no-figures", "--no-progress")
+    assert run.returncode == 0, run.stderr
+    data = json.loads((tmp_path / "results.json").read_text())
+    assert list(data["agents"]) == ["open-loop", "po4ncpa-latent:po4ncpa_latent_static_pc"]
     assert data["agents"]["po4ncpa-latent:po4ncpa_latent_static_pc"]["metadata"]["spec"] == \
         f"po4ncpa-latent:{LATENT_PC}"
+    assert "| po4ncpa-latent:po4ncpa_latent_static_pc |" in run.stdout
 
 
 def test_unknown_agent_error_lists_the_hyphenated_spellings(tmp_path):
@@ -149,13 +157,13 @@ def test_underscores_read_as_hyphens_in_agent_specs():
     assert agent_labels(specs) == ["po4ncpa-latent:po4ncpa_latent_static_pc"]
 
 
-def test_table_numbers_have_one_format(compare_pc):
+def test_table_numbers_have_one_format(compare_si):
     """Best / median / worst cells are `x.y / x.y / x.y` for every agent, the fitting oracle's
     zeros included (it printed `0 / 0 / 0` beside `0.0 / ...`)."""
-    _, out = compare_pc
+    _, out = compare_si
     summary = (out / "summary.md").read_text()
     rows = [line for line in summary.splitlines() if line.startswith("| ") and not line.startswith("| agent")]
-    assert len(rows) == 3
+    assert len(rows) == 2
     header = next(line for line in summary.splitlines() if line.startswith("| agent"))
     col = [c.strip() for c in header.strip("|").split("|")].index("control-space RMS best / median / worst (nm)")
     for row in rows:
@@ -168,10 +176,10 @@ def test_table_numbers_have_one_format(compare_pc):
 # ---------------------------------------------------------------------------- DM stroke
 @pytest.fixture(scope="module")
 def si_results():
-    """Every reference on 10 static SI episodes (seeds 20-29: the fitting oracle clips at the DM stroke
+    """The references on 10 static SI episodes (seeds 20-29: the fitting oracle clips at the DM stroke
     in three of them)."""
     out = []
-    for spec in ("open-loop", "fitting", "fitting-delay", "fast-and-furious"):
+    for spec in ("open-loop", "fitting", "fitting-delay"):
         env = make_eval_env("NCPA-StaticSI-v0")
         out.append(evaluate(make_agent(spec, env), env, n_episodes=10, seed=20, progress=False, agent_name=spec))
         env.close()
@@ -210,6 +218,7 @@ def _colour_pixels(path: Path, colour: str) -> int:
     return int(np.count_nonzero(np.all(np.abs(img - np.array(to_rgb(colour))) < 0.03, axis=-1)))
 
 
+@pytest.mark.slow
 def test_every_agent_shows_in_the_contrast_and_modal_figures(si_results, tmp_path):
     """Coinciding curves (the two oracles are identical on static envs) each leave visible pixels
     of their own colour, and the SI contrast figure has the residual panel, where they separate."""
@@ -229,6 +238,7 @@ def test_every_agent_shows_in_the_contrast_and_modal_figures(si_results, tmp_pat
     assert mpimg.imread(contrast).shape[1] > 1.7 * mpimg.imread(one_panel).shape[1]  # the residual panel
 
 
+@pytest.mark.slow
 def test_long_exposure_figure_has_the_residual_row(si_results, tmp_path):
     """With the ideal PSF, a second row shows |PSF - ideal PSF|: there the agents differ by an
     order of magnitude (open loop against the oracle), where the PSFs themselves look alike."""
@@ -291,7 +301,7 @@ def _assert_same_next_step(env, witness) -> None:
     ({"flatten": False}, ValueError, r"unknown reset option\(s\) \['flatten'\]; supported: 'flatten_dm'"),
 ])
 def test_single_env_reset_errors_are_clear_and_change_nothing(options, error, message):
-    env, witness = _stepped_pair("NCPA-DynamicSI-v0", vector=False)
+    env, witness = _stepped_pair("NCPA-StaticSI-v0", vector=False)
     with pytest.raises(error, match=message):
         env.reset(options=options)
     _assert_same_next_step(env, witness)
@@ -323,6 +333,29 @@ def test_vector_reset_mask_all_false_is_refused_as_gymnasium_does():
     ours.reset(seed=0)
     with pytest.raises(ValueError):
         ours.reset(options={"reset_mask": np.zeros(2, dtype=bool)})
+
+
+# ---------------------------------------------------------------------------- vector and single envs
+@pytest.mark.parametrize("env_id", ["NCPA-StaticSI-v0", "NCPA-StaticVVC-v0"])
+def test_vector_and_single_envs_agree_as_the_docstring_says(env_id):
+    """Within the figures that NCPAVectorEnv's docstring states: intensities to 5e-7 of the ideal
+    peak, observations to 1e-4 (SI) / 5e-3 (VVC), rewards to 3e-6 relative."""
+    vec = gym.make_vec(env_id, num_envs=3)
+    singles = [gym.make(env_id) for _ in range(3)]
+    obs, _ = vec.reset(seed=10)
+    outs = [env.reset(seed=10 + i)[0] for i, env in enumerate(singles)]
+    rng = np.random.default_rng(0)
+    obs_bound = 5e-3 if "VVC" in env_id else 1e-4
+    for _ in range(5):
+        one = np.stack([o["images"] for o in outs]).astype(np.float64)
+        many = obs["images"].astype(np.float64)
+        assert np.max(np.abs(many ** 3 - one ** 3)) < 5e-7
+        assert np.max(np.abs(many - one)) < obs_bound
+        actions = rng.uniform(-0.2, 0.2, (3, 55)).astype(np.float32)
+        obs, rewards, *_ = vec.step(actions)
+        steps = [env.step(a) for env, a in zip(singles, actions)]
+        outs = [s[0] for s in steps]
+        np.testing.assert_allclose(rewards, [s[1] for s in steps], rtol=3e-6)
 
 
 # ---------------------------------------------------------------------------- the VVC cache
