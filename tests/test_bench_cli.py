@@ -156,6 +156,7 @@ def _check_results(outdir: Path, env_id: str, agents: list[str], n_episodes: int
     return data
 
 
+@pytest.mark.slow
 def test_compare_static_pc(runs, tmp_path):
     rc, out, err = runs["pc"]
     assert rc == 0, err[-3000:]
@@ -173,6 +174,7 @@ def test_compare_static_pc(runs, tmp_path):
         _check_png(tmp_path / f"{name}.png")
 
 
+@pytest.mark.slow
 def test_paper_dynamic_si(runs):
     rc, out, err = runs["dyn"]
     assert rc == 0, err[-3000:]
@@ -183,6 +185,7 @@ def test_paper_dynamic_si(runs):
     assert data["paper_reference"]["numbers"]["open-loop"]["strehl"] == pytest.approx(0.954)
 
 
+@pytest.mark.slow
 def test_envs_lists_the_six_ids(runs):
     rc, out, err = runs["envs"]
     assert rc == 0, err[-3000:]
@@ -253,6 +256,7 @@ def test_agent_speed_output_parsing():
     assert rows == [("policy forward, batch 1 (median)", "0.226 ms"), ("training episode: total", "1679 ms")]
 
 
+@pytest.mark.slow
 def test_sign_ambiguity_tables(tmp_path, capsys):
     """The ceilings order as physics says, and the sign test's true rewards rank the commands."""
     import ncpa_gym  # noqa: F401
@@ -283,6 +287,7 @@ def test_r0_sweep_loads_no_shipped_policy_of_the_registered_physics():
     assert default_agents("NCPA-DynamicSI-v0", "x.pt", shipped=False)[-1] == "po4ncpa:x.pt"
 
 
+@pytest.mark.slow
 def test_r0_sweep_runs_the_policy_shipped_for_each_r0(runs):
     """Where a policy trained at an r0 is shipped (benchmarks/data/po4ncpa_r0_sweep_R0m.pt, and
     the latent-state one with the acquisition, po4ncpa_latent_acquired_r0_sweep_R0m.pt), the

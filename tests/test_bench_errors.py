@@ -431,6 +431,7 @@ def test_errors_reach_the_vector_env_pickle_and_json_spec():
     assert gym.envs.registration.EnvSpec.from_json(env.spec.to_json()).kwargs["dm_shift"] == [0.02, 0.0]
 
 
+@pytest.mark.slow
 def test_errors_reach_the_worker_processes_and_pass_the_env_checker():
     from gymnasium.utils.env_checker import check_env
 

@@ -72,6 +72,7 @@ def test_ff_even_mode_sign_after_one_diversity_step(si_env, hcipy_imager, sign):
     assert np.linalg.norm(np.delete(r, [NOLL[4], NOLL[6]])) < 0.5 * np.hypot(30.0, 40.0)  # 0.43 measured
 
 
+@pytest.mark.slow
 def test_ff_odd_modes_from_one_frame(si_env, hcipy_imager):
     aberration = {7: 25.0, 10: -15.0, 17: 10.0}  # coma, trefoil, secondary coma
     image = hcipy_imager(aberration)
@@ -82,6 +83,7 @@ def test_ff_odd_modes_from_one_frame(si_env, hcipy_imager):
     assert np.abs(np.delete(r, [NOLL[n] for n in aberration])).max() < 2.0
 
 
+@pytest.mark.slow
 def test_ff_on_the_elt_pupil(si_env):
     """The ELT pupil (segments, spiders, one thicker; HCIPy images through that pupil): odd modes
     from one frame, an even mode's sign and size after one focus step."""
@@ -110,6 +112,7 @@ def test_ff_on_the_elt_pupil(si_env):
     assert even and abs(r[NOLL[6]] + 30.0) < 6.0, r[NOLL[6]]
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("noise", [False, True])
 def test_ff_closes_the_loop_on_static_si(noise):
     """Mean last-step Strehl above 99.4 % (99.6 % measured on 30 episodes) and above 99 % within
@@ -138,6 +141,7 @@ def test_ff_refuses_bad_configurations(si_env):
         FastAndFurious(si_env).predict(batched)
 
 
+@pytest.mark.slow
 def test_ff_uses_no_privileged_information(si_env):
     """Same frames, same actions: the controller's output depends on observations only."""
     env = gym.make("NCPA-StaticSI-v0")
@@ -190,6 +194,7 @@ def test_pc_field_model_matches_hcipy():
     assert np.abs(model - factor * expected).max() < 1e-3 * np.abs(expected).max()
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("env_id,tolerance", [("NCPA-StaticPC-v0", 0.15), ("NCPA-StaticVVC-v0", 0.35)])
 def test_efc_field_estimate_matches_true_field(env_id, tolerance):
     """Small aberrations (r0 = 400 m, ~90 nm RMS), noiseless: the probe-pair estimate of the

@@ -55,6 +55,7 @@ def test_core_step_on_all_envs_equals_stepping_them_by_index():
             np.testing.assert_allclose(value, cores[1].metrics[key], rtol=1e-5, atol=1e-6, err_msg=key)
 
 
+@pytest.mark.slow
 def test_cbrt32_is_within_one_ulp_of_the_exact_cube_root_and_keeps_special_values():
     from ncpa_gym.fastmath import NEWTON_MIN_SIZE, cbrt32
 

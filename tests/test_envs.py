@@ -171,6 +171,7 @@ def test_dynamic_reset_keeps_dm_and_screen():
     assert np.all(info["dm_coeffs"] == 0)
 
 
+@pytest.mark.slow
 def test_long_dynamic_episode_is_stable():
     env = gym.make("NCPA-DynamicSI-v0", max_episode_steps=5000)
     env.reset(seed=0)
@@ -194,6 +195,7 @@ def test_long_dynamic_episode_is_stable():
     assert np.mean(far) < 0.4
 
 
+@pytest.mark.slow
 def test_no_memory_growth_over_a_long_episode():
     import tracemalloc
 
@@ -232,6 +234,7 @@ def test_vector_env_is_native_and_matches_single_envs():
             assert infos["_strehl"][i]
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("env_id, kwargs", [("NCPA-DynamicSI-v0", {}), ("NCPA-DynamicPC-v0", {"noise": True}),
                                              ("NCPA-StaticVVC-v0", {})])
 def test_worker_processes_match_one_batch(env_id, kwargs):
@@ -267,6 +270,7 @@ def test_worker_processes_match_one_batch(env_id, kwargs):
         sharded.unwrapped.core.step(actions, None)
 
 
+@pytest.mark.slow
 def test_worker_processes_bad_input():
     for bad in (-1, 9, 2.0, True):
         with pytest.raises(ValueError, match="num_workers"):

@@ -34,6 +34,7 @@ def test_exact_optics_refuse_dynamic_and_noisy_envs():
         ExactOptics(gym.make("NCPA-StaticSI-v0", noise=True))
 
 
+@pytest.mark.training
 def test_policy_learns_through_the_exact_optics():
     torch.manual_seed(0)
     trainer = ExactModelTrainer(gym.make("NCPA-StaticSI-v0"),

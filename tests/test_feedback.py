@@ -42,6 +42,7 @@ def test_the_spec_loads_the_checkpoints_model(controller):
     assert controller.env_id == "NCPA-DynamicSI-v0"
 
 
+@pytest.mark.slow
 def test_closes_the_loop_on_the_moving_screen(controller):
     """After its 6 probes the loop converges well above open loop (96.9 %): at steps 10-60 of
     seed 0 a median and a mean of 99.4 %, none below 98.3 %."""
@@ -50,6 +51,7 @@ def test_closes_the_loop_on_the_moving_screen(controller):
     assert np.all(np.abs(actions) <= 1.0) and actions.dtype == np.float32
 
 
+@pytest.mark.slow
 def test_the_dither_alternates_on_the_even_modes(controller):
     """Fed the same frames, a controller without dither commands the same first fitted action
     less the dither: +-dither on exactly the modes of even radial order (Noll 4-6, 11-15, ...)."""
@@ -72,6 +74,7 @@ def test_the_dither_alternates_on_the_even_modes(controller):
     np.testing.assert_allclose(diff[~even], 0.0, atol=1e-4)
 
 
+@pytest.mark.slow
 def test_the_random_dither_pattern_turns_at_the_same_amplitude(controller):
     """``dither_pattern="random"``: the same +-dither on exactly the even modes as the alternating
     pattern, with signs that differ between modes and between frames, the same again after a
@@ -104,6 +107,7 @@ def test_the_random_dither_pattern_turns_at_the_same_amplitude(controller):
     np.testing.assert_array_equal(signs[0], signs[1])
 
 
+@pytest.mark.slow
 def test_the_high_even_gain_scales_the_command_of_the_high_even_modes_only():
     """``high_even_gain``: fed the same frames, the first fitted command (no dither) is scaled by
     the gain on the modes of even radial order >= 6 (hcipy's Noll-to-Zernike orders, tip/tilt kept
@@ -140,6 +144,7 @@ def test_the_high_even_gain_scales_the_command_of_the_high_even_modes_only():
         TrackedStateFeedback(unknown, high_even_gain=0.5)
 
 
+@pytest.mark.slow
 def test_a_new_episode_replays_the_same_probes(controller):
     _, first = run(controller, 8, seed=1)
     _, again = run(controller, 8, seed=1)
@@ -161,6 +166,7 @@ def test_bad_input_is_refused(controller):
         TrackedStateFeedback(torch.nn.Linear(2, 2))
 
 
+@pytest.mark.slow
 def test_on_a_calibration_alone_behind_the_perfect_coronagraph():
     """``optics-feedback``: the model of the env's calibration, nothing learnt. Behind the perfect
     coronagraph it takes the negated fits as candidates and dithers every mode; after its probes
@@ -183,6 +189,7 @@ def _closed_loop_light(controller, env, steps: int) -> np.ndarray:
     return np.array(light)
 
 
+@pytest.mark.slow
 def test_behind_the_vector_vortex_with_photon_noise_and_the_forecast():
     """``optics-feedback-forecast`` on the METIS case (ELT pupil, vector vortex, photon and
     background noise): the model of the env's calibration behind the vortex, the four sign
@@ -195,6 +202,7 @@ def test_behind_the_vector_vortex_with_photon_noise_and_the_forecast():
     assert np.median(_closed_loop_light(controller, env, 30)[15:]) < 0.2 * 0.01
 
 
+@pytest.mark.slow
 def test_the_forecast_defaults_behind_the_perfect_coronagraph():
     """``optics-feedback-forecast`` on dynamic PC takes ``FORECAST_DEFAULTS`` (100 extra modes,
     dither 0.05, the twin of the last state; given keywords win) and closes the loop: after its probes the light is below
@@ -207,6 +215,7 @@ def test_the_forecast_defaults_behind_the_perfect_coronagraph():
     assert np.median(_closed_loop_light(controller, env, 30)[15:]) < 0.005
 
 
+@pytest.mark.slow
 def test_the_tuning_benchmark_prints_a_row_per_setting(capsys):
     from benchmarks import feedback_tuning
 
@@ -224,6 +233,7 @@ def test_the_tuning_benchmark_prints_a_row_per_setting(capsys):
         feedback_tuning.main(["--grid", "extra_modes=100"])
 
 
+@pytest.mark.slow
 def test_the_tuning_benchmark_takes_env_keywords_and_the_acquisition(capsys):
     """``--env-kwargs`` reach the env (the r0 sweep's 20 m case) and ``--acquisition`` hands the
     start to F&F: a row per relock rule and modal gain, its lost locks counted; bad input is
@@ -246,6 +256,7 @@ def test_the_tuning_benchmark_takes_env_keywords_and_the_acquisition(capsys):
             feedback_tuning.main(bad)
 
 
+@pytest.mark.slow
 def test_the_true_state_leaves_no_estimate_error_and_does_better(capsys):
     """``--true-state``: the control law on the true residual (gain 1, no dither: fitting + delay),
     the error columns zero; over steps 8-20 it is above the estimate-driven loop."""
@@ -262,6 +273,7 @@ def test_the_true_state_leaves_no_estimate_error_and_does_better(capsys):
     assert means[1] > means[0]
 
 
+@pytest.mark.slow
 def test_defaults_follow_the_focal_plane():
     """``DEFAULTS``: SI gain 1.0, dither 0.06, 100 extra calibration modes; the perfect
     coronagraph gain 1.0, dither 0.08, 50; both 6 full Gauss-Newton iterations (the linearised
@@ -291,6 +303,7 @@ def large_aberration_env(steps):
     return gym.make("NCPA-DynamicSI-v0", remove_tip_tilt=False, r0=20.0, max_episode_steps=steps)
 
 
+@pytest.mark.slow
 def test_the_acquisition_commands_fast_and_furious_then_tracks():
     """``optics-feedback-acquired`` at r0 = 20 m: its first ``ACQUIRE_STEPS`` commands are those of
     a Fast & Furious fed the same frames, then it tracks from a zero state; over steps 25-45 of
@@ -326,6 +339,7 @@ def test_the_acquisition_commands_fast_and_furious_then_tracks():
     assert np.mean(strehl[25:]) > np.mean(ff_strehl[25:])
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("relock_from", ["dm", "flat"])
 def test_a_lost_lock_hands_the_loop_back_to_the_acquisition(relock_from):
     """A tracked state made wrong on purpose spoils the next frames; once their sum(o^2) exceeds
@@ -355,6 +369,7 @@ def test_a_lost_lock_hands_the_loop_back_to_the_acquisition(relock_from):
         assert hybrid._reference == pytest.approx(hybrid.relock * 1e-6)
 
 
+@pytest.mark.slow
 def test_the_twin_check_of_the_last_state_undoes_a_flipped_sign_at_once():
     """A tracked state flipped to its twin on purpose (even modes negated) at r0 = 20 m: the next
     frame's estimate has the even modes' sign back with ``twin_of="state"`` (cosine with the true
@@ -383,6 +398,7 @@ def test_the_twin_check_of_the_last_state_undoes_a_flipped_sign_at_once():
     assert after["state"] > 0.5 and after["prior"] < 0.0, after
 
 
+@pytest.mark.slow
 def test_a_twin_relock_flips_the_state_first_then_hands_over():
     """``relock_twin`` at r0 = 20 m, a tracked state flipped to its twin on purpose under the
     first design's check (which cannot undo it, see above), so that the lock is lost ~35 frames
@@ -416,6 +432,7 @@ def test_a_twin_relock_flips_the_state_first_then_hands_over():
     assert ctl.twin_relocks == 1
 
 
+@pytest.mark.slow
 def test_the_acquisitions_bad_input_is_refused():
     from baselines.calibration import BenchCalibration
     from baselines.fast_and_furious import FastAndFurious

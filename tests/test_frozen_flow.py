@@ -71,6 +71,7 @@ def test_the_forecast_predicts_the_moving_screen(env, model):
         forecast.transition(1.2)
 
 
+@pytest.mark.slow
 def test_the_controller_corrects_the_forecast(env, model):
     """With a forecast, the command corrects the tracked state moved by ``a @ T - a``; without
     one, the tracked state itself."""

@@ -34,6 +34,7 @@ def test_an_untrained_actor_commands_nothing(model):
     assert torch.equal(actor(z, torch.zeros(4, model.n_commands)), torch.zeros(4, model.n_commands))
 
 
+@pytest.mark.slow
 def test_a_dm_input_actor_ignores_the_extra_modes(model):
     actor = LatentActor(model.n_modal, model.n_commands, hidden=8, inputs="dm")
     torch.nn.init.normal_(actor.linear.weight)
@@ -65,6 +66,7 @@ def test_the_imagined_step_is_the_env_clip_and_the_models_image(model, env):
     torch.testing.assert_close(ret, env.unwrapped.reward_fn(model.render(moved)))
 
 
+@pytest.mark.slow
 def test_actor_steps_approach_the_integrators_return(env, model):
     """Adam steps through the optics model alone take an actor from zero to more than half-way to
     the return of the exact correction -z of held-out states (seeded; measured 73 %)."""
@@ -86,6 +88,7 @@ def test_actor_steps_approach_the_integrators_return(env, model):
     assert (after - before) / (best - before) > 0.5
 
 
+@pytest.mark.training
 def test_learn_follows_the_continuing_schedule_and_round_trips(env, model, tmp_path):
     """4 episodes at flatten_dm_fraction 0.5: two from a flat DM, then two that continue; the
     tracked states after the probes are stored; save / load gives the same commands."""
@@ -105,6 +108,7 @@ def test_learn_follows_the_continuing_schedule_and_round_trips(env, model, tmp_p
         obs, *_ = env.step(a)
 
 
+@pytest.mark.training
 def test_behind_the_vortex_the_checkpoint_stays_small_and_round_trips(tmp_path):
     """On a VVC env the model's vortex operators are not saved (rebuilt from the sampling in
     the checkpoint's model meta): a small file that loads without the env and acts the same."""
@@ -124,6 +128,7 @@ def test_behind_the_vortex_the_checkpoint_stays_small_and_round_trips(tmp_path):
         obs, *_ = env.step(a)
 
 
+@pytest.mark.training
 def test_the_cli_the_spec_and_the_learning_curve(tmp_path):
     """``po4ncpa train-latent`` on static PC writes a checkpoint that the agent spec loads (with
     ``--forecast``'s wind, ``--dither`` and the calibration model of ``--extra-modes``) and
@@ -146,6 +151,7 @@ def test_the_cli_the_spec_and_the_learning_curve(tmp_path):
     assert (tmp_path / "c.png").stat().st_size > 10_000
 
 
+@pytest.mark.training
 def test_the_cli_sets_the_acquisition_and_its_relock(tmp_path):
     """``--acquisition fast-and-furious --relock-from flat --relock 1.4 --twin-of state
     --high-even-gain 0.5 --dither-pattern random --relock-twin`` reach the saved controller, which the loaded agent rebuilds (the
@@ -188,6 +194,7 @@ def test_bad_input_is_refused(env, model, tmp_path):
                       "--checkpoint", str(tmp_path / "y.pt")])
 
 
+@pytest.mark.training
 def test_with_an_acquisition_the_checkpoint_keeps_its_calibration(tmp_path):
     """``--acquisition fast-and-furious``: the controller's calibration is saved as arrays and
     rebuilt at load, without the env; the loaded agent hands the start to F&F and then acts as

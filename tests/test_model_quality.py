@@ -51,6 +51,7 @@ def test_the_sign_test_truth_ranks_the_correcting_command_first(data):
     assert (true[:, 1] < true[:, 2]).all()  # -e doubles the error: worse than doing nothing
 
 
+@pytest.mark.training
 def test_the_optics_model_beats_the_paper_layout_on_a_small_dataset(data):
     env = gym.make(ENV)
     train_set = mq.record(ENV, episodes=24, closed_fraction=0.25, seed=0, steps=5, batch=24)

@@ -57,6 +57,7 @@ def _defocus_episode(env, amplitude: float, diversity: np.ndarray):
     return first, obs["images"][0]
 
 
+@pytest.mark.slow
 def test_the_sign_of_an_even_mode_comes_from_one_diversity_step():
     env = gym.make("NCPA-StaticSI-v0")
     model = OpticsDynamics.from_env(env, extra_modes=0)
@@ -117,6 +118,7 @@ def test_episode_offsets_start_where_the_dm_is():
                                [0.9, 1.0, 0.5], atol=1e-6)
 
 
+@pytest.mark.slow
 def test_windowed_fit_gives_each_window_its_own_state():
     """Frames of two different aberrations, one after the other: one fit per episode must
     compromise, a fit per window recovers each (the moving screen of a dynamic env)."""
@@ -166,6 +168,7 @@ def test_recursive_fit_carries_the_even_sign_that_one_frame_pair_cannot_tell():
         model.infer(frames, offsets, prior=prior[:, :3], prior_weight=1.0, twin_restart=False)
 
 
+@pytest.mark.slow
 def test_tracked_state_follows_a_drifting_even_aberration_with_the_sign_of_its_past():
     """Frames of a growing focus and astigmatism with no diversity at all: each frame pair leaves
     the sign open (the twin renders the same frames), so the tracked state takes it from the
@@ -200,6 +203,7 @@ def test_tracked_state_follows_a_drifting_even_aberration_with_the_sign_of_its_p
         track_episode(model, frames, actions, 0.003, frames_per_fit=0)
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("preset", ["optics-dynamic", "optics-dynamic-tracked"])
 def test_dynamic_env_states_follow_the_dm_across_continuing_episodes(preset):
     """On a dynamic env, a continuing episode starts where the DM was: its stored positions go
@@ -229,6 +233,7 @@ def test_dynamic_env_states_follow_the_dm_across_continuing_episodes(preset):
     assert explained > 0.5, explained
 
 
+@pytest.mark.training
 def test_agent_trains_with_the_optics_model_and_reloads(tmp_path):
     env = gym.make("NCPA-StaticSI-v0", max_episode_steps=5)
     cfg = PRESETS["optics"].replace(warmup_episodes=1, policy_iterations=2, batch_size=8,
@@ -254,6 +259,7 @@ def test_agent_trains_with_the_optics_model_and_reloads(tmp_path):
     assert isinstance(again.dynamics, OpticsDynamics)
 
 
+@pytest.mark.training
 @pytest.mark.parametrize("preset", ["cpu-30min", "optics"])
 def test_pretraining_on_recorded_vector_env_episodes(preset):
     cfg = PRESETS[preset].replace(pretrain_episodes=3, dynamics_pretrain_iterations=2,
@@ -328,6 +334,7 @@ def test_the_vortex_model_is_saved_without_its_operators_and_rebuilt_from_its_sa
             "pupil_pixels": 32, "pixels_per_lambda_d": 3.0, "field_of_view": 5.5})
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("env_id", ["NCPA-StaticSI-v0", "NCPA-StaticVVC-v0"])
 def test_the_chord_fit_reaches_the_same_state(env_id):
     """``infer(chord=True)`` keeps the first Jacobian: started from a prior near the truth (a

@@ -71,7 +71,8 @@ def assert_infos_equal(ours, ref):
             np.testing.assert_allclose(ours[key], value, rtol=1e-4, atol=1e-5, err_msg=key)
 
 
-@pytest.mark.parametrize("env_id, kwargs", [("NCPA-StaticSI-v0", {}), ("NCPA-DynamicPC-v0", {"noise": True})])
+@pytest.mark.parametrize("env_id, kwargs", [("NCPA-StaticSI-v0", {}),
+                                            pytest.param("NCPA-DynamicPC-v0", {"noise": True}, marks=pytest.mark.slow)])
 @pytest.mark.parametrize("mode", list(AutoresetMode))
 def test_autoreset_modes_match_sync_vector_env(env_id, kwargs, mode):
     n, length = 3, 4
@@ -136,6 +137,7 @@ def torchrl_spawn():
     multiprocessing.set_start_method(before, force=True)
 
 
+@pytest.mark.integration
 @pytest.mark.parametrize("env_id", ncpa_gym.ENV_IDS)
 def test_torchrl_gym_env_every_id(env_id, torchrl_spawn):
     from torchrl.envs import GymEnv
@@ -148,6 +150,7 @@ def test_torchrl_gym_env_every_id(env_id, torchrl_spawn):
     assert rollout["next", "images"].shape == (4, 2, 33, 33)
 
 
+@pytest.mark.integration
 def test_torchrl_num_envs_serial_and_parallel(torchrl_spawn):
     from torchrl.envs import GymEnv, ParallelEnv, SerialEnv
     from torchrl.envs.utils import check_env_specs
@@ -162,6 +165,7 @@ def test_torchrl_num_envs_serial_and_parallel(torchrl_spawn):
         env.close()
 
 
+@pytest.mark.integration
 @pytest.mark.parametrize("mode", ["DISABLED", "SAME_STEP"])
 def test_torchrl_on_the_native_vector_env(mode, torchrl_spawn):
     import gymnasium
@@ -187,6 +191,7 @@ def test_torchrl_on_the_native_vector_env(mode, torchrl_spawn):
 
 
 # -- Stable-Baselines3 ---------------------------------------------------------------------------
+@pytest.mark.integration
 def test_sb3_adapter_matches_dummy_vec_env():
     from stable_baselines3.common.env_util import make_vec_env
     from stable_baselines3.common.vec_env import VecEnv
@@ -219,6 +224,7 @@ def test_sb3_adapter_matches_dummy_vec_env():
     assert ours.get_attr("z_max")[0].shape == (55,)
 
 
+@pytest.mark.integration
 def test_sb3_ppo_trains_on_the_adapter():
     from stable_baselines3.common.vec_env import VecMonitor
 
@@ -234,6 +240,7 @@ def test_sb3_ppo_trains_on_the_adapter():
 
 
 # -- Tianshou ------------------------------------------------------------------------------------
+@pytest.mark.integration
 def test_tianshou_collector_on_the_adapter():
     pytest.importorskip("tianshou")  # the test extra installs it on Python >= 3.11 (what it needs)
     from tianshou.algorithm.algorithm_base import RandomActionPolicy
@@ -259,6 +266,7 @@ def test_tianshou_collector_on_the_adapter():
     assert data.truncated.sum() >= 4 and not data.terminated.any()
 
 
+@pytest.mark.integration
 def test_tianshou_adapter_reproduces_single_envs():
     pytest.importorskip("tianshou")
     from ncpa_gym.integrations.tianshou import NCPATianshouVectorEnv
@@ -278,6 +286,7 @@ def test_tianshou_adapter_reproduces_single_envs():
 
 
 # -- the docs page -------------------------------------------------------------------------------
+@pytest.mark.integration
 def test_docs_snippets_run(torchrl_spawn):
     blocks = re.findall(r"```python\n(.*?)```", DOC.read_text(), flags=re.S)
     assert len(blocks) >= 6

@@ -24,7 +24,8 @@ from benchmarks.sweep import run_sweep  # noqa: E402
 from benchmarks.sweep_spec import load_sweep  # noqa: E402
 from benchmarks.sweep_trial import CHECKPOINT, RESULTS, read_status, run_trial, trial_dir  # noqa: E402
 
-pytestmark = pytest.mark.xdist_group("ray")  # one worker runs them all, on one local Ray
+# one worker runs them all, on one local Ray; Ray Tune is another library (not in the default run)
+pytestmark = [pytest.mark.xdist_group("ray"), pytest.mark.integration]
 ROOT = Path(__file__).resolve().parents[1]
 TINY = ('config = { ensemble_size = 2, dyn_channels = [4, 8], dyn_hidden = 32, policy_channels = [4, 8], '
         'policy_hidden = [32], batch_size = 16, warmup_episodes = 2, dynamics_iterations = 2, policy_iterations = 2 }')

@@ -39,6 +39,7 @@ def _write(tmp_path: Path, text: str, name: str = "s.toml") -> Path:
     return path
 
 
+@pytest.mark.slow
 def test_ready_sweep_files():
     names = sorted(p.stem for p in SWEEPS.glob("*.toml"))
     assert names == ["dynamic-pc", "dynamic-si", "metis-vvc", "r0-sweep", "robustness-static-si", "smoke",
@@ -139,6 +140,7 @@ def _without_ray(code: str, tmp_path: Path) -> subprocess.CompletedProcess:
                           cwd=tmp_path, env=env, capture_output=True, text=True, timeout=120)
 
 
+@pytest.mark.slow
 def test_without_ray(tmp_path):
     out = tmp_path / "out"
     proc = _without_ray(

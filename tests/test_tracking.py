@@ -46,6 +46,7 @@ def test_the_images_are_the_models_own(model):
     assert torch.allclose(rendered, frames, atol=1e-5)
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("env_id", ["NCPA-DynamicSI-v0", "NCPA-DynamicPC-v0"])
 def test_the_jacobians_error_is_first_order_in_the_phase(env_id):
     """The image Jacobian from the field derivative at zero phase against the model's exact one
@@ -114,6 +115,7 @@ def test_bad_input_is_refused():
         forecast_from_calibration(env, estimator="newton")
 
 
+@pytest.mark.slow
 def test_the_estimator_is_linearised_only_where_it_was_measured_to_hold():
     """Standard imaging with the forecast and no acquisition; never behind a coronagraph."""
     assert set(ESTIMATORS) == {"gauss-newton", "linearised"}
@@ -130,6 +132,7 @@ def test_the_estimator_is_linearised_only_where_it_was_measured_to_hold():
     assert acquired.estimator == "gauss-newton" and acquired.iterations == 6
 
 
+@pytest.mark.slow
 def test_closes_the_loop_in_real_time_steps_on_dynamic_si():
     """The state feedback with the forecast and the linearised fit keeps dynamic SI's Strehl up,
     and books its time in the stages."""
