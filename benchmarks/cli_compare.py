@@ -117,9 +117,9 @@ def _compare_and_write(command: str, argv, env_id, env_kwargs, specs, args, outd
     lines.append("Strehl and coronagraphic light: mean over the summary frames; residual RMS: median"
                  + ("; best / median / worst: the last step of the episodes ranked by last-step reward."
                     if r.protocol == "static" else "."))
-    lines.append(("Episodes at DM stroke: episodes whose last frame" if r.protocol == "static"
-                  else "Frames at DM stroke: summary frames in which") + " the DM command of at least one "
-                 "mode sits at its stroke limit z_max (3 std of that mode's NCPA); there even the fitting "
+    lines.append(("Episodes at DM stroke: episodes whose last frame has" if r.protocol == "static"
+                  else "Frames at DM stroke: summary frames with") + " the DM command of at least one "
+                 "mode at its stroke limit z_max (3 std of that mode's NCPA); there even the fitting "
                  "oracle leaves a residual.")
     if experiment is not None:
         lines.append("Paper columns: the paper's numbers (SPEC section 4) for that kind of agent; "

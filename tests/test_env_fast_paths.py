@@ -1,6 +1,7 @@
 """The whole-batch fast paths of the moving screen and the core agree exactly with the per-index paths."""
 
 import numpy as np
+import pytest
 
 from ncpa_gym.config import PRESETS
 from ncpa_gym.core import PhysicsCore
@@ -81,8 +82,6 @@ def test_cbrt32_is_within_one_ulp_of_the_exact_cube_root_and_keeps_special_value
 
 
 def test_cbrt32_refuses_other_dtypes():
-    import pytest
-
     from ncpa_gym.fastmath import cbrt32
 
     with pytest.raises(TypeError, match="float32"):

@@ -69,6 +69,7 @@ def _record(episodes: int, seed: int = 0):
     return agent
 
 
+@pytest.mark.training
 @pytest.mark.parametrize("gate,bound", [(0, 0.97), (4, 0.88)])
 def test_dynamics_fit_a_recorded_dataset(gate, bound):
     """500 Adam steps on 120 random-command transitions: the ensemble explains part of the image
@@ -126,6 +127,7 @@ def test_small_checkpoint_predicts_like_the_full_one(tmp_path):
     assert b.env_id == ENV
 
 
+@pytest.mark.training
 def test_policy_steps_improve_the_model_return():
     """The policy optimisation of Alg. 1 climbs the model return it is given (sign, gradient
     flow through the chained ensemble roll-out and the Adam steps all have to be right)."""
@@ -202,6 +204,7 @@ def test_policy_start_states_can_come_from_the_newest_transitions():
     assert agent.buffer.sample(500, np.random.default_rng(0)).min() == 0
 
 
+@pytest.mark.training
 @pytest.mark.parametrize("seed", [1, 3])
 def test_short_training_beats_the_untrained_policy(seed):
     """A short run on a small configuration (9 modes, 10-step episodes, 60 episodes, ~12 s) ends
@@ -230,6 +233,7 @@ def _cli(*args: str) -> subprocess.CompletedProcess:
                           capture_output=True, text=True, timeout=120)
 
 
+@pytest.mark.training
 def test_cli_train_resume_evaluate(tmp_path):
     ck = tmp_path / "ck.pt"
     common = ["--ensemble-size", "2", "--batch-size", "8", "--dynamics-iterations", "1",

@@ -10,6 +10,7 @@ from pathlib import Path
 
 import gymnasium as gym
 import numpy as np
+import pytest
 import torch
 
 import ncpa_gym  # noqa: F401  (registers the envs)
@@ -47,6 +48,7 @@ def dynamic_env(steps: int = 3):
     return ResetLog(gym.make("NCPA-DynamicSI-v0", max_episode_steps=steps))
 
 
+@pytest.mark.training
 def test_episode_schedule_flattens_then_continues():
     env = dynamic_env()
     agent = PO4NCPA(env, TINY.replace(exploration_std=0.3), verbose=0)
@@ -62,6 +64,7 @@ def test_episode_schedule_flattens_then_continues():
             np.testing.assert_allclose(cur["dm_at_reset"], prev["dm_at_end"])
 
 
+@pytest.mark.training
 def test_time_limit_switches_at_the_fraction_of_the_time_budget(tmp_path):
     """Under a time limit the episode target is out of reach: the switch comes at 80 % of the
     time, training stops at the limit, and a resumed run keeps the time already trained."""
@@ -92,6 +95,7 @@ def test_time_limit_switches_at_the_fraction_of_the_time_budget(tmp_path):
     assert len(new) >= 2 and new == [1.0] + [0.0] * (len(new) - 1)
 
 
+@pytest.mark.training
 def test_cli_time_limit_runs_the_continuing_schedule(tmp_path):
     ck = tmp_path / "dyn.pt"
     cmd = [sys.executable, "-m", "po4ncpa_agent.cli", "train", "--env", "NCPA-DynamicSI-v0",
@@ -108,6 +112,7 @@ def test_cli_time_limit_runs_the_continuing_schedule(tmp_path):
     assert 6.0 <= agent.train_seconds and agent.schedule_seconds == 6.0
 
 
+@pytest.mark.training
 def test_learning_curve_marks_the_switch_and_plots_the_coronagraphic_light(tmp_path):
     from PIL import Image
 

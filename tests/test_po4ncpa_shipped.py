@@ -45,6 +45,7 @@ def _check_small_and_continuing(path, env_id, env_kwargs):
         obs, *_ = env.step(action)
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("env_id", sorted(SHIPPED))
 def test_shipped_dynamic_checkpoint(env_id):
     path = DATA_DIR / SHIPPED[env_id]
@@ -54,6 +55,7 @@ def test_shipped_dynamic_checkpoint(env_id):
     _check_small_and_continuing(path, env_id, {})
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("r0", sorted(SHIPPED_R0))
 def test_shipped_r0_sweep_checkpoint(r0):
     path = DATA_DIR / SHIPPED_R0[r0]
@@ -73,6 +75,7 @@ SHIPPED_LATENT_FORECAST = {"NCPA-DynamicSI-v0": "po4ncpa_latent_forecast_dynamic
                            "NCPA-DynamicVVC-v0": "po4ncpa_latent_forecast_dynamic_vvc.pt"}
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("env_id,forecast", [(e, False) for e in sorted(SHIPPED_LATENT)]
                          + [(e, True) for e in sorted(SHIPPED_LATENT_FORECAST)])
 def test_shipped_latent_checkpoint(env_id, forecast):
@@ -117,6 +120,7 @@ SHIPPED_LATENT_R0 = {95.0: "po4ncpa_latent_acquired_r0_sweep_95m.pt", 30.0: "po4
                      20.0: "po4ncpa_latent_acquired_r0_sweep_20m.pt"}
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("r0", sorted(SHIPPED_LATENT_R0))
 def test_shipped_latent_r0_sweep_checkpoint(r0):
     """Run by the r0 sweep at its r0; small; trained with the F&F acquisition and the forecast

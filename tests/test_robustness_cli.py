@@ -9,6 +9,8 @@ import subprocess
 import sys
 from pathlib import Path
 
+import pytest
+
 ROOT = Path(__file__).resolve().parents[1]
 PNG_MAGIC = b"\x89PNG\r\n\x1a\n"
 
@@ -20,6 +22,7 @@ def run(*args: str) -> subprocess.CompletedProcess:
                           capture_output=True, text=True, timeout=600)
 
 
+@pytest.mark.slow
 def test_short_robustness_run_writes_its_table_and_figure(tmp_path):
     out = tmp_path / "rob"
     done = run("--env", "NCPA-StaticPC-v0", "--error", "dm_shift", "--values", "0,0.05",
@@ -42,6 +45,7 @@ def test_short_robustness_run_writes_its_table_and_figure(tmp_path):
     assert "dm_shift = 0.05" in done.stdout
 
 
+@pytest.mark.slow
 def test_bad_error_name_and_magnitude_are_refused(tmp_path):
     done = run("--error", "dm_gain", "--out", str(tmp_path / "a"))
     assert done.returncode == 2 and "unknown bench error 'dm_gain'" in done.stderr

@@ -43,6 +43,7 @@ def test_features_extractor_shapes_and_gradients():
         NCPAFeaturesExtractor(gym.spaces.Box(-1, 1, (3,)))
 
 
+@pytest.mark.training
 @pytest.mark.parametrize(
     "algo,env_id",
     [
@@ -75,6 +76,7 @@ def test_hyperparams_are_complete():
         assert params["gamma"] < 1
 
 
+@pytest.mark.training
 def test_train_writes_logs_checkpoints_and_loads(tmp_path):
     logdir = str(tmp_path / "ppo")
     cfg = TrainConfig(env_id="NCPA-StaticSI-v0", algo="ppo", timesteps=64, logdir=logdir, n_envs=2,
@@ -92,6 +94,7 @@ def test_train_writes_logs_checkpoints_and_loads(tmp_path):
     assert action.shape == env.action_space.shape
 
 
+@pytest.mark.training
 def test_cli_train_and_evaluate(tmp_path):
     logdir = str(tmp_path / "cli")
     env = {**os.environ, "OMP_NUM_THREADS": "1"}

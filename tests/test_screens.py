@@ -22,6 +22,7 @@ def fitting_error_nm(info):
     return np.sqrt(np.maximum(info["residual_rms_nm"] ** 2 - info["residual_rms_control_nm"] ** 2, 0.0))
 
 
+@pytest.mark.slow
 def test_moving_screens_have_the_static_screens_statistics():
     """SPEC 1: median RMS and fitting error of a moving screen equal the static screens', at every
     stage of a long episode (no drift once the initial screen has blown past). Before the fix the

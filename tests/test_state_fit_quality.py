@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import numpy as np
+import pytest
 import torch
 
 from benchmarks import state_fit_quality as sfq
@@ -18,6 +19,7 @@ def test_even_radial_order_of_noll_indices():
     assert sfq.even_radial_order(56, 1).tolist() == [True]
 
 
+@pytest.mark.slow
 def test_truth_is_the_latent_the_model_renders_the_frames_from():
     """The scored truth, -(ncpa - dm) / z_max in action units, is the model's own latent
     convention: rendered at its DM positions it reproduces the env's frames to the fitting error."""
@@ -37,6 +39,7 @@ def test_truth_is_the_latent_the_model_renders_the_frames_from():
     assert error(1.0) < 0.75 * min(error(-1.0), error(2.0))  # 0.54 against 1.56 and 0.91
 
 
+@pytest.mark.slow
 def test_short_run_prints_the_table(capsys):
     assert sfq.main(["--steps", "20", "--from-step", "10", "--windows", "2",
                      "--tracked", "2:0.01", "--iterations", "2"]) == 0
