@@ -240,8 +240,9 @@ def plot_long_exposure(results: Sequence[EvaluationResult], path: str, grid_lamb
             else:
                 cl = r.coronagraphic_light_mean
                 sub = "coronagraphic light " + ("-" if cl is None else f"{100 * cl:.3g} %")
-            ax.set_title(f"{r.agent}\n{row_name}\n{sub}", fontsize=9)
-            ax.set_xlabel("x (lambda/D)")
+            ax.set_title(f"{r.agent}\n{row_name}\n{sub}" if i == 0 else f"{row_name}\n{sub}", fontsize=9)
+            if i == len(rows) - 1:
+                ax.set_xlabel("x (lambda/D)")
             if j == 0:
                 ax.set_ylabel("y (lambda/D)")
         cb = fig.colorbar(im_handle, ax=list(axes[i]), fraction=0.04, pad=0.02, shrink=0.9)
