@@ -14,9 +14,10 @@ if ! "$PY" -c "import torch" 2>/dev/null; then
 fi
 # the project with its test extras, the optional Ray Tune of `ncpa-bench sweep` (its tests use it) and
 # the docs extra (Sphinx, MyST, furo: the documentation site that .ci/run builds);
-# the torch in .venv is pinned, so that no dependency (torchrl, tianshou, ...) moves it
+# the torch in .venv is pinned, so that no dependency (torchrl, tianshou, ...) moves it; its version
+# is read from the package metadata, as importing torch before numpy is installed warns
 CONSTRAINTS="$(mktemp)"
 trap 'rm -f "$CONSTRAINTS"' EXIT
-"$PY" -c 'import torch; print("torch==" + torch.__version__)' > "$CONSTRAINTS"
+"$PY" -c 'from importlib.metadata import version; print("torch==" + version("torch"))' > "$CONSTRAINTS"
 "$PY" -m pip install -q -c "$CONSTRAINTS" -e ".[test,sweep,docs]"
 echo "setup: ready ($("$PY" -c 'import torch, ncpa_gym; print("torch", torch.__version__, "| ncpa_gym", ncpa_gym.__version__)'))"
