@@ -60,7 +60,12 @@ def test_the_pages_have_snippets_and_few_skips():
     assert skipped <= 3, f"{skipped} python blocks carry {SKIP_MARKER!r}: keep the snippets runnable"
 
 
-@pytest.mark.parametrize("page", RUNNABLE, ids=rel)
+#: pages whose snippets train an agent or run a long loop (tens of seconds): out of the default run
+SLOW_PAGES = {"README.md", "docs/agents.md"}
+
+
+@pytest.mark.parametrize("page", [pytest.param(page, marks=pytest.mark.slow) if rel(page) in SLOW_PAGES
+                                  else page for page in RUNNABLE], ids=rel)
 def test_snippets_run(page: Path, tmp_path, monkeypatch):
     (tmp_path / "benchmarks").mkdir()
     (tmp_path / "benchmarks" / "data").symlink_to(ROOT / "benchmarks" / "data")
