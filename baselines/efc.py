@@ -36,7 +36,7 @@ __all__ = ["EFC"]
 #: Tikhonov weight of the per-pixel field estimate, relative to the median probe power
 ESTIMATE_RIDGE = 0.05
 
-#: defaults per (coronagraph, dynamic), tuned with ``python -m benchmarks.tune_classical efc`` on
+#: defaults per (coronagraph, dynamic), tuned with ``python -m benchmarks.research.tune_classical efc`` on
 #: seeds from 1_000_000 (never the evaluation seeds). The VVC's photon noise needs larger probes
 #: and a stronger regularisation. A moving screen changes the field between the probe frames by
 #: more than a small probe does, and the correction lands 2 K frames late: on NCPA-DynamicPC-v0

@@ -41,7 +41,7 @@ from baselines.calibration import BenchCalibration, BenchController, _action_spa
 
 __all__ = ["FastAndFurious"]
 
-#: default gains, tuned with ``python -m benchmarks.tune_classical fast-and-furious`` on seeds from
+#: default gains, tuned with ``python -m benchmarks.research.tune_classical fast-and-furious`` on seeds from
 #: 1_000_000 (never the evaluation seeds): a moving aberration wants the faster loop
 STATIC_GAIN, DYNAMIC_GAIN = 0.6, 1.0
 

@@ -16,7 +16,7 @@ of the 1884 lit pixels at 48 px, 1.1 % of its weight), so a screen's absolute pi
 as a step at the pupil edge (183 nm of residual RMS per radian of piston). The buffer itself keeps
 the extruded process exact; seen without this convention, its piston (about 1 rad RMS at L0 = 500
 m, wandering over hundreds of frames) raised the moving screens' median fitting error beyond the
-DM modes from 100 nm to 136-156 nm; ``benchmarks/screen_statistics.py`` measures both kinds.
+DM modes from 100 nm to 136-156 nm; ``benchmarks/research/screen_statistics.py`` measures both kinds.
 """
 
 from __future__ import annotations

@@ -367,7 +367,7 @@ PRESETS["optics"] = PRESETS["optics-si-2h"].replace(optics_zonal_iterations=100,
 # (at 10 m/s and 10 frames/s the screen moves 1 m, 2.5 % of the pupil, between frames)
 PRESETS["optics-dynamic"] = PRESETS["optics-si-2h"].replace(optics_fit_window=7)
 # beyond the paper: the same, the state tracked frame by frame (2-frame fits pulled towards the
-# previous state). Even / odd state errors (benchmarks/state_fit_quality.py, shipped dynamic-SI
+# previous state). Even / odd state errors (benchmarks/research/state_fit_quality.py, shipped dynamic-SI
 # model): 70 / 67 nm against 166 / 100 nm for the 7-frame windows on 20-step episodes from a flat
 # DM, 49 / 38 against 209 / 100 nm in closed loop (lam 0.001: 72 / 60 and 54 / 41; 0.01: 78 / 77
 # and 49 / 37)

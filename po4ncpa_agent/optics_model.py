@@ -315,7 +315,7 @@ class OpticsDynamics(nn.Module):
         ``prior`` (B, K + M) and ``prior_weight`` w > 0: a recursive fit, started from the prior
         and pulled towards it by ``w * c * |z - prior|^2``, c the mean curvature of the fit at the
         prior (a Kalman-like update of a state carried from the previous frames;
-        ``benchmarks/state_fit_quality.py``). It is the prior, not a twin restart, that picks the
+        ``benchmarks/research/state_fit_quality.py``). It is the prior, not a twin restart, that picks the
         even modes' sign then, so ``twin_restart`` must be False.
 
         ``chord=True``: the Jacobian of the first iteration is kept for the later ones (a chord

@@ -256,7 +256,7 @@ def test_agent_speed_output_parsing():
 def test_sign_ambiguity_tables(tmp_path, capsys):
     """The ceilings order as physics says, and the sign test's true rewards rank the commands."""
     import ncpa_gym  # noqa: F401
-    from benchmarks.sign_ambiguity import main
+    from benchmarks.research.sign_ambiguity import main
     from po4ncpa_agent import PO4NCPA, PO4NCPAConfig
 
     agent = PO4NCPA("NCPA-StaticSI-v0", PO4NCPAConfig(ensemble_size=2, warmup_episodes=0), verbose=0)

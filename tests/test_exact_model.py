@@ -1,4 +1,4 @@
-"""The differentiable copy of the optics in benchmarks/exact_model_policy.py."""
+"""The differentiable copy of the optics in benchmarks/research/exact_model_policy.py."""
 
 import gymnasium as gym
 import numpy as np
@@ -6,7 +6,7 @@ import pytest
 import torch
 
 import ncpa_gym  # noqa: F401
-from benchmarks.exact_model_policy import ExactModelTrainer, ExactOptics
+from benchmarks.research.exact_model_policy import ExactModelTrainer, ExactOptics
 from po4ncpa_agent import PO4NCPAConfig
 
 

@@ -9,7 +9,7 @@ import torch
 
 import ncpa_gym  # noqa: F401
 from baselines.references import make_agent
-from benchmarks import state_fit_quality as sfq
+from benchmarks.research import state_fit_quality as sfq
 from benchmarks.agents import DATA_DIR, parse_agent_specs
 from po4ncpa_agent.feedback import TrackedStateFeedback, forecast_from_calibration
 from po4ncpa_agent.optics_model import OpticsDynamics
@@ -208,7 +208,7 @@ def test_the_forecast_defaults_behind_the_perfect_coronagraph():
 
 
 def test_the_tuning_benchmark_prints_a_row_per_setting(capsys):
-    from benchmarks import feedback_tuning
+    from benchmarks.research import feedback_tuning
 
     assert feedback_tuning.main(["--steps", "9", "--discard", "7", "--grid", "gain=0.5,0.7",
                                  "--grid", "dither=0"]) == 0
@@ -228,7 +228,7 @@ def test_the_tuning_benchmark_takes_env_keywords_and_the_acquisition(capsys):
     """``--env-kwargs`` reach the env (the r0 sweep's 20 m case) and ``--acquisition`` hands the
     start to F&F: a row per relock rule and modal gain, its lost locks counted; bad input is
     refused before any run."""
-    from benchmarks import feedback_tuning
+    from benchmarks.research import feedback_tuning
 
     assert feedback_tuning.main([
         "--calibration", "--forecast", "--acquisition", "fast-and-furious", "--steps", "24",
@@ -249,7 +249,7 @@ def test_the_tuning_benchmark_takes_env_keywords_and_the_acquisition(capsys):
 def test_the_true_state_leaves_no_estimate_error_and_does_better(capsys):
     """``--true-state``: the control law on the true residual (gain 1, no dither: fitting + delay),
     the error columns zero; over steps 8-20 it is above the estimate-driven loop."""
-    from benchmarks import feedback_tuning
+    from benchmarks.research import feedback_tuning
 
     means = []
     for extra in ([], ["--true-state"]):
@@ -360,7 +360,7 @@ def test_the_twin_check_of_the_last_state_undoes_a_flipped_sign_at_once():
     frame's estimate has the even modes' sign back with ``twin_of="state"`` (cosine with the true
     residual's even modes > 0.5), not with the first design, whose twin candidate negates the
     prior: at gain 1 the prior's DM modes are about zero, and so is their twin."""
-    from benchmarks.feedback_tuning import StateTruth
+    from benchmarks.research.feedback_tuning import StateTruth
     from po4ncpa_agent.feedback import acquired_from_calibration
 
     after = {}

@@ -1,4 +1,4 @@
-"""benchmarks/model_quality.py: the metrics on hand cases, the sign test's truth, a comparison."""
+"""benchmarks/research/model_quality.py: the metrics on hand cases, the sign test's truth, a comparison."""
 
 from __future__ import annotations
 
@@ -8,7 +8,7 @@ import pytest
 import torch
 
 import ncpa_gym  # noqa: F401
-from benchmarks import model_quality as mq
+from benchmarks.research import model_quality as mq
 
 torch.set_num_threads(1)
 ENV = "NCPA-StaticSI-v0"

@@ -1,6 +1,6 @@
 """NCPA phase screens: moving screens keep the static screens' statistics, and move by frozen flow.
 
-Small pupils (24 px) and fast winds keep these to seconds; ``benchmarks/screen_statistics.py``
+Small pupils (24 px) and fast winds keep these to seconds; ``benchmarks/research/screen_statistics.py``
 measures the same on the default envs (500 static screens, 5000 frames).
 """
 

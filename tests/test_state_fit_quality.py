@@ -1,11 +1,11 @@
-"""benchmarks/state_fit_quality.py: the mode parity, the truth it scores against, a short run."""
+"""benchmarks/research/state_fit_quality.py: the mode parity, the truth it scores against, a short run."""
 
 from __future__ import annotations
 
 import numpy as np
 import torch
 
-from benchmarks import state_fit_quality as sfq
+from benchmarks.research import state_fit_quality as sfq
 from benchmarks.agents import DATA_DIR
 from po4ncpa_agent import PO4NCPA
 

@@ -1,7 +1,7 @@
 """How well a PO4NCPA dynamics model predicts the optics, apart from the agent.
 
-    python -m benchmarks.model_quality --env NCPA-StaticSI-v0 --configs paper cpu-30min optics
-    python -m benchmarks.model_quality --configs "paper:dyn_hidden=256" --train-minutes 10
+    python -m benchmarks.research.model_quality --env NCPA-StaticSI-v0 --configs paper cpu-30min optics
+    python -m benchmarks.research.model_quality --configs "paper:dyn_hidden=256" --train-minutes 10
 
 A recorded, seeded dataset (made with the vector env in seconds, cached on disk): episodes from a
 flat DM with Gaussian random commands of several amplitudes, and closed-loop-like episodes near a
@@ -188,7 +188,7 @@ def sign_candidates(data: Dataset, states: np.ndarray, z_max: np.ndarray, even: 
 
 def true_rewards(env, data: Dataset, states: np.ndarray, candidates: np.ndarray) -> np.ndarray:
     """(S, 3) env rewards of each candidate command from each state (the exact optics)."""
-    from benchmarks.exact_model_policy import ExactOptics
+    from benchmarks.research.exact_model_policy import ExactOptics
 
     optics = ExactOptics(env)
     screens = optics.screens(data.seeds[states[:, 0]])

@@ -1,6 +1,6 @@
 """Grid search of a classical controller's parameters on tuning seeds (never the evaluation seeds).
 
-    python -m benchmarks.tune_classical fast-and-furious --env NCPA-StaticSI-v0 \
+    python -m benchmarks.research.tune_classical fast-and-furious --env NCPA-StaticSI-v0 \
         --grid gain=0.4,0.6,0.8 --grid sign_epsilon=0.01,0.05,0.2 --episodes 30
 
 Prints one markdown row per parameter set, best first: static envs, the mean last-step metric

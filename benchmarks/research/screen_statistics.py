@@ -1,6 +1,6 @@
 """Statistics of the moving (frozen-flow) NCPA screens next to the static screens, as the envs see them.
 
-    python -m benchmarks.screen_statistics [--static-screens 500] [--frames 5000] [--seeds 0]
+    python -m benchmarks.research.screen_statistics [--static-screens 500] [--frames 5000] [--seeds 0]
 
 Static: the screens of ``NCPA-StaticPC-v0`` after ``reset(seed=k)``, k < ``--static-screens``.
 Moving: the screens of one ``NCPA-DynamicPC-v0`` episode per seed (frames 20 .. ``--frames``), the

@@ -1,10 +1,10 @@
 """The state-feedback controller (``po4ncpa_agent.feedback``) over a grid of its settings.
 
-    python -m benchmarks.feedback_tuning --steps 1000 --grid gain=0.5,0.7 --grid dither=0,0.1
-    python -m benchmarks.feedback_tuning --calibration --env NCPA-DynamicPC-v0 --steps 300 \\
+    python -m benchmarks.research.feedback_tuning --steps 1000 --grid gain=0.5,0.7 --grid dither=0,0.1
+    python -m benchmarks.research.feedback_tuning --calibration --env NCPA-DynamicPC-v0 --steps 300 \\
         --grid dither=0.05,0.1
-    python -m benchmarks.feedback_tuning --calibration --forecast --steps 300 --grid dither=0.04,0.06
-    python -m benchmarks.feedback_tuning --calibration --forecast --acquisition fast-and-furious \
+    python -m benchmarks.research.feedback_tuning --calibration --forecast --steps 300 --grid dither=0.04,0.06
+    python -m benchmarks.research.feedback_tuning --calibration --forecast --acquisition fast-and-furious \
         --env-kwargs '{"remove_tip_tilt": false, "r0": 20}' --grid relock_from=flat \
         --grid relock=1.4 --grid high_even_gain=0.5,1
 

@@ -1,8 +1,8 @@
 """How well the optics model's state fits recover the true aberration on a moving screen.
 
-    python -m benchmarks.state_fit_quality                      # the shipped dynamic-SI model
-    python -m benchmarks.state_fit_quality --checkpoint runs/x.pt --steps 300
-    python -m benchmarks.state_fit_quality --episodes 10 --steps 20   # training-like episodes
+    python -m benchmarks.research.state_fit_quality                      # the shipped dynamic-SI model
+    python -m benchmarks.research.state_fit_quality --checkpoint runs/x.pt --steps 300
+    python -m benchmarks.research.state_fit_quality --episodes 10 --steps 20   # training-like episodes
 
 The imagined roll-outs of PO4NCPA with the optics model start from fitted latent states, so
 their quality bounds what the policy update can learn. This compares, in state space, the

@@ -1,6 +1,6 @@
 """The policy half of PO4NCPA with a perfect model: back-propagate through the exact optics.
 
-    python benchmarks/exact_model_policy.py --preset paper --set lr_policy=1e-3 --steps 6000
+    python -m benchmarks.research.exact_model_policy --preset paper --set lr_policy=1e-3 --steps 6000
 
 PO4NCPA trains its policy by back-propagating the reward through a *learned* dynamics ensemble.
 This script replaces the ensemble by a differentiable torch copy of the env's optics (same

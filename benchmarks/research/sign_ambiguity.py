@@ -1,7 +1,7 @@
 """The even-mode sign ambiguity: what it costs, and whether a PO4NCPA model resolves it.
 
-    python benchmarks/sign_ambiguity.py                       # Strehl ceilings of mode subsets
-    python benchmarks/sign_ambiguity.py --checkpoint benchmarks/data/po4ncpa_static_si.pt
+    python -m benchmarks.research.sign_ambiguity                       # Strehl ceilings of mode subsets
+    python -m benchmarks.research.sign_ambiguity --checkpoint benchmarks/data/po4ncpa_static_si.pt
 
 With a symmetric pupil and no coronagraph, flipping the sign of the even-radial-order part of
 the phase leaves the image unchanged (paper eq. 6); only sequential phase diversity (the previous
