@@ -29,7 +29,8 @@ from typing import Any, Mapping
 
 import numpy as np
 
-from baselines.calibration import BenchCalibration, BenchController, _action_space, frames_from_observation
+from baselines.controller import BenchController, _action_space
+from ncpa_gym.calibration import BenchCalibration, frames_from_observation
 
 __all__ = ["EFC"]
 

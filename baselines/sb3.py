@@ -248,6 +248,11 @@ def _algo_class(algo: str):
     return getattr(sb3, key.upper())
 
 
+def load_model(algo: str, path: str):
+    """A model of ``algo`` saved with ``model.save(path)``, loaded on the CPU."""
+    return _algo_class(algo).load(path, device="cpu")
+
+
 def make_model(algo: str, env, *, seed: Optional[int] = 0, tensorboard_log: Optional[str] = None,
                device: str = "cpu", verbose: int = 0, **overrides: Any):
     """An untrained SB3 model with :data:`HYPERPARAMS` (``overrides`` win)."""

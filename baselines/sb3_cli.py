@@ -12,7 +12,7 @@ Examples::
 ``LOGDIR/config.json`` and ``LOGDIR/final_model.zip``; with ``--eval-episodes K`` it then runs the
 evaluation harness on the final model and on ``open-loop`` (same seeds) and writes
 ``LOGDIR/eval.json`` / ``LOGDIR/eval_open_loop.json``. ``evaluate`` prints the summary figures and
-optionally writes the whole :class:`baselines.evaluation.EvaluationResult` as JSON.
+optionally writes the whole :class:`ncpa_gym.evaluation.EvaluationResult` as JSON.
 """
 
 from __future__ import annotations
@@ -82,12 +82,15 @@ def _parser() -> argparse.ArgumentParser:
 
 def _evaluate_spec(spec: str, env_id: str, env_kwargs: dict, episodes, steps, discard, seed, deterministic,
                    progress, json_path=None):
-    from baselines.evaluation import evaluate, make_eval_env
-    from baselines.references import make_agent
+    """Evaluate ``open-loop`` or ``ALGO:PATH`` (a saved SB3 model) with the harness."""
+    from baselines.references import OpenLoop
+    from baselines.sb3 import load_model
+    from ncpa_gym.evaluation import evaluate, make_eval_env
 
     env = make_eval_env(env_id, n_steps=steps, **env_kwargs)
     try:
-        agent = make_agent(spec, env)
+        algo, _, path = spec.partition(":")
+        agent = OpenLoop(env) if spec == "open-loop" else load_model(algo, path)
         result = evaluate(agent, env, n_episodes=episodes, n_steps=steps, discard=discard, seed=seed,
                           deterministic=deterministic, progress=progress, agent_name=spec)
     finally:

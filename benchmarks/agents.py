@@ -13,6 +13,7 @@ import warnings
 from pathlib import Path
 from typing import Any, Optional, Sequence
 
+from baselines.references import REFERENCES
 from benchmarks.cli_common import CLIError, _display_path, _first_line, _log
 
 __all__ = ["DATA_DIR", "REFERENCE_SPECS", "AGENT_SPECS_HELP", "shipped_checkpoint",
@@ -20,7 +21,8 @@ __all__ = ["DATA_DIR", "REFERENCE_SPECS", "AGENT_SPECS_HELP", "shipped_checkpoin
            "parse_agent_specs", "agent_labels", "build_agent"]
 
 DATA_DIR = Path(__file__).resolve().parent / "data"
-REFERENCE_SPECS = ("open-loop", "fitting", "fitting-delay")
+#: the references' specs, in the order of the tables (``baselines.references.REFERENCES``)
+REFERENCE_SPECS = tuple(REFERENCES)
 #: the agent specs listed in the ``--agents`` help of compare / paper
 #: the classical (non-oracle) controller of each focal-plane type, in the default agent lists
 CLASSICAL_BY_FOCAL = {"SI": "fast-and-furious", "PC": "efc", "VVC": "efc"}
@@ -110,7 +112,7 @@ def parse_agent_specs(text: str | Sequence[str]) -> list[str]:
     Raises :class:`CLIError` for an empty list, an unknown agent name, a reference given a path,
     a learned agent given no path, or a checkpoint file that does not exist.
     """
-    from baselines.references import AGENT_LOADERS, CLASSICAL, REFERENCES, agent_names
+    from benchmarks.registry import AGENT_LOADERS, CLASSICAL, REFERENCES, agent_names
 
     items = text.split(",") if isinstance(text, str) else list(text)
     specs = [s.strip() for s in items if s.strip()]
@@ -151,7 +153,7 @@ def agent_labels(specs: Sequence[str]) -> list[str]:
 
 
 def build_agent(spec: str, env: Any, env_id: str) -> Any:
-    from baselines.references import make_agent
+    from benchmarks.registry import make_agent
 
     try:
         with warnings.catch_warnings():

@@ -25,7 +25,7 @@ def main(argv: list[str] | None = None) -> int:
     from threadpoolctl import threadpool_limits
 
     import ncpa_gym  # noqa: F401
-    from baselines.references import make_agent
+    from benchmarks.registry import make_agent
 
     print(f"median (p90) ms per call over {args.steps} closed-loop steps, one BLAS thread\n")
     print("| controller | env | predict | env step |\n|---|---|---|---|")

@@ -9,7 +9,7 @@
     ncpa-bench envs                                   # the registered envs and their parameters
     ncpa-bench sweep benchmarks/sweeps/smoke.toml     # a grid of trainings on Ray (local or --address auto)
 
-Every run writes ``OUT/results.json`` (per agent the full :class:`baselines.evaluation.EvaluationResult`),
+Every run writes ``OUT/results.json`` (per agent the full :class:`ncpa_gym.evaluation.EvaluationResult`),
 ``OUT/summary.md`` (the table printed on stdout) and PNG figures into ``OUT`` (default ``results/``).
 
 The subcommands live in their own modules: ``benchmarks.cli_compare`` (compare, paper),

@@ -72,7 +72,7 @@ def _parse_env_kwargs(items: Optional[Sequence[str]]) -> dict[str, Any]:
 
 
 def _make_env(env_id: str, env_kwargs: dict, n_steps: Optional[int]) -> Any:
-    from baselines.evaluation import make_eval_env
+    from ncpa_gym.evaluation import make_eval_env
 
     try:
         return make_eval_env(env_id, n_steps=n_steps, **env_kwargs)

@@ -36,7 +36,7 @@ def run_comparison(env_id: str, specs: Sequence[str], *, env_kwargs: Optional[di
     Returns ``(results, env_info)``; ``env_info`` has the env's ``ideal_image``,
     ``focal_grid_lambda_d``, ``config`` and whether it is dynamic (for the figures).
     """
-    from baselines.evaluation import evaluate, is_dynamic
+    from ncpa_gym.evaluation import evaluate, is_dynamic
 
     env_kwargs = dict(env_kwargs or {})
     labels = list(labels) if labels is not None else agent_labels(specs)
@@ -243,7 +243,7 @@ def add_parser(sub) -> None:
         "compare", formatter_class=_Formatter, help="run agents side by side on one env (the default job)",
         description=_wrap(
             "Run each agent under the env's protocol (static: episodes of 20 steps from fresh "
-            "screens; dynamic: one long episode) with baselines.evaluation.evaluate, then write "
+            "screens; dynamic: one long episode) with ncpa_gym.evaluation.evaluate, then write "
             "OUT/results.json, OUT/summary.md (the table printed here) and the figures "
             "traces.png, long_exposure.png, contrast.png, modal_rms.png.",
             f"Without --env/--agents (the default job): {DEFAULT_ENV} with open-loop, fitting, "

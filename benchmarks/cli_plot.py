@@ -13,7 +13,7 @@ __all__ = ["cmd_plot", "add_parser"]
 
 def cmd_plot(args) -> int:
     """Re-draw the figures of a finished run from its results.json (no env is run)."""
-    from baselines.evaluation import EvaluationResult
+    from ncpa_gym.evaluation import EvaluationResult
     from benchmarks import figures
     from benchmarks.experiments import PAPER_R0_RMS_NM, R0_SWEEP
 

@@ -12,12 +12,10 @@ from typing import Any, Mapping, Optional, Sequence
 
 import numpy as np
 
-from baselines.evaluation import EvaluationResult
+from ncpa_gym.evaluation import EvaluationResult
 
 __all__ = ["Experiment", "EXPERIMENTS", "R0_SWEEP", "PAPER_R0_RMS_NM", "contrast_gain",
            "agent_kind", "comparison_table", "sweep_table"]
-
-REFERENCE_SPECS = ("open-loop", "fitting", "fitting-delay")
 
 
 @dataclass(frozen=True)

@@ -28,7 +28,7 @@ from matplotlib.colors import LogNorm  # noqa: E402
 from matplotlib.lines import Line2D  # noqa: E402
 from matplotlib.ticker import MaxNLocator  # noqa: E402
 
-from baselines.evaluation import EvaluationResult, radial_profile  # noqa: E402
+from ncpa_gym.evaluation import EvaluationResult, radial_profile  # noqa: E402
 
 __all__ = [
     "agent_colors",

@@ -69,7 +69,7 @@ def add_parser(sub) -> None:
         description=_wrap(
             "Run every trial of a sweep file (TOML: envs and keyword grids, agents and configuration grids, "
             "seeds, a training budget, the evaluation protocol) as a Ray Tune trial: train where the agent "
-            "trains, evaluate with baselines.evaluation.evaluate, write OUT/trials/NAME/results.json and its "
+            "trains, evaluate with ncpa_gym.evaluation.evaluate, write OUT/trials/NAME/results.json and its "
             "checkpoint. Then OUT/summary.md and OUT/summary.json (every trial, mean and spread over seeds) "
             "and OUT/figures/ (the metric against each swept keyword).",
             "Rerunning the same command completes an interrupted sweep: finished trials are skipped, "

@@ -22,7 +22,7 @@ add evaluation-only trials: a policy trained at one env point evaluated at other
     minutes = 120                      # wall-clock budget of the training (either or both)
     checkpoint_every = 50              # episodes between exact-resume checkpoints
 
-    [evaluate]                         # baselines.evaluation.evaluate
+    [evaluate]                         # ncpa_gym.evaluation.evaluate
     episodes = 500                     # static protocol (default 500); dynamic: steps (default 5000)
     seed = 1000000                     # the same evaluation screens for every trial
     discard = 20
@@ -71,7 +71,7 @@ from typing import Any, Mapping, Optional, Sequence
 
 __all__ = ["SweepError", "Trial", "Sweep", "load_sweep", "parse_sweep", "HIGHER_IS_BETTER", "METRICS"]
 
-#: summary metrics of :class:`baselines.evaluation.EvaluationResult` a sweep can rank by
+#: summary metrics of :class:`ncpa_gym.evaluation.EvaluationResult` a sweep can rank by
 METRICS = ("strehl_mean", "strehl_median", "strehl_long_exposure", "coronagraphic_light_mean",
            "coronagraphic_light_median", "residual_rms_nm_mean", "residual_rms_nm_median",
            "residual_rms_control_nm_mean", "residual_rms_control_nm_median", "reward_mean", "return_mean")
@@ -371,7 +371,7 @@ class _Parser:
         self.keys(agent, _AGENT_KEYS[kind], where)
         res = self.resources(agent.get("resources", {}), f"{where}.resources", resources)
         if kind == "reference":
-            from baselines.references import CLASSICAL, REFERENCES
+            from benchmarks.registry import CLASSICAL, REFERENCES
 
             name = agent.get("name")
             if name not in REFERENCES and name not in CLASSICAL:

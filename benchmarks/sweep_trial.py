@@ -9,7 +9,7 @@
   ``checkpoint_every`` episodes and at the end) or ``model.zip`` (SB3, with ``replay_buffer.pkl``
   for off-policy algorithms);
 - ``results.json`` when it is finished: the trial, its training summary and the full
-  :class:`baselines.evaluation.EvaluationResult`. A trial with a ``results.json`` is finished and
+  :class:`ncpa_gym.evaluation.EvaluationResult`. A trial with a ``results.json`` is finished and
   is never run again.
 
 The function runs in-process; Ray is only the caller (:mod:`benchmarks.sweep`), so a trial can be
@@ -264,8 +264,8 @@ def _load_transfer(trial: Trial, out: Path):
 
 
 def _evaluate(trial: Trial, agent: Any):
-    from baselines.evaluation import evaluate, make_eval_env
-    from baselines.references import make_agent
+    from ncpa_gym.evaluation import evaluate, make_eval_env
+    from benchmarks.registry import make_agent
 
     ev = trial.evaluate
     dynamic = "Dynamic" in trial.env_id

@@ -8,10 +8,12 @@
     env = gymnasium.make("NCPA-StaticSI-v0", dm_gain_error=0.05, bandwidth=0.1)  # bench errors
 
 Adapters for Stable-Baselines3, Tianshou and TorchRL on the same batched core are in
-:mod:`ncpa_gym.integrations`.
+:mod:`ncpa_gym.integrations`. What a bench has calibrated (the optics a controller may know, never
+the aberration) is :class:`BenchCalibration` (:mod:`ncpa_gym.calibration`).
 """
 
 from .bench_errors import BenchErrors
+from .calibration import BenchCalibration
 from .config import PRESETS, NCPAConfig
 from .env import NCPAEnv
 from .registration import ENV_IDS, register_envs
@@ -20,5 +22,5 @@ from .vector import NCPAVectorEnv, make_vec
 
 register_envs()
 
-__all__ = ["ENV_IDS", "PRESETS", "BenchErrors", "NCPAConfig", "NCPAEnv", "NCPAVectorEnv", "make_vec", "reward_fn", "register_envs"]
+__all__ = ["ENV_IDS", "PRESETS", "BenchCalibration", "BenchErrors", "NCPAConfig", "NCPAEnv", "NCPAVectorEnv", "make_vec", "reward_fn", "register_envs"]
 __version__ = "0.1.0"

@@ -346,8 +346,8 @@ class PO4NCPA:
                 # ---- bookkeeping: evaluation, logging, checkpoints, callback
                 if eval_env is not None and cfg.eval_every and self.num_episodes % cfg.eval_every == 0:
                     ev = self.evaluate(eval_env, cfg.eval_episodes)
-                    stats["eval_strehl_last"] = ev["strehl_last_mean"]
-                    stats["eval_episode_reward"] = ev["episode_reward_mean"]
+                    stats["eval_strehl_last"] = ev.strehl_mean
+                    stats["eval_episode_reward"] = ev.return_mean
                 self.history.append({k: float(v) for k, v in stats.items()})
                 if writer is not None and self.num_episodes % cfg.log_every == 0:
                     self._log(writer, stats)
@@ -656,13 +656,23 @@ class PO4NCPA:
         return float(np.mean(losses)), float(np.mean(horizons))
 
     # =============================================================================== evaluation
-    def evaluate(self, env: gym.Env | str, episodes: int = 10, seed: int = 1_000_000
-                 ) -> dict[str, float]:
-        """Deterministic policy on ``episodes`` episodes (seeds ``seed + i``); last-step Strehl."""
-        from .evaluation import run_episodes
+    def evaluate(self, env: gym.Env | str, episodes: int = 10, seed: int = 1_000_000):
+        """The policy under the static protocol of :func:`ncpa_gym.evaluation.evaluate`:
+        ``episodes`` episodes of the env's time limit, reset with seeds ``seed + i``. Returns the
+        :class:`~ncpa_gym.evaluation.EvaluationResult`; its ``strehl_mean`` is the mean last-step
+        Strehl, its ``return_mean`` the mean episode reward. An env id is made with
+        ``gymnasium.make`` and closed afterwards."""
+        from ncpa_gym.evaluation import evaluate
 
-        res = run_episodes(env, lambda obs, info, e: self.predict(obs)[0], episodes, seed)
-        return {k: v for k, v in res.items() if not isinstance(v, np.ndarray)}
+        own = isinstance(env, str)
+        if own:
+            env = gym.make(env)
+        try:
+            return evaluate(self, env, protocol="static", n_episodes=episodes, seed=seed, progress=False,
+                            agent_name="po4ncpa")
+        finally:
+            if own:
+                env.close()
 
     # =============================================================================== logging
     def _get_writer(self):

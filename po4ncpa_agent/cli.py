@@ -1,4 +1,5 @@
-"""``po4ncpa``: train and evaluate the PO4NCPA agent from the command line.
+"""``po4ncpa``: train and evaluate the PO4NCPA agent from the command line (``evaluate`` runs
+``ncpa-bench compare`` on the checkpoint).
 
 Examples::
 
@@ -132,18 +133,28 @@ def build_parser() -> argparse.ArgumentParser:
     for flag, (name, typ) in _OVERRIDES.items():
         tr.add_argument(flag, type=typ, default=None, dest=name, help=docs.get(name))
 
-    ev = sub.add_parser("evaluate", help="mean last-step Strehl of a checkpoint's policy",
-                        description="Deterministic evaluation under the static protocol: Strehl "
-                                    "of the last step of each episode, averaged over episodes.")
+    ev = sub.add_parser("evaluate", help="ncpa-bench compare on a checkpoint's policy",
+                        description="Runs ncpa-bench compare (the project's one evaluation: the "
+                                    "env's protocol, its table, OUT/results.json and the figures) "
+                                    "on the checkpoint's policy, on the checkpoint's env unless "
+                                    "--env is given.")
     ev.add_argument("--checkpoint", required=True)
     ev.add_argument("--env", help="env id (default: the checkpoint's env)")
-    ev.add_argument("--env-kwargs", type=_env_kwargs, default=None)
-    ev.add_argument("--episodes", type=int, default=100)
+    ev.add_argument("--env-kwargs", type=_env_kwargs, default=None,
+                    help="JSON env keywords (default: the checkpoint's, on its env)")
+    ev.add_argument("--episodes", type=int, default=None,
+                    help="static protocol: episodes (default 100); the dynamic protocol runs one")
+    ev.add_argument("--steps", type=int, default=None,
+                    help="steps per episode (default: the static env's limit; dynamic 5000)")
     ev.add_argument("--seed", type=int, default=1_000_000, help="reset seed of the first episode")
     ev.add_argument("--references", action="store_true",
                     help="also evaluate open loop (zero command) and fitting (oracle DM)")
-    ev.add_argument("--device", choices=["cpu", "cuda", "auto"], default="cpu")
-    ev.add_argument("--json", action="store_true", help="print the result as JSON")
+    ev.add_argument("--out", default=None, help="ncpa-bench compare's --out (default: its own)")
+    ev.add_argument("--no-figures", action="store_true", help="skip the PNG figures")
+    ev.add_argument("--no-progress", action="store_true", help="no progress bars")
+    ev.add_argument("--device", choices=["cpu"], default="cpu",
+                    help="kept for old command lines: ncpa-bench compare evaluates on the CPU")
+    ev.add_argument("--json", action="store_true", help=argparse.SUPPRESS)
 
     lt = sub.add_parser("train-latent", help="train the latent-state policy (beyond the paper)",
                         description="Train a PO4NCPA policy on the optics model's tracked state "
@@ -387,41 +398,37 @@ def cmd_train_latent(args: argparse.Namespace) -> int:
 
 
 def cmd_evaluate(args: argparse.Namespace) -> int:
+    """``ncpa-bench compare`` on the checkpoint's policy, run as a command (so that this package
+    does not import ``benchmarks``, which imports it): the same protocol, table and files."""
+    if args.json:
+        raise SystemExit("po4ncpa evaluate: --json is gone; the results are in OUT/results.json "
+                         "(ncpa-bench compare's file, --out)")
     if not Path(args.checkpoint).is_file():
         raise SystemExit(f"po4ncpa evaluate: --checkpoint {args.checkpoint}: no such file")
-    import gymnasium as gym
+    import subprocess
 
-    try:
-        import ncpa_gym  # noqa: F401
-    except ImportError:
-        pass
-    from .agent import PO4NCPA
-    from .evaluation import fitting_action, open_loop_action, run_episodes
-    agent = PO4NCPA.load(args.checkpoint, device=args.device, verbose=0)
-    env_id = args.env or agent.env_id
+    import torch
+
+    data = torch.load(args.checkpoint, map_location="cpu", weights_only=True)
+    env_id = args.env or data.get("env_id")
     if env_id is None:
         raise SystemExit("po4ncpa evaluate: the checkpoint names no env; pass --env")
     kwargs = args.env_kwargs if args.env_kwargs is not None else (
-        agent.env_kwargs if env_id == agent.env_id else {})
-    try:
-        env = gym.make(env_id, **kwargs)
-    except gym.error.Error as exc:
-        raise SystemExit(f"po4ncpa evaluate: cannot make env {env_id!r}: {exc}")
-    rows = {"po4ncpa": run_episodes(env, lambda o, i, e: agent.predict(o)[0], args.episodes,
-                                    args.seed)}
-    if args.references:
-        rows["open_loop"] = run_episodes(env, open_loop_action, args.episodes, args.seed)
-        rows["fitting"] = run_episodes(env, fitting_action, args.episodes, args.seed)
-    if args.json:
-        print(json.dumps({k: {m: v for m, v in r.items() if not hasattr(v, "shape")}
-                          for k, r in rows.items()}, indent=2))
-        return 0
-    print(f"{env_id}, {args.episodes} episodes (seeds {args.seed}..), last-step Strehl:")
-    print(f"{'controller':<12} {'mean':>8} {'median':>8} {'min':>8} {'max':>8} {'reward':>9}")
-    for name, r in rows.items():
-        print(f"{name:<12} {r['strehl_last_mean']:8.4f} {r['strehl_last_median']:8.4f} "
-              f"{r['strehl_last_min']:8.4f} {r['strehl_last_max']:8.4f} {r['episode_reward_mean']:9.3f}")
-    return 0
+        data.get("env_kwargs") or {} if env_id == data.get("env_id") else {})
+    agents = [f"po4ncpa:{args.checkpoint}"] + (["open-loop", "fitting"] if args.references else [])
+    command = ["compare", "--env", env_id, "--agents", ",".join(agents), "--seed", str(args.seed)]
+    for key, value in kwargs.items():
+        command += ["--set", f"{key}={str(value).lower() if isinstance(value, bool) else repr(value)}"]
+    if args.episodes is not None or "Dynamic" not in env_id:
+        command += ["--episodes", str(100 if args.episodes is None else args.episodes)]
+    if args.steps is not None:
+        command += ["--steps", str(args.steps)]
+    if args.out is not None:
+        command += ["--out", args.out]
+    command += [flag for flag, on in (("--no-figures", args.no_figures), ("--no-progress", args.no_progress))
+                if on]
+    print(f"po4ncpa evaluate: ncpa-bench {' '.join(command)}", file=sys.stderr, flush=True)
+    return subprocess.run([sys.executable, "-m", "benchmarks.cli", *command]).returncode
 
 
 def cmd_info(args: argparse.Namespace) -> int:

@@ -619,7 +619,7 @@ def with_calibration(kwargs: dict, env: Any) -> dict:
         return kwargs
     if env is None:
         raise ValueError("an acquisition needs the env's calibration: pass the env")
-    from baselines.calibration import BenchCalibration
+    from ncpa_gym.calibration import BenchCalibration
 
     return {**kwargs, "calibration": BenchCalibration.from_env(env)}
 

@@ -313,7 +313,7 @@ class LatentPolicyAgent:
         model.load_state_dict(data["model"])
         kwargs = dict(data["controller_kwargs"])
         if isinstance(kwargs.get("calibration"), dict):  # an acquisition's, saved as arrays
-            from baselines.calibration import BenchCalibration
+            from ncpa_gym.calibration import BenchCalibration
 
             kwargs["calibration"] = BenchCalibration(**kwargs["calibration"])
         agent = cls(env, LatentPolicyConfig(**cfg), model=model, controller_kwargs=kwargs)

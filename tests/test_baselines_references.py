@@ -17,9 +17,10 @@ import numpy as np
 import pytest
 
 import ncpa_gym  # noqa: F401
-from baselines.evaluation import evaluate, make_eval_env
+from ncpa_gym.evaluation import evaluate, make_eval_env
 from baselines.interface import Agent, InfoConsumer
-from baselines.references import AGENT_LOADERS, Fitting, FittingDelay, OpenLoop, make_agent
+from baselines.references import Fitting, FittingDelay, OpenLoop
+from benchmarks.registry import AGENT_LOADERS, make_agent
 
 FAMILIES = ("SI", "PC", "VVC")
 

@@ -144,7 +144,7 @@ def _check_results(outdir: Path, env_id: str, agents: list[str], n_episodes: int
         for key in ("best_episode", "median_episode", "worst_episode"):
             assert isinstance(res[key], int) and 0 <= res[key] < n_episodes
     # the per-agent blocks are exactly EvaluationResult.to_dict()
-    from baselines.evaluation import EvaluationResult
+    from ncpa_gym.evaluation import EvaluationResult
 
     for res in data["agents"].values():
         assert EvaluationResult.from_dict(res).to_dict() == res

@@ -14,7 +14,7 @@ import numpy as np
 import pytest
 
 import ncpa_gym
-from baselines.calibration import BenchCalibration
+from ncpa_gym.calibration import BenchCalibration
 from ncpa_gym.bench_errors import LYOT_OFFSET_LIMIT, BenchErrors
 from ncpa_gym.optics import TELESCOPE_DIAMETER, VORTEX_Q, make_lyot_stop
 

@@ -15,11 +15,11 @@ import numpy as np
 import pytest
 
 import ncpa_gym  # noqa: F401
-from baselines.calibration import BenchCalibration, frames_from_observation
+from ncpa_gym.calibration import BenchCalibration, frames_from_observation
 from baselines.efc import EFC
-from baselines.evaluation import evaluate, make_eval_env
+from ncpa_gym.evaluation import evaluate, make_eval_env
 from baselines.fast_and_furious import FastAndFurious
-from baselines.references import make_agent
+from benchmarks.registry import make_agent
 
 WAVELENGTH = 11e-6
 D = 39.3

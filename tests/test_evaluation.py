@@ -12,7 +12,7 @@ import gymnasium as gym
 import numpy as np
 import pytest
 
-from baselines.evaluation import EvaluationResult, evaluate, radial_profile
+from ncpa_gym.evaluation import EvaluationResult, evaluate, radial_profile
 from baselines.references import FittingDelay, Fitting, OpenLoop
 
 GRID = (np.arange(33) - 16) / 3.0

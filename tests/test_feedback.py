@@ -8,7 +8,7 @@ import pytest
 import torch
 
 import ncpa_gym  # noqa: F401
-from baselines.references import make_agent
+from benchmarks.registry import make_agent
 from benchmarks.research import state_fit_quality as sfq
 from benchmarks.agents import DATA_DIR, parse_agent_specs
 from po4ncpa_agent.feedback import TrackedStateFeedback, forecast_from_calibration
@@ -417,7 +417,7 @@ def test_a_twin_relock_flips_the_state_first_then_hands_over():
 
 
 def test_the_acquisitions_bad_input_is_refused():
-    from baselines.calibration import BenchCalibration
+    from ncpa_gym.calibration import BenchCalibration
     from baselines.fast_and_furious import FastAndFurious
     from po4ncpa_agent.feedback import from_calibration
 

@@ -8,7 +8,7 @@ import pytest
 import torch
 
 import ncpa_gym  # noqa: F401
-from baselines.references import make_agent
+from benchmarks.registry import make_agent
 from benchmarks.agents import parse_agent_specs
 from po4ncpa_agent import LatentPolicyAgent, LatentPolicyConfig
 from po4ncpa_agent.cli import main as po4ncpa_main

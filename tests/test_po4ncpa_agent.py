@@ -13,7 +13,6 @@ import torch
 
 import ncpa_gym  # noqa: F401  (registers the envs)
 from po4ncpa_agent import PO4NCPA, PRESETS, PO4NCPAConfig
-from po4ncpa_agent.evaluation import run_episodes  # noqa: E402
 
 torch.set_num_threads(1)
 ENV = "NCPA-StaticSI-v0"
@@ -217,12 +216,12 @@ def test_short_training_beats_the_untrained_policy(seed):
                        action_penalty=0.1, policy_start_recent=200, seed=seed, num_threads=1)
     agent = PO4NCPA(gym.make(ENV, **kw), cfg, verbose=0)
     eval_env = gym.make(ENV, **kw)
-    untrained = run_episodes(eval_env, lambda o, i, e: agent.predict(o)[0], 10, 500)
+    untrained = agent.evaluate(eval_env, 10, 500)
     agent.learn(60)
-    trained = run_episodes(eval_env, lambda o, i, e: agent.predict(o)[0], 10, 500)
-    before, after = untrained["episode_reward_mean"], trained["episode_reward_mean"]
+    trained = agent.evaluate(eval_env, 10, 500)
+    before, after = untrained.return_mean, trained.return_mean
     assert after > before + 0.03 * abs(before), (before, after)
-    assert trained["strehl_last_mean"] > untrained["strehl_last_mean"]
+    assert trained.strehl_mean > untrained.strehl_mean
 
 
 def _cli(*args: str) -> subprocess.CompletedProcess:

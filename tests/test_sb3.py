@@ -14,9 +14,9 @@ import pytest
 import torch
 
 import ncpa_gym  # noqa: F401
-from baselines.evaluation import EvaluationResult, evaluate, make_eval_env
+from ncpa_gym.evaluation import EvaluationResult, evaluate, make_eval_env
 from baselines.interface import Agent, SavableAgent
-from baselines.references import make_agent
+from benchmarks.registry import make_agent
 from baselines.sb3 import HYPERPARAMS, NCPAFeaturesExtractor, TrainConfig, make_model, make_vec_env, train
 
 torch.set_num_threads(1)

@@ -19,8 +19,8 @@ from typing import Sequence
 
 import numpy as np
 
-from baselines.evaluation import evaluate, make_eval_env
-from baselines.references import make_agent
+from ncpa_gym.evaluation import evaluate, make_eval_env
+from benchmarks.registry import make_agent
 
 TUNING_SEED = 1_000_000
 

@@ -1,6 +1,6 @@
 """Measure the three references on the paper's five cases (SPEC section 4) and tabulate them.
 
-    python -m baselines.paper_references --outdir runs/refs [--static-episodes 500] [--dynamic-steps 5000]
+    python -m benchmarks.paper_references --outdir runs/refs [--static-episodes 500] [--dynamic-steps 5000]
 
 Writes one ``EvaluationResult`` JSON per (case, reference) into ``outdir`` and prints a Markdown
 table beside the paper's numbers. Cases: static SI (Strehl), static PC (coronagraphic light),
@@ -14,54 +14,38 @@ import argparse
 import os
 from typing import Optional, Sequence
 
-import numpy as np
+from benchmarks.agents import REFERENCE_SPECS
+from benchmarks.experiments import EXPERIMENTS, contrast_gain
+from benchmarks.registry import make_agent
+from ncpa_gym.evaluation import EvaluationResult, evaluate, make_eval_env
 
-from baselines.evaluation import EvaluationResult, evaluate, make_eval_env
-from baselines.references import make_agent
-
-REFERENCES = ("open-loop", "fitting", "fitting-delay")
-CASES = (
-    ("NCPA-StaticSI-v0", "strehl"),
-    ("NCPA-StaticPC-v0", "coronagraphic_light"),
-    ("NCPA-DynamicSI-v0", "strehl"),
-    ("NCPA-DynamicPC-v0", "coronagraphic_light"),
-    ("NCPA-DynamicVVC-v0", "contrast_gain"),
-)
-#: SPEC section 4 (None: not given)
-PAPER = {
-    ("NCPA-StaticSI-v0", "open-loop"): "95.6 %", ("NCPA-StaticSI-v0", "fitting"): "99.6 %",
-    ("NCPA-StaticPC-v0", "fitting"): "0.104 %",
-    ("NCPA-DynamicSI-v0", "open-loop"): "95.4 %", ("NCPA-DynamicSI-v0", "fitting-delay"): "99.6 %",
-    ("NCPA-DynamicPC-v0", "open-loop"): "2.75 %", ("NCPA-DynamicPC-v0", "fitting"): "0.104 %",
-    ("NCPA-DynamicPC-v0", "fitting-delay"): "0.257 %",
-    ("NCPA-DynamicVVC-v0", "open-loop"): "1",
-}
+#: the five cases: the paper's experiments, the r0 sweep aside
+CASES = tuple(exp for exp in EXPERIMENTS.values() if exp.metric != "r0_sweep")
 
 
-def contrast_gain(result: EvaluationResult, open_loop: EvaluationResult) -> tuple[float, float]:
-    """Open-loop / result raw residual contrast at 1.5 lambda/D and mean ratio over 1.6-3 lambda/D."""
-    sep = np.asarray(result.separation_lambda_d)
-    ref = np.asarray(open_loop.contrast_residual)
-    cur = np.asarray(result.contrast_residual)
-    at = float(np.interp(1.5, sep, ref) / np.interp(1.5, sep, cur))
-    band = (sep >= 1.6) & (sep <= 3.0)
-    return at, float(np.mean(ref[band] / cur[band]))
+def _paper(exp, spec: str) -> str:
+    """The paper's number for reference ``spec`` in experiment ``exp`` (``EXPERIMENTS``), or ``-``."""
+    ref = exp.paper.get(spec, {})
+    if exp.metric == "contrast_gain":
+        return f"{ref['gain_1.5']:g}" if "gain_1.5" in ref else "-"
+    return f"{100 * ref[exp.metric]:.3g} %" if exp.metric in ref else "-"
 
 
 def run(outdir: str, static_episodes: int = 500, dynamic_steps: int = 5000, seed: int = 0,
         progress: bool = True, cases: Optional[Sequence[str]] = None) -> dict:
     os.makedirs(outdir, exist_ok=True)
     results: dict = {}
-    for env_id, _ in CASES:
+    for exp in CASES:
+        env_id = exp.env_id
         if cases and env_id not in cases:
             continue
-        dynamic = "Dynamic" in env_id
-        for spec in REFERENCES:
+        dynamic = exp.dynamic
+        for spec in REFERENCE_SPECS:
             path = os.path.join(outdir, f"{env_id}_{spec}.json")
             if os.path.exists(path):
                 results[env_id, spec] = EvaluationResult.from_json(path)
                 continue
-            env = make_eval_env(env_id, n_steps=dynamic_steps if dynamic else None)
+            env = make_eval_env(env_id, n_steps=dynamic_steps if dynamic else None, **exp.env_kwargs)
             res = evaluate(make_agent(spec, env), env, n_episodes=None if dynamic else static_episodes,
                            n_steps=dynamic_steps if dynamic else None, seed=seed, progress=progress,
                            agent_name=spec)
@@ -75,8 +59,9 @@ def run(outdir: str, static_episodes: int = 500, dynamic_steps: int = 5000, seed
 def table(results: dict) -> str:
     lines = ["| case | reference | measured | paper (SPEC 4) | residual RMS median (total / control space) |",
              "|---|---|---|---|---|"]
-    for env_id, metric in CASES:
-        for spec in REFERENCES:
+    for exp in CASES:
+        env_id, metric = exp.env_id, exp.metric
+        for spec in REFERENCE_SPECS:
             res = results.get((env_id, spec))
             if res is None:
                 continue
@@ -89,7 +74,7 @@ def table(results: dict) -> str:
                 g15, g_band = contrast_gain(res, ol)
                 value = (f"contrast gain x{g15:.1f} at 1.5 l/D, x{g_band:.1f} at 1.6-3 l/D; "
                          f"coro. light {100 * res.coronagraphic_light_mean:.3f} %; Strehl {100 * res.strehl_mean:.2f} %")
-            paper = PAPER.get((env_id, spec), "-")
+            paper = _paper(exp, spec)
             rms = f"{res.residual_rms_nm_median:.1f} / {res.residual_rms_control_nm_median:.1f} nm"
             lines.append(f"| {env_id} ({res.protocol}, {res.n_episodes} x {res.n_steps}) | {spec} | {value} | {paper} | {rms} |")
     return "\n".join(lines)

@@ -1,5 +1,9 @@
 """Evaluation harness: the paper's two protocols and the metrics of SPEC section 3.
 
+The one harness of the project: every agent (the references and classical controllers of
+``baselines``, the PO4NCPA agents, SB3 models) is scored by :func:`evaluate`, which needs only the
+env contract and SB3's ``predict``.
+
 Protocols (chosen from ``env.unwrapped.dynamic`` unless given):
 
 - **static**: ``n_episodes`` episodes (default 100; the paper uses 500) of ``n_steps`` steps
@@ -199,8 +203,6 @@ def make_eval_env(env_id: str, n_steps: Optional[int] = None, **kwargs: Any):
     """
     import gymnasium as gym
 
-    import ncpa_gym  # noqa: F401  (registers the ids)
-
     if "max_episode_steps" not in kwargs:
         if n_steps is not None:
             kwargs["max_episode_steps"] = int(n_steps)
@@ -299,7 +301,7 @@ def evaluate(
     """Run ``agent`` on ``env`` under the paper's protocol and measure SPEC section 3's metrics.
 
     Args:
-        agent: anything with SB3's ``predict`` (:class:`baselines.interface.Agent`); agents with
+        agent: anything with SB3's ``predict(observation, state, episode_start, deterministic)``; agents with
             ``observe_info`` (the env-bound references) get every ``info`` too.
         env: a single (non-vector) NCPA env, or an env id (made with :func:`make_eval_env`;
             only for agents that are not bound to an env).
@@ -340,7 +342,7 @@ def evaluate(
         warnings.warn(
             f"{_env_id(env)} truncates episodes at {limit} steps < n_steps={n_steps}: the harness "
             "continues with reset(options={'flatten_dm': False}) (make the env with "
-            "max_episode_steps >= n_steps, e.g. baselines.evaluation.make_eval_env, to avoid it)",
+            "max_episode_steps >= n_steps, e.g. ncpa_gym.evaluation.make_eval_env, to avoid it)",
             stacklevel=2,
         )
     name = agent_name or getattr(agent, "name", None) or type(agent).__name__
