@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 import subprocess
 import sys
 from pathlib import Path
@@ -251,9 +252,17 @@ def test_cli_train_resume_evaluate(tmp_path):
              "--no-progress")
     assert r.returncode == 0, r.stderr
     assert PO4NCPA.load(ck, verbose=0).num_episodes == 3
-    r = _cli("evaluate", "--checkpoint", str(ck), "--episodes", "2", "--references")
+    # evaluate is ncpa-bench compare on the checkpoint, its env and env keywords (3-step episodes)
+    out = tmp_path / "eval"
+    r = _cli("evaluate", "--checkpoint", str(ck), "--episodes", "2", "--references", "--no-figures",
+             "--no-progress", "--out", str(out))
     assert r.returncode == 0, r.stderr
-    assert "po4ncpa" in r.stdout and "open_loop" in r.stdout and "fitting" in r.stdout
+    assert "ncpa-bench compare --env NCPA-StaticSI-v0" in r.stderr
+    assert "| po4ncpa:ck |" in r.stdout and "| open-loop |" in r.stdout and "| fitting |" in r.stdout
+    data = json.loads((out / "results.json").read_text())
+    assert data["command"] == "compare" and list(data["agents"]) == ["po4ncpa:ck", "open-loop", "fitting"]
+    run = data["agents"]["po4ncpa:ck"]
+    assert (run["n_episodes"], run["n_steps"], run["seed"]) == (2, 3, 1_000_000)
 
 
 def test_cli_help_and_errors():
@@ -265,6 +274,10 @@ def test_cli_help_and_errors():
     assert r.returncode != 0 and "horizon" in r.stderr
     r = _cli("evaluate", "--checkpoint", "/nonexistent.pt")
     assert r.returncode != 0 and "no such file" in r.stderr
+    r = _cli("evaluate", "--checkpoint", "/nonexistent.pt", "--json")
+    assert r.returncode != 0 and "--json is gone" in r.stderr and "results.json" in r.stderr
+    r = _cli("evaluate", "--checkpoint", "/nonexistent.pt", "--device", "cuda")
+    assert r.returncode != 0 and "invalid choice: 'cuda'" in r.stderr
     r = _cli("train", "--env", ENV, "--episodes", "1", "--preset", "fast")
     assert r.returncode != 0 and "invalid choice" in r.stderr
     r = _cli("train", "--env", ENV, "--episodes", "1", "--dyn-multiplicative", "maybe")
