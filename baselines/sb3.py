@@ -39,6 +39,7 @@ __all__ = [
     "HYPERPARAMS",
     "ALGOS",
     "TrainConfig",
+    "load_model",
     "make_model",
     "make_vec_env",
     "train",

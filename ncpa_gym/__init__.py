@@ -9,7 +9,8 @@
 
 Adapters for Stable-Baselines3, Tianshou and TorchRL on the same batched core are in
 :mod:`ncpa_gym.integrations`. What a bench has calibrated (the optics a controller may know, never
-the aberration) is :class:`BenchCalibration` (:mod:`ncpa_gym.calibration`).
+the aberration) is :class:`BenchCalibration` (:mod:`ncpa_gym.calibration`); the paper's evaluation
+protocols, which score any agent with SB3's ``predict``, are :mod:`ncpa_gym.evaluation`.
 """
 
 from .bench_errors import BenchErrors
