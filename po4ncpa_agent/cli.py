@@ -409,7 +409,13 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
 
     import torch
 
-    data = torch.load(args.checkpoint, map_location="cpu", weights_only=True)
+    try:
+        data = torch.load(args.checkpoint, map_location="cpu", weights_only=True)
+    except Exception as exc:  # not a torch file, or not one of ours
+        raise SystemExit(f"po4ncpa evaluate: {args.checkpoint} is not a PO4NCPA checkpoint "
+                         f"({type(exc).__name__})") from None
+    if not isinstance(data, dict):
+        raise SystemExit(f"po4ncpa evaluate: {args.checkpoint} is not a PO4NCPA checkpoint")
     env_id = args.env or data.get("env_id")
     if env_id is None:
         raise SystemExit("po4ncpa evaluate: the checkpoint names no env; pass --env")

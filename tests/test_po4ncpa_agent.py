@@ -265,7 +265,7 @@ def test_cli_train_resume_evaluate(tmp_path):
     assert (run["n_episodes"], run["n_steps"], run["seed"]) == (2, 3, 1_000_000)
 
 
-def test_cli_help_and_errors():
+def test_cli_help_and_errors(tmp_path):
     r = _cli("train", "--help")
     assert r.returncode == 0 and "--lr-policy" in r.stdout and "--resume" in r.stdout
     r = _cli("train", "--episodes", "1")
@@ -274,6 +274,10 @@ def test_cli_help_and_errors():
     assert r.returncode != 0 and "horizon" in r.stderr
     r = _cli("evaluate", "--checkpoint", "/nonexistent.pt")
     assert r.returncode != 0 and "no such file" in r.stderr
+    bad = tmp_path / "bad.pt"
+    bad.write_text("not a checkpoint")
+    r = _cli("evaluate", "--checkpoint", str(bad))
+    assert r.returncode != 0 and r.stderr.strip().endswith("is not a PO4NCPA checkpoint (UnpicklingError)")
     r = _cli("evaluate", "--checkpoint", "/nonexistent.pt", "--json")
     assert r.returncode != 0 and "--json is gone" in r.stderr and "results.json" in r.stderr
     r = _cli("evaluate", "--checkpoint", "/nonexistent.pt", "--device", "cuda")
