@@ -1,4 +1,4 @@
-"""Measure the three references on the paper's five cases (SPEC section 4) and tabulate them.
+"""Measure the three references on the paper's five cases (docs/env_contract.md, "The paper's numbers") and tabulate them.
 
     python -m benchmarks.paper_references --outdir runs/refs [--static-episodes 500] [--dynamic-steps 5000]
 
