@@ -428,8 +428,10 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
     env_id = args.env or data.get("env_id")
     if env_id is None:
         raise SystemExit("po4ncpa evaluate: the checkpoint names no env; pass --env")
-    kwargs = args.env_kwargs if args.env_kwargs is not None else (
-        data.get("env_kwargs") or {} if env_id == data.get("env_id") else {})
+    if args.env_kwargs is not None:
+        kwargs = args.env_kwargs
+    else:  # the checkpoint's keywords belong to its own env
+        kwargs = (data.get("env_kwargs") or {}) if env_id == data.get("env_id") else {}
     agents = [f"po4ncpa:{args.checkpoint}"] + (["open-loop", "fitting"] if args.references else [])
     command = ["compare", "--env", env_id, "--agents", ",".join(agents), "--seed", str(args.seed)]
     for key, value in kwargs.items():
