@@ -1,5 +1,7 @@
 """The state-feedback controller (``po4ncpa_agent.feedback``) over a grid of its settings.
 
+Examples::
+
     python -m benchmarks.research.feedback_tuning --steps 1000 --grid gain=0.5,0.7 --grid dither=0,0.1
     python -m benchmarks.research.feedback_tuning --calibration --env NCPA-DynamicPC-v0 --steps 300 \\
         --grid dither=0.05,0.1

@@ -158,7 +158,7 @@ def shifted_correlation(raw: np.ndarray, lag: int, shift: float, samples: int = 
 
 
 def far_correlation(raw: np.ndarray, far: int, stride: int = 10) -> float:
-    """Largest |correlation| of the small scales between frames at least ``far`` frames apart."""
+    """Largest ``|correlation|`` of the small scales between frames at least ``far`` frames apart."""
     hp = _small_scales(raw[::stride]).reshape(-(-len(raw) // stride), -1).astype(np.float64)
     hp -= hp.mean(axis=1, keepdims=True)
     hp /= np.linalg.norm(hp, axis=1, keepdims=True)
