@@ -29,14 +29,15 @@ from typing import Any, Mapping
 
 import numpy as np
 
-from baselines.calibration import BenchCalibration, BenchController, _action_space, frames_from_observation
+from baselines.controller import BenchController, _action_space
+from ncpa_gym.calibration import BenchCalibration, frames_from_observation
 
 __all__ = ["EFC"]
 
 #: Tikhonov weight of the per-pixel field estimate, relative to the median probe power
 ESTIMATE_RIDGE = 0.05
 
-#: defaults per (coronagraph, dynamic), tuned with ``python -m benchmarks.tune_classical efc`` on
+#: defaults per (coronagraph, dynamic), tuned with ``python -m benchmarks.research.tune_classical efc`` on
 #: seeds from 1_000_000 (never the evaluation seeds). The VVC's photon noise needs larger probes
 #: and a stronger regularisation. A moving screen changes the field between the probe frames by
 #: more than a small probe does, and the correction lands 2 K frames late: on NCPA-DynamicPC-v0

@@ -39,6 +39,7 @@ __all__ = [
     "HYPERPARAMS",
     "ALGOS",
     "TrainConfig",
+    "load_model",
     "make_model",
     "make_vec_env",
     "train",
@@ -246,6 +247,11 @@ def _algo_class(algo: str):
     if key not in ALGOS:
         raise ValueError(f"unknown algorithm {algo!r}; choose one of {', '.join(ALGOS)}")
     return getattr(sb3, key.upper())
+
+
+def load_model(algo: str, path: str):
+    """A model of ``algo`` saved with ``model.save(path)``, loaded on the CPU."""
+    return _algo_class(algo).load(path, device="cpu")
 
 
 def make_model(algo: str, env, *, seed: Optional[int] = 0, tensorboard_log: Optional[str] = None,

@@ -27,7 +27,7 @@ Three things a tracked state needs in closed loop, found by measurement:
   gain 0.7).
 
 The defaults depend on the focal plane (``DEFAULTS``), chosen on seed 0 of each dynamic env (its
-first 1000 steps on SI, 300 on PC; ``benchmarks/feedback_tuning.py``). On SI an error budget
+first 1000 steps on SI, 300 on PC; ``benchmarks/research/feedback_tuning.py``). On SI an error budget
 against the true residual set them: with the calibration's model at 50 extra modes, gain 0.7 and
 dither 0.1 (99.13 % Strehl), the estimate's error costs about 0.3 point (phase variance 0.0014 rad^2 on the
 even modes, 0.0007 on the odd ones; slowly varying, lag-1 correlation 0.8: a bias of the model
@@ -244,7 +244,7 @@ class TrackedStateFeedback:
             from open loop. The tracking then starts from a zero state (the residual F&F leaves
             is small) instead of a free fit, and F&F takes the loop back for ``probe_steps``
             steps whenever it loses lock (see ``relock``).
-        calibration: the :class:`~baselines.calibration.BenchCalibration` of the env, for the
+        calibration: the :class:`~ncpa_gym.calibration.BenchCalibration` of the env, for the
             acquisition (``BenchCalibration.from_env(env)``).
         relock: with an acquisition, the lock counts as lost when the median of the last 3
             frames' ``sum(o^2)`` (minus the env's reward) exceeds ``relock`` times the
@@ -619,7 +619,7 @@ def with_calibration(kwargs: dict, env: Any) -> dict:
         return kwargs
     if env is None:
         raise ValueError("an acquisition needs the env's calibration: pass the env")
-    from baselines.calibration import BenchCalibration
+    from ncpa_gym.calibration import BenchCalibration
 
     return {**kwargs, "calibration": BenchCalibration.from_env(env)}
 

@@ -343,7 +343,7 @@ class LatentPolicyAgent:
         model.load_state_dict(data["model"])
         kwargs = dict(data["controller_kwargs"])
         if isinstance(kwargs.get("calibration"), dict):  # an acquisition's, saved as tensors
-            from baselines.calibration import BenchCalibration
+            from ncpa_gym.calibration import BenchCalibration
 
             kwargs["calibration"] = BenchCalibration(**{
                 k: v.numpy() if isinstance(v, torch.Tensor) else v

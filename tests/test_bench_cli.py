@@ -144,7 +144,7 @@ def _check_results(outdir: Path, env_id: str, agents: list[str], n_episodes: int
         for key in ("best_episode", "median_episode", "worst_episode"):
             assert isinstance(res[key], int) and 0 <= res[key] < n_episodes
     # the per-agent blocks are exactly EvaluationResult.to_dict()
-    from baselines.evaluation import EvaluationResult
+    from ncpa_gym.evaluation import EvaluationResult
 
     for res in data["agents"].values():
         assert EvaluationResult.from_dict(res).to_dict() == res
@@ -260,7 +260,7 @@ def test_agent_speed_output_parsing():
 def test_sign_ambiguity_tables(tmp_path, capsys):
     """The ceilings order as physics says, and the sign test's true rewards rank the commands."""
     import ncpa_gym  # noqa: F401
-    from benchmarks.sign_ambiguity import main
+    from benchmarks.research.sign_ambiguity import main
     from po4ncpa_agent import PO4NCPA, PO4NCPAConfig
 
     agent = PO4NCPA("NCPA-StaticSI-v0", PO4NCPAConfig(ensemble_size=2, warmup_episodes=0), verbose=0)

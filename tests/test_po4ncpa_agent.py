@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 import subprocess
 import sys
 from pathlib import Path
@@ -13,7 +14,6 @@ import torch
 
 import ncpa_gym  # noqa: F401  (registers the envs)
 from po4ncpa_agent import PO4NCPA, PRESETS, PO4NCPAConfig
-from po4ncpa_agent.evaluation import run_episodes  # noqa: E402
 
 torch.set_num_threads(1)
 ENV = "NCPA-StaticSI-v0"
@@ -220,12 +220,12 @@ def test_short_training_beats_the_untrained_policy(seed):
                        action_penalty=0.1, policy_start_recent=200, seed=seed, num_threads=1)
     agent = PO4NCPA(gym.make(ENV, **kw), cfg, verbose=0)
     eval_env = gym.make(ENV, **kw)
-    untrained = run_episodes(eval_env, lambda o, i, e: agent.predict(o)[0], 10, 500)
+    untrained = agent.evaluate(eval_env, 10, 500)
     agent.learn(60)
-    trained = run_episodes(eval_env, lambda o, i, e: agent.predict(o)[0], 10, 500)
-    before, after = untrained["episode_reward_mean"], trained["episode_reward_mean"]
+    trained = agent.evaluate(eval_env, 10, 500)
+    before, after = untrained.return_mean, trained.return_mean
     assert after > before + 0.03 * abs(before), (before, after)
-    assert trained["strehl_last_mean"] > untrained["strehl_last_mean"]
+    assert trained.strehl_mean > untrained.strehl_mean
 
 
 def _cli(*args: str) -> subprocess.CompletedProcess:
@@ -256,12 +256,20 @@ def test_cli_train_resume_evaluate(tmp_path):
              "--no-progress")
     assert r.returncode == 0, r.stderr
     assert PO4NCPA.load(ck, verbose=0).num_episodes == 3
-    r = _cli("evaluate", "--checkpoint", str(ck), "--episodes", "2", "--references")
+    # evaluate is ncpa-bench compare on the checkpoint, its env and env keywords (3-step episodes)
+    out = tmp_path / "eval"
+    r = _cli("evaluate", "--checkpoint", str(ck), "--episodes", "2", "--references", "--no-figures",
+             "--no-progress", "--out", str(out))
     assert r.returncode == 0, r.stderr
-    assert "po4ncpa" in r.stdout and "open_loop" in r.stdout and "fitting" in r.stdout
+    assert "ncpa-bench compare --env NCPA-StaticSI-v0" in r.stderr
+    assert "| po4ncpa:ck |" in r.stdout and "| open-loop |" in r.stdout and "| fitting |" in r.stdout
+    data = json.loads((out / "results.json").read_text())
+    assert data["command"] == "compare" and list(data["agents"]) == ["po4ncpa:ck", "open-loop", "fitting"]
+    run = data["agents"]["po4ncpa:ck"]
+    assert (run["n_episodes"], run["n_steps"], run["seed"]) == (2, 3, 1_000_000)
 
 
-def test_cli_help_and_errors():
+def test_cli_help_and_errors(tmp_path):
     r = _cli("train", "--help")
     assert r.returncode == 0 and "--lr-policy" in r.stdout and "--resume" in r.stdout
     r = _cli("train", "--episodes", "1")
@@ -270,6 +278,14 @@ def test_cli_help_and_errors():
     assert r.returncode != 0 and "horizon" in r.stderr
     r = _cli("evaluate", "--checkpoint", "/nonexistent.pt")
     assert r.returncode != 0 and "no such file" in r.stderr
+    bad = tmp_path / "bad.pt"
+    bad.write_text("not a checkpoint")
+    r = _cli("evaluate", "--checkpoint", str(bad))
+    assert r.returncode != 0 and r.stderr.strip().endswith("is not a PO4NCPA checkpoint (UnpicklingError)")
+    r = _cli("evaluate", "--checkpoint", "/nonexistent.pt", "--json")
+    assert r.returncode != 0 and "--json is gone" in r.stderr and "results.json" in r.stderr
+    r = _cli("evaluate", "--checkpoint", "/nonexistent.pt", "--device", "cuda")
+    assert r.returncode != 0 and "invalid choice: 'cuda'" in r.stderr
     r = _cli("train", "--env", ENV, "--episodes", "1", "--preset", "fast")
     assert r.returncode != 0 and "invalid choice" in r.stderr
     r = _cli("train", "--env", ENV, "--episodes", "1", "--dyn-multiplicative", "maybe")

@@ -25,7 +25,7 @@ import numpy as np
 import pytest
 
 import ncpa_gym  # noqa: F401  (registers the ids)
-from baselines.evaluation import evaluate, make_eval_env
+from ncpa_gym.evaluation import evaluate, make_eval_env
 from baselines.references import make_agent
 
 ROOT = Path(__file__).resolve().parents[1]

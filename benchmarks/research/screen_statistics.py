@@ -1,6 +1,6 @@
 """Statistics of the moving (frozen-flow) NCPA screens next to the static screens, as the envs see them.
 
-    python -m benchmarks.screen_statistics [--static-screens 500] [--frames 5000] [--seeds 0]
+    python -m benchmarks.research.screen_statistics [--static-screens 500] [--frames 5000] [--seeds 0]
 
 Static: the screens of ``NCPA-StaticPC-v0`` after ``reset(seed=k)``, k < ``--static-screens``.
 Moving: the screens of one ``NCPA-DynamicPC-v0`` episode per seed (frames 20 .. ``--frames``), the
@@ -158,7 +158,7 @@ def shifted_correlation(raw: np.ndarray, lag: int, shift: float, samples: int = 
 
 
 def far_correlation(raw: np.ndarray, far: int, stride: int = 10) -> float:
-    """Largest |correlation| of the small scales between frames at least ``far`` frames apart."""
+    """Largest ``|correlation|`` of the small scales between frames at least ``far`` frames apart."""
     hp = _small_scales(raw[::stride]).reshape(-(-len(raw) // stride), -1).astype(np.float64)
     hp -= hp.mean(axis=1, keepdims=True)
     hp /= np.linalg.norm(hp, axis=1, keepdims=True)
