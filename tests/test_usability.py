@@ -26,7 +26,7 @@ import pytest
 
 import ncpa_gym  # noqa: F401  (registers the ids)
 from ncpa_gym.evaluation import evaluate, make_eval_env
-from baselines.references import make_agent
+from benchmarks.registry import make_agent
 
 ROOT = Path(__file__).resolve().parents[1]
 LATENT_PC = ROOT / "benchmarks" / "data" / "po4ncpa_latent_static_pc.pt"
