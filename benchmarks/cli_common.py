@@ -152,7 +152,7 @@ def _paper_json(experiment) -> Optional[dict]:
         return v
 
     return {"description": experiment.description, "metric": experiment.metric,
-            "numbers": conv(dict(experiment.paper)), "source": "SPEC section 4 (the paper, Sect. 5)"}
+            "numbers": conv(dict(experiment.paper)), "source": "the paper, Sect. 5 (docs/env_contract.md, the paper's numbers)"}
 
 
 def _write_json(path: Path, data: dict) -> None:

@@ -122,7 +122,7 @@ def _compare_and_write(command: str, argv, env_id, env_kwargs, specs, args, outd
                  "mode at its stroke limit z_max (3 std of that mode's NCPA); there even the fitting "
                  "oracle leaves a residual.")
     if experiment is not None:
-        lines.append("Paper columns: the paper's numbers (SPEC section 4) for that kind of agent; "
+        lines.append("Paper columns: the paper's numbers (docs/env_contract.md) for that kind of agent; "
                      "'-' where the paper gives none.")
     (outdir / "summary.md").write_text(_summary_md(title, lines, table, figs), encoding="utf-8")
     print(f"## {title}\n")
@@ -270,7 +270,7 @@ def add_parser(sub) -> None:
         "paper", formatter_class=_Formatter, help="one of the paper's experiments, with its protocol",
         description=_wrap(
             "Run one of the paper's experiments under its protocol (static: 500 episodes of 20 "
-            "steps; dynamic: one 5000-step episode) and print the paper's numbers (SPEC section 4) "
+            "steps; dynamic: one 5000-step episode) and print the paper's numbers (docs/env_contract.md) "
             "beside the measured ones. --episodes / --steps shorten the run.",
             f"  experiments:\n{lines}",
             "  ncpa-bench paper static-si --po4ncpa benchmarks/data/po4ncpa_static_si.pt\n"

@@ -57,7 +57,7 @@ def run(outdir: str, static_episodes: int = 500, dynamic_steps: int = 5000, seed
 
 
 def table(results: dict) -> str:
-    lines = ["| case | reference | measured | paper (SPEC 4) | residual RMS median (total / control space) |",
+    lines = ["| case | reference | measured | paper | residual RMS median (total / control space) |",
              "|---|---|---|---|---|"]
     for exp in CASES:
         env_id, metric = exp.env_id, exp.metric

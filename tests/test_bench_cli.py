@@ -178,7 +178,7 @@ def test_compare_static_pc(runs, tmp_path):
 def test_paper_dynamic_si(runs):
     rc, out, err = runs["dyn"]
     assert rc == 0, err[-3000:]
-    assert "paper Strehl" in out and "95.40 %" in out and "99.60 %" in out  # SPEC section 4 beside measured
+    assert "paper Strehl" in out and "95.40 %" in out and "99.60 %" in out  # the paper's number beside the measured one
     data = _check_results(runs.tmp / "dyn", "NCPA-DynamicSI-v0", ["open-loop", "fitting-delay"], 1, 30,
                           False, "dynamic")
     assert data["experiment"] == "dynamic-si"

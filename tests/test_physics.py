@@ -77,7 +77,7 @@ def test_screen_rms_matches_hcipy_and_paper():
     ours = np.median(infos["residual_rms_nm"])
     theirs = hcipy_screen_rms_nm(80)
     assert ours == pytest.approx(theirs, rel=0.08)
-    assert ours == pytest.approx(286.0, rel=0.08)  # SPEC / paper: median about 286 nm
+    assert ours == pytest.approx(286.0, rel=0.08)  # the paper: median about 286 nm
 
 
 def hcipy_pc_light(core, phase):
@@ -166,7 +166,7 @@ def test_vvc_unaberrated_residual_on_elt_pupil():
 
 @pytest.mark.parametrize("r0, paper_rms_nm", [(95.0, 520.0), (20.0, 1902.0), (10.0, 3377.0)])
 def test_screen_rms_with_tip_tilt_kept_matches_paper_r0_sweep(r0, paper_rms_nm):
-    """SPEC section 4: median piston-removed RMS of the r0 sweep (tip/tilt kept)."""
+    """The paper's numbers (docs/env_contract.md): median piston-removed RMS of the r0 sweep (tip/tilt kept)."""
     envs = gym.make_vec("NCPA-StaticSI-v0", num_envs=300, remove_tip_tilt=False, r0=r0)
     _, infos = envs.reset(seed=0)
     assert np.median(infos["residual_rms_nm"]) == pytest.approx(paper_rms_nm, rel=0.08)

@@ -24,7 +24,7 @@ def fitting_error_nm(info):
 
 @pytest.mark.slow
 def test_moving_screens_have_the_static_screens_statistics():
-    """SPEC 1: median RMS and fitting error of a moving screen equal the static screens', at every
+    """The contract (docs/env_contract.md): median RMS and fitting error of a moving screen equal the static screens', at every
     stage of a long episode (no drift once the initial screen has blown past). Before the fix the
     moving fitting error was 70-130 % too high at this pupil size (36-56 % at 48 px)."""
     envs = gym.make_vec("NCPA-StaticSI-v0", num_envs=400, pupil_pixels=N)
