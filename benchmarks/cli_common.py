@@ -202,7 +202,8 @@ def _report(outdir: Path, title: str, lines: Sequence[str], table: str, figs: di
         print(line)
     print()
     print(table, flush=True)
-    print(f"\nresults: {outdir / 'results.json'}, {outdir / 'summary.md'}; figures in {outdir}", flush=True)
+    print(f"\nresults: {outdir / 'results.json'}, {outdir / 'summary.md'}; figures: "
+          f"{', '.join(str(outdir / p) for p in figs.values()) or '(none)'}", flush=True)
 
 
 def _make_outdir(outdir: Path) -> None:

@@ -13,7 +13,7 @@ from benchmarks.agents import AGENT_SPECS_HELP, agent_labels, build_agent, defau
     parse_agent_specs, r0_sweep_agents, shipped_models
 from benchmarks.cli_common import DEFAULT_ENV, DEFAULT_OUT, CLIError, _add_run_options, _check_env, \
     _figures, _Formatter, _listify, _log, _make_env, _make_outdir, _paper_json, \
-    _parse_env_kwargs, _report, _run_header, _set_threads, _summary_md, _wrap, _write_json
+    _parse_env_kwargs, _report, _run_header, _set_threads, _wrap, _write_json
 
 __all__ = ["run_comparison", "cmd_compare", "cmd_paper", "add_parser"]
 
@@ -124,14 +124,7 @@ def _compare_and_write(command: str, argv, env_id, env_kwargs, specs, args, outd
     if experiment is not None:
         lines.append("Paper columns: the paper's numbers (docs/env_contract.md) for that kind of agent; "
                      "'-' where the paper gives none.")
-    (outdir / "summary.md").write_text(_summary_md(title, lines, table, figs), encoding="utf-8")
-    print(f"## {title}\n")
-    for line in lines:
-        print(line)
-    print()
-    print(table, flush=True)
-    print(f"\nresults: {outdir / 'results.json'}, {outdir / 'summary.md'}; figures: "
-          f"{', '.join(str(outdir / p) for p in figs.values()) or '(none)'}", flush=True)
+    _report(outdir, title, lines, table, figs)
     return 0
 
 
