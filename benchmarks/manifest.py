@@ -25,6 +25,8 @@ import sys
 from pathlib import Path
 from typing import Any, Optional
 
+from benchmarks.experiments import EXPERIMENTS as PAPER_EXPERIMENTS
+
 if sys.version_info >= (3, 11):
     import tomllib
 else:  # pragma: no cover - Python 3.10
@@ -39,8 +41,8 @@ SCHEMA = 1
 #: agent-spec prefixes of the shipped checkpoints
 KINDS = ("po4ncpa", "po4ncpa-latent")
 ROLES = ("paper", "best")
-#: the experiments of ``ncpa-bench paper`` (``benchmarks.experiments.EXPERIMENTS``)
-EXPERIMENTS = ("static-si", "static-pc", "dynamic-si", "dynamic-pc", "metis-vvc", "r0-sweep")
+#: the experiments of ``ncpa-bench paper``
+EXPERIMENTS = tuple(PAPER_EXPERIMENTS)
 
 _MODEL_KEYS = {"name": str, "kind": str, "roles": list, "experiment": str, "file": str, "sha256": str,
                "env_id": str, "env_kwargs": dict, "description": str, "train_command": str,
