@@ -16,6 +16,7 @@ from pathlib import Path
 from benchmarks.agents import AGENT_SPECS_HELP, agent_labels, default_agents, parse_agent_specs
 from benchmarks.cli_common import CLIError, _add_run_options, _check_env, _Formatter, _log, _make_outdir, \
     _parse_env_kwargs, _report, _run_header, _set_threads, _wrap, _write_json
+from benchmarks.experiments import _stroke
 
 __all__ = ["GRIDS", "cmd_robustness", "add_parser", "robustness_table"]
 
@@ -56,12 +57,17 @@ def _metric(env_id: str) -> tuple[str, str]:
 
 
 def robustness_table(error: str, values, by_agent, env_id: str) -> str:
-    """Markdown: one row per agent, one column per magnitude, the metric (%) and the residual RMS."""
+    """Markdown: one row per agent, one column per magnitude, the metric (%), the residual RMS and
+    the summary frames (static: episodes) with the DM at its stroke limit."""
     attr, label = _metric(env_id)
     head = " | ".join(f"{error} = {v:g}" for v in values)
-    lines = [f"| agent: {label} / residual RMS median (nm) | {head} |", "|---|" + "---:|" * len(values)]
+    first = next(iter(by_agent.values()))[0]
+    stroke = "episodes" if first.protocol == "static" else "frames"
+    lines = [f"| agent: {label} / residual RMS median (nm) / {stroke} at DM stroke | {head} |",
+             "|---|" + "---:|" * len(values)]
     for agent, results in by_agent.items():
-        cells = [f"{100 * getattr(r, attr):.4g} / {r.residual_rms_nm_median:.1f}" for r in results]
+        cells = [f"{100 * getattr(r, attr):.4g} / {r.residual_rms_nm_median:.1f} / {_stroke(r)}"
+                 for r in results]
         lines.append(f"| {agent} | " + " | ".join(cells) + " |")
     return "\n".join(lines)
 

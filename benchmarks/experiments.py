@@ -190,8 +190,8 @@ def sweep_table(values: Sequence[float], results: Mapping[str, Sequence[Evaluati
     """Markdown table of a sweep over r0: one row per (r0, agent); an agent not run at an r0
     (None there) has no row."""
     lines = ["| r0 (m) | agent | Strehl mean | residual RMS median (nm) | paper median RMS (nm) | "
-             "control-space RMS median (nm) | reward mean | wall (s) |",
-             "|---:|---|---:|---:|---:|---:|---:|---:|"]
+             "control-space RMS median (nm) | frames at DM stroke | reward mean | wall (s) |",
+             "|---:|---|---:|---:|---:|---:|---:|---:|---:|"]
     for k, v in enumerate(values):
         for lab, rs in results.items():
             r = rs[k]
@@ -201,6 +201,6 @@ def sweep_table(values: Sequence[float], results: Mapping[str, Sequence[Evaluati
             if paper_rms is not None and agent_kind(r) == "open-loop" and float(v) in paper_rms:
                 p = f"{paper_rms[float(v)]:.0f}"
             lines.append(f"| {v:g} | {lab} | {_pct(r.strehl_mean, 4)} | {_nm(r.residual_rms_nm_median)} | {p} | "
-                         f"{_nm(r.residual_rms_control_nm_median)} | {r.reward_mean:.4g} | "
+                         f"{_nm(r.residual_rms_control_nm_median)} | {_stroke(r)} | {r.reward_mean:.4g} | "
                          f"{r.metadata.get('wall_time_s', float('nan')):.2f} |")
     return "\n".join(lines)

@@ -9,6 +9,7 @@ from __future__ import annotations
 import json
 import math
 import os
+import re
 import subprocess
 import sys
 from pathlib import Path
@@ -308,6 +309,9 @@ def test_r0_sweep_runs_the_policy_shipped_for_each_r0(runs):
     assert rows[1].startswith("| 95 | po4ncpa-latent (trained at this r0) |")
     assert rows[2].startswith("| 15 | po4ncpa (r0 = 20 m policy) |")
     assert rows[3].startswith("| 15 | po4ncpa-latent (r0 = 20 m policy) |")
+    # the frames at the DM stroke, k of the 6 summary frames (frames 20-25)
+    assert "| frames at DM stroke |" in out
+    assert all(re.search(r"\| \d / 6 \|", row) for row in rows)
     data = json.loads((runs.tmp / "r0" / "results.json").read_text())
     refs = ["open-loop", "fitting", "fitting-delay", "fast-and-furious"]
     assert [sorted(run["agents"]) for run in data["runs"]] == [

@@ -42,6 +42,10 @@ def test_short_robustness_run_writes_its_table_and_figure(tmp_path):
     assert (out / data["figures"]["robustness"]).read_bytes()[:8] == PNG_MAGIC
     summary = (out / "summary.md").read_text()
     assert "| efc |" in summary and "dm_shift = 0.05" in summary
+    # each cell: the metric, the residual RMS and the episodes at the DM stroke, k / n
+    assert "episodes at DM stroke" in summary
+    row = next(line for line in summary.splitlines() if line.startswith("| open-loop |"))
+    assert all(cell.strip().endswith(" / 0 / 2") for cell in row.strip("|").split("|")[1:])
     assert "dm_shift = 0.05" in done.stdout
 
 
