@@ -38,7 +38,7 @@ import json
 import time
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Callable
+from typing import Any, Callable, Sequence
 
 import numpy as np
 import torch
@@ -325,12 +325,16 @@ def parse_config(spec: str):
 
 
 def train(env, config, data: Dataset, minutes: float, max_steps: int | None = None,
-          progress: bool = True, dm_gain_error: float = 0.0) -> tuple[Any, dict[str, float]]:
+          progress: bool = True, dm_gain_error: float = 0.0, marks: Sequence[int] = (),
+          on_mark: Callable[[Any, dict[str, float]], None] | None = None
+          ) -> tuple[Any, dict[str, float]]:
     """A dynamics model of ``config`` trained on ``data`` with the agent's own code: the
     ensemble's Adam steps on the relative loss (eq. 11), or the optics model's state fits of
     every episode and its calibration refinement. ``dm_gain_error`` (optics model): start from a
     wrong calibration, each DM mode map scaled by ``1 + dm_gain_error * N(0, 1)`` (seeded), to
-    measure what the refinement learns. Returns (model, {steps, episodes, seconds})."""
+    measure what the refinement learns. ``on_mark(model, info)`` is called (the model in eval
+    mode, then back to training) when the step count reaches each of ``marks``: a learning
+    curve. Returns (model, {steps, episodes, seconds, cpu_seconds})."""
     from tqdm.auto import tqdm
 
     from po4ncpa_agent import PO4NCPA
@@ -341,7 +345,7 @@ def train(env, config, data: Dataset, minutes: float, max_steps: int | None = No
                                                generator=torch.Generator().manual_seed(0))
         with torch.no_grad():
             agent.dynamics.command_maps.mul_(gain[:, None, None])
-    start = time.perf_counter()
+    start, cpu_start = time.perf_counter(), time.process_time()
     empty = np.zeros_like(data.actions[0, :1])
     bar = tqdm(total=len(data), desc="store", unit="ep", disable=None if progress else True, leave=False)
     limit, stored = 60.0 * minutes, 0
@@ -357,20 +361,69 @@ def train(env, config, data: Dataset, minutes: float, max_steps: int | None = No
         bar.update(1)
     bar.close()
     steps, chunk = 0, 25
+    pending = sorted(m for m in marks if m > 0)
+
+    def progress_info() -> dict[str, float]:
+        return {"steps": steps, "episodes": stored, "seconds": time.perf_counter() - start,
+                "cpu_seconds": time.process_time() - cpu_start}
+
     bar = tqdm(desc="train", unit="step", disable=None if progress else True, leave=False)
     while time.perf_counter() - start < limit and (max_steps is None or steps < max_steps):
         n = chunk if max_steps is None else min(chunk, max_steps - steps)
+        if pending:
+            n = min(n, pending[0] - steps)
         agent.train_dynamics(n)
         steps += n
         bar.update(n)
+        if pending and steps >= pending[0] and on_mark is not None:
+            pending.pop(0)
+            agent.dynamics.eval()
+            on_mark(agent.dynamics, progress_info())
     bar.close()
     agent.dynamics.eval()
-    info = {"steps": steps, "episodes": stored, "seconds": time.perf_counter() - start}
+    info = progress_info()
     if agent.optics:  # how far the refined DM gains are from the env's calibration
         true = OpticsDynamics.from_env(env, 0).command_maps.detach()
         gain = (agent.dynamics.command_maps.detach() * true).sum((1, 2)) / (true ** 2).sum((1, 2))
         info["gain_error"] = float((gain - 1).abs().mean())
     return agent.dynamics, info
+
+
+CURVE_PANELS = (("explained_step1+", "explained at steps >= 1"),
+                ("right_sign_n<=2", "right even sign, n <= 2"),
+                ("right_sign_n<=4", "right even sign, n <= 4"))
+
+
+def plot_curves(env_id: str, results: dict[str, dict[str, Any]], path: str) -> None:
+    """Learning curves: each panel a quality figure (%) against Adam steps (log axis), one
+    line and marker per config; the upper axis of each panel gives the CPU hours."""
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, axes = plt.subplots(1, len(CURVE_PANELS), figsize=(4.2 * len(CURVE_PANELS), 3.6),
+                             constrained_layout=True)
+    styles = [("-", "o"), ("--", "s"), (":", "^"), ("-.", "D")]
+    for ax, (key, title) in zip(axes, CURVE_PANELS):
+        for i, (label, res) in enumerate(results.items()):
+            pts = [(c["steps"], 100 * c[key], c["cpu_seconds"]) for c in res.get("curve", [])
+                   if key in c]
+            if not pts:
+                continue
+            ls, mk = styles[i % len(styles)]
+            steps, vals, cpu = zip(*pts)
+            ax.plot(steps, vals, ls=ls, marker=mk, label=f"{label} ({cpu[-1] / 3600:.1f} CPU h)")
+        if key.startswith("right_sign"):
+            ax.axhline(50, color="grey", lw=0.8, ls=":", label="chance")
+        ax.set_xscale("log")
+        ax.set_xlabel("dynamics Adam steps")
+        ax.set_ylabel("%")
+        ax.set_title(title)
+        ax.grid(alpha=0.3)
+    axes[0].legend(fontsize=8)
+    fig.suptitle(f"{env_id}: dynamics-model quality on held-out episodes")
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
 
 
 # ============================================================================ the command
@@ -423,7 +476,13 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--threads", type=int, default=1)
     parser.add_argument("--cache", default=None,
                         help="dataset cache folder (default: ncpa_gym's cache; 'none' to disable)")
-    parser.add_argument("--json", default=None, help="also write the figures to this JSON file")
+    parser.add_argument("--curve", nargs="+", type=int, default=(), metavar="STEPS",
+                        help="also score each model when its training reaches these step "
+                             "counts (a learning curve, in the JSON file and --figure)")
+    parser.add_argument("--json", default=None, help="also write the figures to this JSON file "
+                        "(rewritten at every --curve mark)")
+    parser.add_argument("--figure", default=None,
+                        help="with --curve: a PNG of the curves against steps and CPU time")
     parser.add_argument("--no-progress", action="store_true")
     args = parser.parse_args(argv)
     if min(args.train_episodes, args.eval_episodes, args.sign_states) < 1:
@@ -469,22 +528,41 @@ def main(argv: list[str] | None = None) -> int:
     tr = test_set.transitions()
     cost_batch = {k: torch.as_tensor(tr[k][:64]) for k in ("images", "prev_action", "action")}
     rows, results = [], {}
+    true_gain = {k: float((v["true"][:, 0] - v["true"][:, 2]).mean()) for k, v in sign.items()}
+
+    def write_json() -> None:
+        if args.json:
+            Path(args.json).write_text(json.dumps({"env": args.env, "true_gain": true_gain,
+                                                   "results": results}, indent=2))
+        if args.figure and args.curve:
+            plot_curves(args.env, results, args.figure)
+
     for label, cfg in configs:
+        curve: list[dict[str, float]] = []
+        results[label] = {"curve": curve}
+
+        def on_mark(model, info, cfg=cfg, curve=curve):
+            res = score(model, u.reward_fn, test_set, core_mask, sign, cfg.optics_fit_frames)
+            curve.append({**info, **res})
+            print(f"  {label} at {info['steps']} steps ({info['cpu_seconds']:.0f} CPU s): "
+                  f"explained {100 * res['explained_step1+']:.1f} % at steps >= 1, right sign "
+                  f"{100 * res['right_sign_n<=2']:.0f} / {100 * res['right_sign_n<=4']:.0f} %",
+                  flush=True)
+            write_json()
+
         model, info = train(env, cfg, train_set, args.train_minutes, args.max_steps,
-                            progress=not args.no_progress, dm_gain_error=args.dm_gain_error)
+                            progress=not args.no_progress, dm_gain_error=args.dm_gain_error,
+                            marks=args.curve, on_mark=on_mark)
         res = score(model, u.reward_fn, test_set, core_mask, sign, cfg.optics_fit_frames)
         res.update(info, step_ms=imagined_step_ms(model, cost_batch),
                    fit_ms=state_fit_ms(model, cost_batch))
         rows.append((label, res))
-        results[label] = res
+        results[label].update(res)
+        write_json()
         print(f"  {label}: explained {100 * res['explained_step1+']:.1f} % at steps >= 1, right "
               f"sign {100 * res['right_sign_n<=2']:.0f} %", flush=True)
-    true_gain = {k: float((v["true"][:, 0] - v["true"][:, 2]).mean()) for k, v in sign.items()}
     print()
     print(table(rows, true_gain))
-    if args.json:
-        Path(args.json).write_text(json.dumps({"env": args.env, "true_gain": true_gain,
-                                               "results": results}, indent=2))
     return 0
 
 
