@@ -137,6 +137,8 @@ class PO4NCPA:
         self._track_carry: torch.Tensor | None = None
         self.timings = {"env": 0.0, "dynamics": 0.0, "policy": 0.0, "pretrain": 0.0}
         self.history: list[dict[str, float]] = []  # one row per training episode
+        # po4ncpa_agent.imitation (beyond the paper): the DAgger config and one row per round
+        self.imitation: dict[str, Any] | None = None
         self._writer = None
         self._flatten_option_ok: bool | None = None
 
@@ -754,7 +756,7 @@ class PO4NCPA:
             "history": {k: [row.get(k, float("nan")) for row in self.history]
                         for k in dict.fromkeys(k for row in self.history for k in row)},
             "rng": {"numpy": self.rng.bit_generator.state, "torch": torch.get_rng_state()},
-            "optimizers": None, "buffer": None,
+            "optimizers": None, "buffer": None, "imitation": self.imitation,
         }
         if include_optimizers:
             data["optimizers"] = {"dynamics": self.dynamics_optimizer.state_dict(),
@@ -801,7 +803,10 @@ class PO4NCPA:
         def fp32(state: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
             return {k: v.float() if v.is_floating_point() else v for k, v in state.items()}
 
-        agent.policy.load_state_dict(fp32(data["policy"]))
+        policy_state = fp32(data["policy"])
+        # checkpoints from before the probe existed hold none: theirs is zero, the paper's policy
+        policy_state.setdefault("probe", torch.zeros(agent.action_dim))
+        agent.policy.load_state_dict(policy_state)
         if data["dynamics"] is not None:
             state = fp32(data["dynamics"])
             if agent.optics and agent.dynamics is None:
@@ -829,6 +834,7 @@ class PO4NCPA:
         if hist:
             keys = list(hist)
             agent.history = [dict(zip(keys, vals)) for vals in zip(*(hist[k] for k in keys))]
+        agent.imitation = data.get("imitation")
         agent.rng.bit_generator.state = data["rng"]["numpy"]
         torch.set_rng_state(data["rng"]["torch"])
         return agent

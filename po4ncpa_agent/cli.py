@@ -8,6 +8,7 @@ Examples::
     po4ncpa evaluate --checkpoint runs/si.pt --episodes 100
     po4ncpa info --checkpoint runs/si.pt
     po4ncpa train-latent --env NCPA-DynamicSI-v0 --time-limit 60 --checkpoint runs/latent.pt
+    po4ncpa imitate --env NCPA-StaticSI-v0 --time-limit 60 --checkpoint runs/si_dagger.pt
     po4ncpa convert old_latent.pt latent.pt --env-kwargs '{}'   # a latent-policy checkpoint of the old format
 
 ``--episodes`` is the TOTAL number of training episodes (warm-up included); with ``--resume`` the
@@ -25,8 +26,8 @@ import time
 from pathlib import Path
 from typing import Any, Sequence
 
-from .config import (ACQUISITIONS, DITHER_PATTERNS, LATENT_FIELD_DOCS, PRESETS, RELOCK_FROM, TWIN_OF,
-                     LatentPolicyConfig, PO4NCPAConfig)
+from .config import (ACQUISITIONS, DITHER_PATTERNS, IMITATION_FIELD_DOCS, LATENT_FIELD_DOCS, PRESETS,
+                     RELOCK_FROM, TWIN_OF, ImitationConfig, LatentPolicyConfig, PO4NCPAConfig)
 
 
 def _bool(text: str) -> bool:
@@ -110,6 +111,11 @@ def build_parser() -> argparse.ArgumentParser:
     tr.add_argument("--logdir", help="TensorBoard log directory")
     tr.add_argument("--checkpoint", help="checkpoint written at the end (and every "
                                          "--checkpoint-every episodes)")
+    tr.add_argument("--fine-tune", metavar="CHECKPOINT", default=None,
+                    help="continue a trained agent's Algorithm 1 on another bench (--env, "
+                         "--env-kwargs, e.g. a bench error) with fresh replay data and "
+                         "optimisers: a small checkpoint will do; --episodes counts the new "
+                         "episodes")
     tr.add_argument("--resume", help="checkpoint to resume from (config taken from it; the "
                                      "overrides below still apply)")
     tr.add_argument("--device", choices=["cpu", "cuda", "auto"], default=None,
@@ -216,6 +222,30 @@ def build_parser() -> argparse.ArgumentParser:
             lt.add_argument("--" + f.name.replace("_", "-"), type=typ, default=None,
                             dest=f"latent_{f.name}", help=LATENT_FIELD_DOCS.get(f.name))
 
+    im = sub.add_parser("imitate", help="train the paper's image policy by imitation (DAgger) of "
+                                        "a simulation teacher (beyond the paper)",
+                        description="Train the paper's image policy (its inputs, network and "
+                                    "inference cost) by DAgger on a teacher that reads the "
+                                    "simulation's truth, with a known alternating probe "
+                                    "(po4ncpa_agent.imitation, beyond the paper). The checkpoint "
+                                    "is a PO4NCPA one: po4ncpa evaluate, ncpa-bench compare "
+                                    "(po4ncpa:PATH) and po4ncpa train --resume take it.")
+    im.add_argument("--env", required=True, help="env id, e.g. NCPA-StaticSI-v0")
+    im.add_argument("--env-kwargs", type=_env_kwargs, default=None,
+                    help="JSON keywords for gymnasium.make")
+    im.add_argument("--preset", choices=sorted(PRESETS), default="paper",
+                    help="the PO4NCPA configuration whose policy network is trained (its "
+                         "policy_* fields; default: the paper's)")
+    im.add_argument("--checkpoint", required=True, help="output file (written after every round)")
+    im.add_argument("--time-limit", type=float, default=None, metavar="MINUTES",
+                    help="stop after the first round that ends past this much training time")
+    im.add_argument("--threads", type=int, default=1, help="torch threads (default 1)")
+    im.add_argument("--no-progress", action="store_true", help="no progress bar")
+    for f in dataclasses.fields(ImitationConfig):
+        typ = {"int": int, "float": float, "str": str}.get(f.type)
+        im.add_argument("--" + f.name.replace("_", "-"), type=typ, default=None,
+                        dest=f"imitation_{f.name}", help=IMITATION_FIELD_DOCS.get(f.name))
+
     info = sub.add_parser("info", help="print a checkpoint's config and counters")
     info.add_argument("--checkpoint", required=True)
 
@@ -257,6 +287,8 @@ def cmd_train(args: argparse.Namespace) -> int:
     changes = _config_changes(args)
     if args.episodes < 1:
         raise SystemExit("po4ncpa train: --episodes must be >= 1")
+    if args.fine_tune:
+        return _fine_tune(args, changes)
     if not args.resume:
         if not args.env:
             raise SystemExit("po4ncpa train: --env is required (or --resume a checkpoint)")
@@ -328,6 +360,60 @@ def cmd_train(args: argparse.Namespace) -> int:
         agent.save(args.small_checkpoint, include_replay=False, include_optimizers=False,
                    half_precision=True)
         print(f"small checkpoint: {args.small_checkpoint}")
+    agent.close()
+    return 0
+
+
+def _fine_tune(args: argparse.Namespace, changes: dict[str, Any]) -> int:
+    """``po4ncpa train --fine-tune CHECKPOINT``: the agent's networks (policy and dynamics) go on
+    learning with Algorithm 1 on ``--env`` / ``--env-kwargs``, from an empty replay buffer and
+    new optimisers (a bench is new data); ``--episodes`` more episodes, no warm-up."""
+    if args.resume or args.preset is not None:
+        raise SystemExit("po4ncpa train: --fine-tune takes its configuration from the checkpoint; "
+                         "--resume and --preset do not apply")
+    if not Path(args.fine_tune).is_file():
+        raise SystemExit(f"po4ncpa train: --fine-tune {args.fine_tune}: no such file")
+    if not args.checkpoint:
+        raise SystemExit("po4ncpa train: --fine-tune needs --checkpoint (where the fine-tuned "
+                         "agent goes)")
+    if args.time_limit is not None and not args.time_limit > 0:
+        raise SystemExit("po4ncpa train: --time-limit must be > 0 minutes")
+
+    import gymnasium as gym
+
+    import ncpa_gym  # noqa: F401  (registers the NCPA envs)
+
+    from .agent import PO4NCPA
+
+    trained = PO4NCPA.load(args.fine_tune, env=None, verbose=0)
+    env_id = args.env or trained.env_id
+    if env_id is None:
+        raise SystemExit("po4ncpa train: the checkpoint names no env; pass --env")
+    kwargs = args.env_kwargs if args.env_kwargs is not None else (
+        trained.env_kwargs if env_id == trained.env_id else {})
+    try:
+        agent = PO4NCPA(env_id, trained.config.replace(**changes), env_kwargs=kwargs,
+                        tensorboard_log=args.logdir, verbose=0 if args.no_progress else 1)
+    except gym.error.Error as exc:
+        raise SystemExit(f"po4ncpa train: cannot make env {env_id!r}: {exc}")
+    agent.policy.load_state_dict(trained.policy.state_dict())
+    if trained.dynamics is not None:
+        agent.dynamics.load_state_dict(trained.dynamics.state_dict())
+    # past the warm-up: the policy acts and both networks train from the first episode
+    agent.num_episodes = agent.schedule_total = max(agent.config.warmup_episodes,
+                                                    trained.num_episodes)
+    agent.num_timesteps = trained.num_timesteps
+    start = agent.num_episodes
+    t0 = time.perf_counter()
+    agent.learn(args.episodes, checkpoint_path=args.checkpoint,
+                progress_bar=not args.no_progress, schedule_episodes=start + args.episodes,
+                time_limit=None if args.time_limit is None else 60.0 * args.time_limit)
+    agent.save(args.checkpoint, include_replay=False, include_optimizers=False)
+    last = agent.history[-min(len(agent.history), 50):]
+    sr = sum(r["strehl_last"] for r in last) / max(len(last), 1)
+    print(f"fine-tuned {agent.num_episodes - start} episodes on {env_id} {json.dumps(kwargs)} in "
+          f"{time.perf_counter() - t0:.0f} s; mean last-step Strehl of the last {len(last)}: "
+          f"{sr:.4f}; checkpoint: {args.checkpoint}")
     agent.close()
     return 0
 
@@ -406,6 +492,47 @@ def cmd_train_latent(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_imitate(args: argparse.Namespace) -> int:
+    changes = {f.name: getattr(args, f"imitation_{f.name}")
+               for f in dataclasses.fields(ImitationConfig)
+               if getattr(args, f"imitation_{f.name}") is not None}
+    try:  # validate before the (slow) imports of torch and the envs
+        config = ImitationConfig(**changes)
+    except (TypeError, ValueError) as exc:
+        raise SystemExit(f"po4ncpa imitate: {exc}")
+    if args.time_limit is not None and not args.time_limit > 0:
+        raise SystemExit("po4ncpa imitate: --time-limit must be > 0 minutes")
+    if args.threads < 1:
+        raise SystemExit("po4ncpa imitate: --threads must be >= 1")
+
+    import gymnasium as gym
+    import torch
+
+    import ncpa_gym  # noqa: F401  (registers the NCPA envs)
+
+    from .agent import PO4NCPA
+    from .imitation import train_imitation
+
+    torch.set_num_threads(args.threads)
+    try:
+        agent = PO4NCPA(args.env, PRESETS[args.preset], env_kwargs=args.env_kwargs, verbose=0)
+    except gym.error.Error as exc:
+        raise SystemExit(f"po4ncpa imitate: cannot make env {args.env!r}: {exc}")
+
+    def log(row: dict[str, float]) -> None:
+        agent.save(args.checkpoint, include_replay=False, include_optimizers=False)
+        if args.no_progress:
+            print(", ".join(f"{k} {v:.4g}" for k, v in row.items()), flush=True)
+
+    rows = train_imitation(agent, config,
+                           time_limit=None if args.time_limit is None else 60.0 * args.time_limit,
+                           progress=not args.no_progress, log=log)
+    last = rows[-1]
+    print(f"DAgger: {len(rows)} rounds in {last['seconds']:.0f} s, {last['labelled']} labelled "
+          f"states, final loss {last['loss']:.3g}; checkpoint: {args.checkpoint}")
+    return 0
+
+
 def cmd_evaluate(args: argparse.Namespace) -> int:
     """``ncpa-bench compare`` on the checkpoint's policy, run as a command (so that this package
     does not import ``benchmarks``, which imports it): the same protocol, table and files."""
@@ -479,6 +606,10 @@ def cmd_info(args: argparse.Namespace) -> int:
            "counters": data.get("counters"), "timings": data.get("timings"),
            "has_replay": data.get("buffer") is not None,
            "has_optimizers": data.get("optimizers") is not None, "config": data.get("config")}
+    if data.get("imitation"):  # po4ncpa imitate: its config and last round
+        rounds = data["imitation"].get("rounds") or [{}]
+        out["imitation"] = {"config": data["imitation"].get("config"), "rounds": len(rounds),
+                            "last_round": rounds[-1]}
     print(json.dumps(out, indent=2, default=str))
     return 0
 
@@ -530,6 +661,8 @@ def main(argv: Sequence[str] | None = None) -> int:
             return cmd_train_latent(args)
         if args.command == "evaluate":
             return cmd_evaluate(args)
+        if args.command == "imitate":
+            return cmd_imitate(args)
         if args.command == "plot":
             return cmd_plot(args)
         if args.command == "convert":

@@ -445,8 +445,75 @@ def _parse_field_docs(cls: type | None = None) -> dict[str, str]:
     return docs
 
 
+IMITATION_TEACHERS = ("fitting", "fitting-delay")
+PROBE_MODES = ("even", "all")
+
+
+@dataclass(frozen=True)
+class ImitationConfig:
+    """Beyond the paper: the paper's image policy trained by imitation (DAgger) of a simulation
+    teacher (:mod:`po4ncpa_agent.imitation`)."""
+
+    teacher: str = "fitting"
+    """``"fitting"`` (the next frame's true residual) or ``"fitting-delay"`` (this frame's)."""
+    probe_amplitude: float = 0.05
+    """Action units per probe mode (0: no probe, the paper's policy)."""
+    probe_modes: str = "even"
+    """``"even"`` (the even radial orders: on SI the odd ones have no sign ambiguity) or
+    ``"all"`` (behind a coronagraph every mode's sign is ambiguous)."""
+    num_envs: int = 64
+    """Sub-envs of the native vector env that record the states."""
+    episode_steps: int = 20
+    """Steps per recorded episode (from a flat DM)."""
+    rounds: int = 20
+    """DAgger rounds: record, aggregate, train."""
+    episodes_per_round: int = 128
+    """Episodes recorded per round (in batches of ``num_envs``)."""
+    beta_decay: float = 0.5
+    """The teacher acts in round ``k`` with probability ``beta_decay ** k`` per step (round 0:
+    the teacher alone), the student otherwise."""
+    action_noise: float = 0.0
+    """Std of Gaussian noise (action units) on the recorded episodes' commands, to visit states
+    off the loop's path; the labels stay the teacher's."""
+    capacity: int = 200_000
+    """Largest number of labelled states kept (the oldest go first)."""
+    updates_per_round: int = 1000
+    """Adam steps on the aggregated data after each round."""
+    batch_size: int = 256
+    """Labelled states per Adam step."""
+    lr: float = 1e-3
+    """Adam learning rate at the start; a cosine decay to ``lr_final`` over the rounds."""
+    lr_final: float = 1e-5
+    """Adam learning rate at the end."""
+    seed: int = 0
+    """Seed of the probe's signs, the recorded episodes (reset seeds from ``seed * 1000003``),
+    the teacher/student draws and the minibatches."""
+
+    def __post_init__(self) -> None:
+        if self.teacher not in IMITATION_TEACHERS:
+            raise ValueError(f"teacher must be one of {IMITATION_TEACHERS}, got {self.teacher!r}")
+        if self.probe_modes not in PROBE_MODES:
+            raise ValueError(f"probe_modes must be one of {PROBE_MODES}, got {self.probe_modes!r}")
+        if not 0.0 <= self.probe_amplitude <= 0.5:
+            raise ValueError(f"probe_amplitude must be in [0, 0.5], got {self.probe_amplitude}")
+        if not 0.0 <= self.beta_decay <= 1.0:
+            raise ValueError(f"beta_decay must be in [0, 1], got {self.beta_decay}")
+        if self.action_noise < 0:
+            raise ValueError(f"action_noise must be >= 0, got {self.action_noise}")
+        for name in ("num_envs", "episode_steps", "rounds", "episodes_per_round", "capacity",
+                     "updates_per_round", "batch_size"):
+            if getattr(self, name) < 1:
+                raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}")
+        if not 0 < self.lr_final <= self.lr:
+            raise ValueError(f"need 0 < lr_final <= lr, got lr {self.lr}, lr_final {self.lr_final}")
+
+    def to_dict(self) -> dict[str, Any]:
+        return dataclasses.asdict(self)
+
+
 _FIELD_DOCS = _parse_field_docs()
 LATENT_FIELD_DOCS = _parse_field_docs(LatentPolicyConfig)
+IMITATION_FIELD_DOCS = _parse_field_docs(ImitationConfig)
 """Field name -> docstring of :class:`LatentPolicyConfig` (the ``po4ncpa train-latent`` help)."""
 
 

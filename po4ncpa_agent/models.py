@@ -396,8 +396,23 @@ class Policy(nn.Module):
         with torch.no_grad():
             self.out.weight.mul_(0.01)
             self.out.bias.zero_()
+        # beyond the paper, zero (the paper's policy) unless set: a known probe command added to
+        # the network's, its sign alternating with the previous command's (see ``forward``)
+        self.register_buffer("probe", torch.zeros(self.action_dim))
 
     def forward(self, images: torch.Tensor, prev_action: torch.Tensor) -> torch.Tensor:
+        """The command: the network's, plus ``+probe`` if the previous command's projection on
+        the probe is <= 0 and ``-probe`` if it is > 0. The probe's sign thus alternates from
+        frame to frame (from ``+probe`` at a flat start), a known diversity between consecutive
+        frames (pair-wise probing), computed from the observation alone."""
+        action = self.command(images, prev_action)
+        if self.probe.any():
+            flip = (prev_action * self.probe).sum(-1, keepdim=True) > 0
+            action = action + torch.where(flip, -self.probe, self.probe)
+        return action
+
+    def command(self, images: torch.Tensor, prev_action: torch.Tensor) -> torch.Tensor:
+        """The network's command, without the probe."""
         h = images
         for i, conv in enumerate(self.convs):
             if i == 0 and self._gemm_patch:

@@ -1,0 +1,148 @@
+"""The imitation route (beyond the paper): the probe on the paper's policy, DAgger's student
+against its teacher, the checkpoint, the config and CLI checks."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+import torch
+
+import ncpa_gym
+from po4ncpa_agent import PO4NCPA, PRESETS
+from po4ncpa_agent.cli import main as po4ncpa_main
+from po4ncpa_agent.config import ImitationConfig
+from po4ncpa_agent.imitation import probe_vector, teacher_command, train_imitation
+from po4ncpa_agent.models import Policy
+
+torch.set_num_threads(1)
+N = 55
+
+
+def _obs(batch: int = 4, seed: int = 0):
+    g = torch.Generator().manual_seed(seed)
+    return 0.2 * torch.randn(batch, 2, 33, 33, generator=g), torch.rand(batch, N, generator=g) * 2 - 1
+
+
+def test_the_paper_policy_has_no_probe():
+    agent = PO4NCPA(image_shape=(33, 33), action_dim=N, config=PRESETS["paper"], verbose=0)
+    assert not agent.policy.probe.any()
+    images, prev = _obs()
+    torch.testing.assert_close(agent.policy(images, prev), agent.policy.command(images, prev),
+                               rtol=0, atol=0)
+
+
+def test_probe_alternates_with_the_previous_command():
+    torch.manual_seed(0)
+    policy = Policy(33, N)
+    probe = torch.from_numpy(probe_vector(np.arange(2, 2 + N), 0.05, "even", 3))
+    policy.probe.copy_(probe)
+    images, _ = _obs(3)
+    flat = torch.zeros(3, N)
+    net = policy.command(images, flat)
+    torch.testing.assert_close(policy(images, flat) - net, probe.expand(3, N))  # a flat start: +probe
+    after_plus = probe.expand(3, N) + 0.001
+    torch.testing.assert_close(policy(images, after_plus) - policy.command(images, after_plus),
+                               -probe.expand(3, N))
+    after_minus = -probe.expand(3, N)
+    torch.testing.assert_close(policy(images, after_minus) - policy.command(images, after_minus),
+                               probe.expand(3, N))
+
+
+def test_probe_vector_modes_and_amplitude():
+    import hcipy
+
+    noll = np.arange(2, 2 + N)
+    order = np.array([hcipy.noll_to_zernike(int(j))[0] for j in noll])
+    even = probe_vector(noll, 0.04, "even", 0)
+    assert np.all(even[order % 2 == 1] == 0)
+    np.testing.assert_allclose(np.abs(even[order % 2 == 0]), 0.04)
+    every = probe_vector(noll, 0.04, "all", 0)
+    np.testing.assert_allclose(np.abs(every), 0.04)
+    assert np.all(np.sign(every[order % 2 == 0]) == np.sign(even[order % 2 == 0]))  # same draw
+
+
+def test_a_checkpoint_from_before_the_probe_loads_with_none(tmp_path):
+    agent = PO4NCPA(image_shape=(33, 33), action_dim=N, config=PRESETS["paper"], verbose=0)
+    path = agent.save(tmp_path / "a.pt", include_replay=False, include_optimizers=False)
+    data = torch.load(path, weights_only=True)
+    del data["policy"]["probe"]  # what an older checkpoint holds
+    data.pop("imitation")
+    torch.save(data, path)
+    loaded = PO4NCPA.load(path, verbose=0)
+    assert not loaded.policy.probe.any() and loaded.imitation is None
+    images, prev = _obs()
+    obs = {"images": images.numpy(), "prev_action": prev.numpy()}
+    np.testing.assert_array_equal(loaded.predict(obs)[0], agent.predict(obs)[0])
+
+
+@pytest.mark.parametrize("change, message", [
+    ({"teacher": "oracle"}, "teacher must be one of"),
+    ({"probe_modes": "odd"}, "probe_modes must be one of"),
+    ({"probe_amplitude": -0.1}, "probe_amplitude must be in"),
+    ({"rounds": 0}, "rounds must be >= 1"),
+    ({"lr_final": 1.0}, "need 0 < lr_final <= lr"),
+])
+def test_bad_imitation_configs_are_refused(change, message):
+    with pytest.raises(ValueError, match=message):
+        ImitationConfig(**change)
+
+
+def test_the_cli_refuses_a_bad_teacher_in_one_line(capsys):
+    with pytest.raises(SystemExit) as exc:
+        po4ncpa_main(["imitate", "--env", "NCPA-StaticSI-v0", "--checkpoint", "x.pt",
+                      "--teacher", "oracle"])
+    assert str(exc.value).startswith("po4ncpa imitate: teacher must be one of")
+    assert "\n" not in str(exc.value)
+
+
+def _teacher_states(env_id: str, count: int, seed: int):
+    """States the teacher visits (it acts, with the probe), with its labels."""
+    vec = ncpa_gym.make_vec(env_id, num_envs=count, max_episode_steps=20)
+    z_max = np.asarray(vec.unwrapped.core.z_max)
+    obs, info = vec.reset(seed=[seed + i for i in range(count)])
+    images, prev, labels = [], [], []
+    rng = np.random.default_rng(seed)
+    for t in range(6):
+        label = teacher_command(vec, info, "fitting", z_max)
+        images.append(obs["images"]), prev.append(obs["prev_action"]), labels.append(label)
+        step = np.clip(label + 0.05 * rng.standard_normal(label.shape), -1, 1).astype(np.float32)
+        obs, _, _, _, info = vec.step(step)
+    vec.close()
+    return (torch.from_numpy(np.concatenate(images)), torch.from_numpy(np.concatenate(prev)),
+            np.concatenate(labels))
+
+
+@pytest.mark.training
+def test_the_student_learns_its_teachers_commands(tmp_path, capsys):
+    """A short DAgger run from the CLI: on states it never saw, the student's command is far
+    closer to the teacher's than no command is, its checkpoint records the run, and it loads
+    and predicts as a PO4NCPA agent."""
+    path = tmp_path / "dagger.pt"
+    assert po4ncpa_main(["imitate", "--env", "NCPA-StaticSI-v0", "--checkpoint", str(path),
+                         "--rounds", "3", "--num-envs", "32", "--episodes-per-round", "64",
+                         "--updates-per-round", "400", "--no-progress"]) == 0
+    assert "DAgger: 3 rounds" in capsys.readouterr().out
+    agent = PO4NCPA.load(path, verbose=0)
+    assert agent.imitation["config"]["rounds"] == 3 and len(agent.imitation["rounds"]) == 3
+    assert agent.policy.probe.abs().max() == pytest.approx(0.05)
+    images, prev, labels = _teacher_states("NCPA-StaticSI-v0", 16, 5_000_000)
+    with torch.inference_mode():
+        student = agent.policy.command(images, prev).numpy()
+    error = np.mean((student - labels) ** 2)
+    assert error < 0.3 * np.mean(labels ** 2), (error, np.mean(labels ** 2))
+    info = json.loads(_run_info(path, capsys))
+    assert info["imitation"]["rounds"] == 3
+
+
+def _run_info(path, capsys) -> str:
+    assert po4ncpa_main(["info", "--checkpoint", str(path)]) == 0
+    return capsys.readouterr().out
+
+
+@pytest.mark.slow
+def test_train_imitation_needs_a_registered_env():
+    agent = PO4NCPA(image_shape=(33, 33), action_dim=N, config=PRESETS["paper"], verbose=0)
+    with pytest.raises(ValueError, match="needs an agent bound to a registered env"):
+        train_imitation(agent, ImitationConfig(rounds=1))
