@@ -205,6 +205,12 @@ class PO4NCPAConfig:
     action_scale: float = 1.0
     """The policy outputs ``action_scale * tanh(.)``, clipped to the action space."""
 
+    policy_intensity_head: bool = False
+    """Beyond the paper: add to the policy's command a linear map of the two frames'
+    intensities ``o^3`` (the observation is ``cbrt(I - I_ideal)``) and the previous command,
+    started at zero. The odd modes' signal is linear in the intensity to first order; through
+    the cube root a small CNN learns it ~10x less precisely (po4ncpa_agent.imitation)."""
+
     activation: str = "relu"
     """Hidden activation of both networks ("relu", "elu", "silu", "leaky_relu", "tanh")."""
 

@@ -372,7 +372,7 @@ class Policy(nn.Module):
 
     def __init__(self, image_size: int, action_dim: int, channels: Sequence[int] = (8, 16),
                  hidden: Sequence[int] = (256,), activation: str = "silu",
-                 action_scale: float = 1.0, patch: int = 3):
+                 action_scale: float = 1.0, patch: int = 3, intensity_head: bool = False):
         super().__init__()
         self.image_size, self.action_dim = int(image_size), int(action_dim)
         self.action_scale = float(action_scale)
@@ -396,6 +396,13 @@ class Policy(nn.Module):
         with torch.no_grad():
             self.out.weight.mul_(0.01)
             self.out.bias.zero_()
+        # beyond the paper (PO4NCPAConfig.policy_intensity_head): a linear map of the frames'
+        # intensities and a_{t-1}, added to the command, zero at the start
+        self.intensity = None
+        if intensity_head:
+            self.intensity = nn.Linear(2 * self.image_size ** 2 + self.action_dim, self.action_dim)
+            nn.init.zeros_(self.intensity.weight)
+            nn.init.zeros_(self.intensity.bias)
         # beyond the paper, zero (the paper's policy) unless set: a known probe command added to
         # the network's, its sign alternating with the previous command's (see ``forward``)
         self.register_buffer("probe", torch.zeros(self.action_dim))
@@ -422,7 +429,10 @@ class Policy(nn.Module):
         h = torch.cat([h.flatten(1), prev_action], dim=-1)
         for fc in self.fcs:
             h = self._act(fc(h))
-        return self.action_scale * torch.tanh(self.out(h))
+        action = self.action_scale * torch.tanh(self.out(h))
+        if self.intensity is not None:
+            action = action + self.intensity(torch.cat([images.pow(3).flatten(1), prev_action], -1))
+        return action
 
 
 @contextlib.contextmanager

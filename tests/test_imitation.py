@@ -116,22 +116,29 @@ def _teacher_states(env_id: str, count: int, seed: int):
 
 @pytest.mark.training
 def test_the_student_learns_its_teachers_commands(tmp_path, capsys):
-    """A short DAgger run from the CLI: on states it never saw, the student's command is far
-    closer to the teacher's than no command is, its checkpoint records the run, and it loads
-    and predicts as a PO4NCPA agent."""
+    """A short DAgger run from the CLI: on states it never saw, the student's command of the odd
+    modes (those one frame determines) is far closer to the teacher's than no command is; its
+    checkpoint records the run and loads and predicts as a PO4NCPA agent."""
+    import hcipy
+
     path = tmp_path / "dagger.pt"
     assert po4ncpa_main(["imitate", "--env", "NCPA-StaticSI-v0", "--checkpoint", str(path),
-                         "--rounds", "3", "--num-envs", "32", "--episodes-per-round", "64",
-                         "--updates-per-round", "400", "--no-progress"]) == 0
+                         "--intensity-head", "--rounds", "3", "--num-envs", "32",
+                         "--episodes-per-round", "64", "--updates-per-round", "400",
+                         "--no-progress"]) == 0
     assert "DAgger: 3 rounds" in capsys.readouterr().out
     agent = PO4NCPA.load(path, verbose=0)
+    assert agent.config.policy_intensity_head
     assert agent.imitation["config"]["rounds"] == 3 and len(agent.imitation["rounds"]) == 3
     assert agent.policy.probe.abs().max() == pytest.approx(0.05)
     images, prev, labels = _teacher_states("NCPA-StaticSI-v0", 16, 5_000_000)
     with torch.inference_mode():
         student = agent.policy.command(images, prev).numpy()
-    error = np.mean((student - labels) ** 2)
-    assert error < 0.3 * np.mean(labels ** 2), (error, np.mean(labels ** 2))
+    env = ncpa_gym.make_vec("NCPA-StaticSI-v0", num_envs=1).unwrapped
+    z_max, noll = np.asarray(env.core.z_max), env.core.mode_indices
+    odd = np.array([hcipy.noll_to_zernike(int(j))[0] % 2 == 1 for j in noll])
+    error = np.sum(((student - labels) * z_max)[:, odd] ** 2)
+    assert error < 0.3 * np.sum((labels * z_max)[:, odd] ** 2)
     info = json.loads(_run_info(path, capsys))
     assert info["imitation"]["rounds"] == 3
 
@@ -146,3 +153,17 @@ def test_train_imitation_needs_a_registered_env():
     agent = PO4NCPA(image_shape=(33, 33), action_dim=N, config=PRESETS["paper"], verbose=0)
     with pytest.raises(ValueError, match="needs an agent bound to a registered env"):
         train_imitation(agent, ImitationConfig(rounds=1))
+
+
+def test_the_intensity_head_starts_at_zero_and_is_off_for_the_paper():
+    torch.manual_seed(0)
+    paper = Policy(33, N)
+    torch.manual_seed(0)
+    headed = Policy(33, N, intensity_head=True)
+    assert paper.intensity is None and not PRESETS["paper"].policy_intensity_head
+    images, prev = _obs()
+    torch.testing.assert_close(headed(images, prev), paper(images, prev), rtol=0, atol=0)
+    with torch.no_grad():
+        headed.intensity.bias.fill_(0.01)
+    torch.testing.assert_close(headed(images, prev) - paper(images, prev),
+                               torch.full((4, N), 0.01))
