@@ -27,7 +27,7 @@ REFERENCE_SPECS = tuple(REFERENCES)
 #: the agent specs listed in the ``--agents`` help of compare / paper
 #: the classical (non-oracle) controller of each focal-plane type, in the default agent lists
 CLASSICAL_BY_FOCAL = {"SI": "fast-and-furious", "PC": "efc", "VVC": "efc"}
-AGENT_SPECS_HELP = ", ".join(REFERENCE_SPECS) + ", fast-and-furious, efc, optics-feedback, optics-feedback-forecast, optics-feedback-acquired, po4ncpa:PATH, po4ncpa-feedback:PATH, po4ncpa-latent:PATH, ppo:PATH, sac:PATH, td3:PATH, a2c:PATH, ddpg:PATH"
+AGENT_SPECS_HELP = ", ".join(REFERENCE_SPECS) + ", fast-and-furious, efc, optics-feedback, optics-feedback-refined, optics-feedback-forecast, optics-feedback-acquired, po4ncpa:PATH, po4ncpa-feedback:PATH, po4ncpa-latent:PATH, ppo:PATH, sac:PATH, td3:PATH, a2c:PATH, ddpg:PATH"
 
 
 def shipped_models(env_id: str) -> list:

@@ -29,6 +29,8 @@ CLASSICAL: dict[str, str] = {
     "optics-feedback": "po4ncpa_agent.feedback:from_calibration",
     # beyond the paper: the same, with the frozen-flow forecast at the env's configured wind
     "optics-feedback-forecast": "po4ncpa_agent.feedback:forecast_from_calibration",
+    # beyond the paper: optics-feedback whose model refines its command maps online on its frames
+    "optics-feedback-refined": "po4ncpa_agent.feedback:refined_from_calibration",
     # ... and with the Fast & Furious acquisition (large aberrations on SI)
     "optics-feedback-acquired": "po4ncpa_agent.feedback:acquired_from_calibration",
 }

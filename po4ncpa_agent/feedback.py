@@ -106,6 +106,7 @@ import torch
 from .config import ACQUISITIONS, DITHER_PATTERNS, RELOCK_FROM, TWIN_OF
 from .frozen_flow import FrozenFlowForecast, env_wind
 from .optics_model import OpticsDynamics
+from .refinement import OnlineRefinement, OnlineRefiner
 from .tracking import LinearisedFit
 
 ESTIMATORS = ("gauss-newton", "linearised")
@@ -157,7 +158,7 @@ true residual)."""
 __all__ = ["ACQUIRE_STEPS", "ACQUISITIONS", "DEFAULTS", "ESTIMATORS", "FORECAST_DEFAULTS",
            "HIGH_EVEN_ORDER", "STAGES", "TrackedStateFeedback", "acquired_from_calibration",
            "calibration_model", "default_estimator", "focal_plane", "forecast_from_calibration",
-           "from_calibration", "with_calibration"]
+           "from_calibration", "refined_from_calibration", "with_calibration"]
 
 DEFAULTS = {
     "none": {"gain": 1.0, "dither": 0.06, "extra_modes": 100, "iterations": 6, "chord": False},
@@ -275,6 +276,13 @@ class TrackedStateFeedback:
             tracks on without the twin check for that frame; the lock test waits
             ``TWIN_RELOCK_GRACE`` frames, and a loss within ``TWIN_RELOCK_WINDOW`` frames goes
             to the acquisition (``relock_from``). ``twin_relocks`` counts them per episode.
+        refinement: beyond the paper: None (the DM moves the state as the model's command maps
+            say), or an :class:`~.refinement.OnlineRefinement`: the controller keeps its recent
+            frames with their tracked states and every ``refinement.every`` tracked frames
+            takes a few Adam steps on the DM's registration (its coupling to the state) on their
+            observation error, then tracks and commands with the learnt coupling (which, with
+            the kept frames, outlives an episode: :attr:`refiner`). Not with the forecast, nor
+            with a subclass's control law (a policy's).
     """
 
     name = "po4ncpa-feedback"
@@ -287,7 +295,7 @@ class TrackedStateFeedback:
                  acquisition: str | None = None, calibration: Any = None, relock: float = 2.0,
                  relock_from: str = "dm", high_even_gain: float = 1.0, twin_of: str = "prior",
                  dither_pattern: str = "alternating", relock_twin: bool = False,
-                 estimator: str | None = None):
+                 estimator: str | None = None, refinement: OnlineRefinement | None = None):
         if not isinstance(model, OpticsDynamics) or model.zonal_iterations:
             raise ValueError("TrackedStateFeedback needs the modal optics model "
                              "(dynamics_model='optics', no zonal stage)")
@@ -381,7 +389,14 @@ class TrackedStateFeedback:
         self._transition = (None if forecast_wind is None
                             else FrozenFlowForecast.for_model(model).transition(forecast_wind))
         self._fit = LinearisedFit(model, self.iterations) if estimator == "linearised" else None
+        if refinement is not None and (forecast_wind is not None
+                                       or type(self)._command is not TrackedStateFeedback._command):
+            raise ValueError("refinement needs the integrator without the forecast (its frames "
+                             "carry no forecast drift; a policy's command ignores the coupling)")
+        self.refiner = None if refinement is None else OnlineRefiner(model, refinement)
         self.stage_seconds = dict.fromkeys(STAGES, 0.0)
+        if self.refiner is not None:
+            self.stage_seconds["refinement"] = 0.0
         self._started = False
         self._state: torch.Tensor | None = None
         self.reset()
@@ -445,7 +460,7 @@ class TrackedStateFeedback:
             self._check_lock(images[0], prev)
         self._frames = (self._frames + [torch.from_numpy(images[0])])[-self._keep:]
         self._positions = (self._positions + [self._position.clone()])[-self._keep:]
-        self._update_state()
+        tracked = self._update_state()
         if self._flatten:
             action = -self._position
             self._flatten = False
@@ -466,7 +481,25 @@ class TrackedStateFeedback:
         action = action.clamp(-1.0, 1.0)
         self._position = (self._position + action).clamp(-1.0, 1.0)  # the env's DM clip
         self._step += 1
+        if tracked is not None and self.refiner is not None:
+            self._refine(*tracked)
         return action.numpy().astype(np.float32), state
+
+    def _refine(self, frames: torch.Tensor, offsets: torch.Tensor) -> None:
+        """Keep this frame's fit for the refinement and refine when due (after the command: it
+        does not delay this frame's)."""
+        t0 = time.perf_counter()
+        if self.refiner.add(self._state, frames, offsets):
+            self.refiner.refine()
+        self.stage_seconds["refinement"] += time.perf_counter() - t0
+
+    def _dm(self, commands: torch.Tensor) -> torch.Tensor:
+        """The latent offsets (..., P) of DM offsets (..., K): the model's (``pad``), or with a
+        refinement the learnt coupling once there is one."""
+        coupling = None if self.refiner is None else self.refiner.coupling
+        if coupling is None:
+            return self.model.pad(commands, self.model.n_modal)
+        return commands @ coupling
 
     def _dither_signs(self) -> torch.Tensor | float:
         """This frame's dither signs: -1 / +1 in turn on every mode (``"alternating"``), or a
@@ -519,6 +552,8 @@ class TrackedStateFeedback:
         """The correction for a state (the tracked one, or its forecast for the next frame) at a
         DM position (the dither is added after): the integrator, ``-gain`` times the state's
         DM-mode part."""
+        if self.refiner is not None and self.refiner.command_matrix is not None:
+            return -self.gain * (state @ self.refiner.command_matrix)
         return -self.gain * state[: self.action_dim]
 
     def _drift(self, position: torch.Tensor, state: torch.Tensor | None = None) -> torch.Tensor:
@@ -527,28 +562,30 @@ class TrackedStateFeedback:
         if self._transition is None:
             return torch.zeros(self.model.n_modal)
         state = self._state if state is None else state
-        aberration = state - self.model.pad(position, self.model.n_modal)
+        aberration = state - self._dm(position)
         return aberration @ self._transition - aberration
 
-    def _update_state(self) -> None:
+    def _update_state(self) -> tuple[torch.Tensor, torch.Tensor] | None:
+        """Fit the newest frame's state (none during the probes or an acquisition); returns the
+        frames (J, m, m) and their DM offsets (J, K) from the state when a fit set it."""
         model = self.model
         frames, positions = torch.stack(self._frames), torch.stack(self._positions)
         rel = positions - positions[-1]
         if self._step < self._acquire_until:
-            return
+            return None
         if self._state is None and self._acquirer is not None:
             # the acquisition left a small residual: track it from zero (a free fit, with the
             # weak diversity of F&F's converged commands, often lands on the twin)
             self._state = torch.zeros(model.n_modal)
         elif self._state is None:  # the first fit: every frame since the episode's start
-            self._state = model.infer(frames[None], rel[None])[0]
-            return
+            self._state = model.infer(frames[None], self._dm(rel)[None])[0]
+            return frames, rel
         t0 = time.perf_counter()
         drift = self._drift(positions[-2])
-        moved = model.pad(positions[-1] - positions[-2], model.n_modal)
+        moved = self._dm(positions[-1] - positions[-2])
         # frame j sits at the known DM offset, less the aberration's forecast drift since then
         age = torch.arange(len(frames) - 1, -1, -1, dtype=rel.dtype)[:, None]
-        offsets = model.pad(rel, model.n_modal) - age * drift
+        offsets = self._dm(rel) - age * drift
         first = len(frames) - min(self.frames_per_fit, len(frames))
         starts = self._starts if self.twin_frames and not self._hold_sign else self._starts[:1]
         self._hold_sign = False
@@ -571,7 +608,7 @@ class TrackedStateFeedback:
                 fit = fit[int(cost.argmin())][None]
             self._state = fit[0]
             self.stage_seconds["twin check"] += time.perf_counter() - t2
-            return
+            return frames, rel
         fit = [model.infer(frames[None, first:], offsets[None, first:],
                            iterations=self.iterations, twin_restart=False,
                            prior=prior[None], prior_weight=self.prior_weight,
@@ -586,6 +623,7 @@ class TrackedStateFeedback:
                                 for z in fit])
             self._state = fit[int(cost.argmin())]
         self.stage_seconds["twin check"] += time.perf_counter() - t2
+        return frames, rel
 
 def from_calibration(env: Any, extra_modes: int | None = None, **kwargs: Any
                      ) -> TrackedStateFeedback:
@@ -594,6 +632,15 @@ def from_calibration(env: Any, extra_modes: int | None = None, **kwargs: Any
     nothing learnt, never the aberration), for an env no PO4NCPA checkpoint was trained on: agent
     spec ``optics-feedback``. ``extra_modes`` None: ``DEFAULTS`` of the env's focal plane."""
     return TrackedStateFeedback(calibration_model(env, extra_modes), **with_calibration(kwargs, env))
+
+
+def refined_from_calibration(env: Any, refinement: OnlineRefinement | None = None, **kwargs: Any
+                             ) -> TrackedStateFeedback:
+    """:func:`from_calibration` with the online refinement of its model's command maps (beyond
+    the paper; ``refinement`` None: :class:`~.refinement.OnlineRefinement`'s defaults): agent
+    spec ``optics-feedback-refined``."""
+    refinement = OnlineRefinement() if refinement is None else refinement
+    return from_calibration(env, refinement=refinement, **kwargs)
 
 
 def forecast_from_calibration(env: Any, **kwargs: Any) -> TrackedStateFeedback:

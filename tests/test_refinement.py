@@ -1,0 +1,126 @@
+"""po4ncpa_agent.refinement: the tracked controller's online refinement of its optics model's
+command maps (beyond the paper), on the real static SI env."""
+
+from __future__ import annotations
+
+import gymnasium as gym
+import numpy as np
+import pytest
+import torch
+
+import ncpa_gym  # noqa: F401
+from benchmarks.agents import parse_agent_specs
+from benchmarks.registry import make_agent
+from po4ncpa_agent.feedback import TrackedStateFeedback, from_calibration
+from po4ncpa_agent.optics_model import episode_offsets
+from po4ncpa_agent.refinement import OnlineRefinement
+
+torch.set_num_threads(1)
+
+
+def play(controller, env, seeds, steps):
+    """Run ``controller`` on one static episode per seed; returns per episode the frames
+    o_0..o_T (T + 1, m, m) and the commands (T, K) as sent."""
+    out = []
+    for seed in seeds:
+        obs, _ = env.reset(seed=seed)
+        frames, actions = [obs["images"][0]], []
+        for t in range(steps):
+            action, _ = controller.predict(obs, episode_start=np.array([t == 0]))
+            obs, *_ = env.step(action)
+            frames.append(obs["images"][0])
+            actions.append(action)
+        out.append((torch.from_numpy(np.array(frames)), torch.from_numpy(np.array(actions))))
+    return out
+
+
+def test_bad_settings_are_refused_with_one_line():
+    for kwargs, text in (({"every": 0}, "every must be an integer >= 1"),
+                         ({"steps": 1.5}, "steps must be an integer >= 1"),
+                         ({"lr": 0.0}, "lr must be in (0, 1)"),
+                         ({"lr": float("nan")}, "lr must be in (0, 1)"),
+                         ({"batch": 50, "capacity": 40}, "must not exceed its capacity"),
+                         ({"frames": True}, "frames must be an integer >= 1")):
+        with pytest.raises(ValueError, match=text.replace("(", r"\(").replace(")", r"\)")) as exc:
+            OnlineRefinement(**kwargs)
+        assert "\n" not in str(exc.value)
+    env = gym.make("NCPA-StaticSI-v0")
+    with pytest.raises(ValueError, match="refinement must be an OnlineRefinement, got dict"):
+        from_calibration(env, extra_modes=0, refinement={"every": 5})
+
+
+def test_a_refinement_never_due_commands_as_none_and_keeps_frames_across_episodes():
+    """Storing the frames changes nothing: with no refinement due the actions are bit for bit
+    those of the controller without one; the frames outlive the episode."""
+    env = gym.make("NCPA-StaticSI-v0", dm_shift=(0.02, 0.0))
+    plain = from_calibration(env, extra_modes=0)
+    kept = from_calibration(env, extra_modes=0,
+                            refinement=OnlineRefinement(every=1000, capacity=100, frames=2))
+    a = play(plain, env, [3, 4], 8)
+    b = play(kept, env, [3, 4], 8)
+    for (_, first), (_, second) in zip(a, b):
+        assert torch.equal(first, second)
+    # 8 steps, the first fit at the 7th: 2 fitted frames per episode, 2 frames stored each
+    assert len(kept.refiner) == 8 and kept.refiner.refinements == 0
+    assert "refinement" in kept.stage_seconds and "refinement" not in plain.stage_seconds
+
+
+def test_the_spec_builds_the_refined_controller():
+    env = gym.make("NCPA-StaticSI-v0")
+    assert parse_agent_specs("optics-feedback-refined") == ["optics-feedback-refined"]
+    agent = make_agent("optics-feedback-refined", env)
+    assert isinstance(agent, TrackedStateFeedback) and agent.refiner is not None
+    assert agent.refiner.settings == OnlineRefinement()
+    assert make_agent("optics-feedback", env).refiner is None
+
+
+def test_a_due_refinement_learns_the_coupling_and_leaves_the_model():
+    env = gym.make("NCPA-StaticSI-v0", dm_gain_error=0.2)
+    controller = from_calibration(env, extra_modes=0,
+                                  refinement=OnlineRefinement(every=2, steps=3, batch=4, frames=2))
+    model = {k: v.clone() for k, v in controller.model.state_dict().items()}
+    assert controller.refiner.coupling is None
+    play(controller, env, [0], 9)  # fitted frames at steps 6, 7, 8: one refinement after 7
+    assert controller.refiner.refinements == 1 and np.isfinite(controller.refiner.last_loss)
+    k = controller.action_dim
+    coupling = controller.refiner.coupling
+    assert coupling.shape == (k, controller.model.n_modal)
+    assert 0 < float((coupling - torch.eye(k)).abs().max()) < 0.1  # 3 steps from [I, 0]
+    # the command cancels the state's coupled part: d @ G = -gain z for z in the DM's span
+    z = torch.randn(k) @ coupling
+    assert torch.allclose(controller._command(z, None) @ coupling, -z, atol=1e-4)
+    for key, value in controller.model.state_dict().items():
+        assert torch.equal(value, model[key]), key
+
+
+def test_refinement_with_the_forecast_or_a_policy_is_refused():
+    env = gym.make("NCPA-DynamicSI-v0")
+    with pytest.raises(ValueError, match="refinement needs the integrator without the forecast"):
+        from_calibration(env, extra_modes=0, forecast_wind=(0.1, 0.0),
+                         refinement=OnlineRefinement())
+
+
+@pytest.mark.slow
+def test_on_a_shifted_dm_the_refined_coupling_predicts_held_out_frames_better():
+    """On a DM shifted by 5 % of the pupil, after 8 episodes of refinement the learnt coupling
+    predicts frames it never saw better than the nominal one: in each held-out episode the state
+    of frame 6 is fitted to the first 7 frames, and the last 14 are predicted from the commands."""
+    env = gym.make("NCPA-StaticSI-v0", dm_shift=(0.05, 0.0))
+    refined = from_calibration(env, refinement=OnlineRefinement())
+    play(refined, env, range(8), 20)
+    assert refined.refiner.refinements >= 5
+    model = refined.model
+    held_out = play(from_calibration(env), env, range(500, 504), 20)
+    errors = {}
+    for name, coupling in (("nominal", model.pad(torch.eye(model.n_commands), model.n_modal)),
+                           ("refined", refined.refiner.coupling)):
+        total = 0.0
+        for frames, actions in held_out:
+            rel = episode_offsets(actions)
+            rel = rel - rel[6]
+            with torch.no_grad():
+                z = model.infer(frames[None, :7], (rel[:7] @ coupling)[None])[0]
+                pred = model.render(z + rel[7:] @ coupling)
+            total += float(((pred - frames[7:]) ** 2).sum())
+        errors[name] = total
+    assert errors["refined"] < 0.8 * errors["nominal"], errors
