@@ -75,3 +75,22 @@ def test_config_specs_are_checked():
         mq.parse_config("nope")
     with pytest.raises(ValueError, match="FIELD=VALUE"):
         mq.parse_config("paper:dyn_hidden")
+
+
+@pytest.mark.training
+def test_the_learning_curve_rises_with_pretraining_on_a_recording(data, tmp_path):
+    """``--curve``: the ensemble pre-trained on a small recording scores at each mark; the
+    explained fraction after 300 Adam steps beats the one after 5 (what pre-training buys), and
+    the JSON and the figure are written."""
+    import json
+
+    out, fig = tmp_path / "curve.json", tmp_path / "curve.png"
+    assert mq.main(["--configs", "cpu-30min:ensemble_size=2", "--train-episodes", "24",
+                    "--eval-episodes", "6", "--sign-states", "8", "--max-steps", "300",
+                    "--train-minutes", "5", "--curve", "5", "300", "--cache", "none",
+                    "--json", str(out), "--figure", str(fig), "--no-progress"]) == 0
+    curve = json.loads(out.read_text())["results"]["cpu-30min:ensemble_size=2"]["curve"]
+    assert [row["steps"] for row in curve] == [5, 300]
+    assert all(row["cpu_seconds"] > 0 for row in curve)
+    assert curve[1]["explained_step1+"] > curve[0]["explained_step1+"] + 0.1, curve
+    assert fig.stat().st_size > 10_000

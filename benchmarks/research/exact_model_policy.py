@@ -89,7 +89,9 @@ class ExactOptics:
 class ExactModelTrainer:
     """Policy updates of Algorithm 1 with :class:`ExactOptics` as the model."""
 
-    def __init__(self, env, config, bank_size: int = 4000):
+    def __init__(self, env, config, bank_size: int = 4000, probe: float = 0.0,
+                 probe_modes: str = "all"):
+        from po4ncpa_agent.imitation import probe_vector
         from po4ncpa_agent.models import Policy
 
         self.cfg = cfg = config
@@ -101,6 +103,10 @@ class ExactModelTrainer:
         k, size = self.optics.z_max.numel(), self.optics.ideal_image.shape[0]
         self.policy = Policy(size, k, cfg.policy_channels, cfg.policy_hidden, cfg.activation,
                              cfg.action_scale, cfg.patch)
+        if probe:  # beyond the paper: a known alternating probe in the roll-outs and episodes
+            with torch.no_grad():
+                self.policy.probe.copy_(torch.from_numpy(probe_vector(
+                    env.unwrapped.mode_indices, probe, probe_modes, cfg.seed)))
         self.optimizer = torch.optim.Adam(self.policy.parameters(), lr=cfg.lr_policy,
                                           weight_decay=cfg.weight_decay)
         self.bank = self.optics.screens(self.rng.integers(0, EVAL_SEED, bank_size))
@@ -172,11 +178,19 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--steps", type=int, default=6000, help="policy Adam steps")
     parser.add_argument("--eval-every", type=int, default=1000, help="steps between evaluations")
     parser.add_argument("--episodes", type=int, default=100, help="evaluation episodes")
+    parser.add_argument("--probe", type=float, default=0.0, metavar="A",
+                        help="beyond the paper: the policy adds a known probe of +-A action "
+                             "units per mode, its sign alternating from frame to frame "
+                             "(po4ncpa_agent.models.Policy; 0: the paper's policy)")
+    parser.add_argument("--probe-modes", choices=("even", "all"), default="all",
+                        help="the probe's modes (the even radial orders, or all)")
     parser.add_argument("--threads", type=int, default=1, help="torch threads")
     parser.add_argument("--no-progress", action="store_true", help="no progress bar")
     args = parser.parse_args(argv)
     if min(args.steps, args.eval_every, args.episodes) < 1:
         parser.error("--steps, --eval-every and --episodes must be >= 1")
+    if not 0.0 <= args.probe <= 0.5:
+        parser.error("--probe must be in [0, 0.5]")
     cfg = config_from_args(parser, args, device="cpu")
 
     import gymnasium as gym
@@ -186,7 +200,7 @@ def main(argv: list[str] | None = None) -> int:
     torch.set_num_threads(args.threads)
     env = gym.make(args.env)
     try:
-        trainer = ExactModelTrainer(env, cfg)
+        trainer = ExactModelTrainer(env, cfg, probe=args.probe, probe_modes=args.probe_modes)
     except ValueError as exc:
         parser.error(str(exc))
     screens = trainer.optics.screens(EVAL_SEED + np.arange(args.episodes))
@@ -194,7 +208,8 @@ def main(argv: list[str] | None = None) -> int:
         open_strehl = float(trainer.optics.observe(screens, torch.zeros(
             args.episodes, trainer.optics.z_max.numel()))[1].mean())
     print(f"{args.env}: policy trained through the exact optics, preset {args.preset} "
-          f"{' '.join(args.set)}, lr {cfg.lr_policy:g}, action_penalty {cfg.action_penalty:g}; "
+          f"{' '.join(args.set)}, lr {cfg.lr_policy:g}, action_penalty {cfg.action_penalty:g}, "
+          f"probe {args.probe:g} ({args.probe_modes}); "
           f"{args.episodes} evaluation episodes (seeds {EVAL_SEED}..), open loop "
           f"{100 * open_strehl:.2f} %\n")
     print("| policy steps | wall time | loss per step | last-step Strehl | last-step reward |")
