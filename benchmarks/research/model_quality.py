@@ -396,7 +396,7 @@ CURVE_PANELS = (("explained_step1+", "explained at steps >= 1"),
 
 def plot_curves(env_id: str, results: dict[str, dict[str, Any]], path: str) -> None:
     """Learning curves: each panel a quality figure (%) against Adam steps (log axis), one
-    line and marker per config; the upper axis of each panel gives the CPU hours."""
+    line and marker per config; the legend gives each config's CPU hours at its last mark."""
     import matplotlib
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
@@ -412,7 +412,7 @@ def plot_curves(env_id: str, results: dict[str, dict[str, Any]], path: str) -> N
                 continue
             ls, mk = styles[i % len(styles)]
             steps, vals, cpu = zip(*pts)
-            ax.plot(steps, vals, ls=ls, marker=mk, label=f"{label} ({cpu[-1] / 3600:.1f} CPU h)")
+            ax.plot(steps, vals, ls=ls, marker=mk, label=f"{label} ({cpu[-1] / 3600:.2f} CPU h)")
         if key.startswith("right_sign"):
             ax.axhline(50, color="grey", lw=0.8, ls=":", label="chance")
         ax.set_xscale("log")
