@@ -6,7 +6,7 @@ import pytest
 import torch
 
 import ncpa_gym  # noqa: F401
-from benchmarks.research.exact_model_policy import ExactModelTrainer, ExactOptics
+from benchmarks.research.exact_model_policy import ExactModelTrainer, ExactOptics, main
 from po4ncpa_agent import PO4NCPAConfig
 
 
@@ -44,3 +44,14 @@ def test_policy_learns_through_the_exact_optics():
     assert np.mean(losses[-30:]) < 0.9 * np.mean(losses[:30])  # measured: 6.5 -> 5.3
     strehl, reward = trainer.evaluate(trainer.optics.screens([1_000_000, 1_000_001]))
     assert 0.0 < strehl <= 1.0 and reward < 0.0
+
+
+def test_the_probe_option_sets_a_known_alternating_probe_on_every_mode():
+    env = gym.make("NCPA-StaticPC-v0")
+    trainer = ExactModelTrainer(env, PO4NCPAConfig(batch_size=4), bank_size=8, probe=0.02)
+    probe = trainer.policy.probe
+    assert torch.allclose(probe.abs(), torch.full_like(probe, 0.02))
+    paper = ExactModelTrainer(env, PO4NCPAConfig(batch_size=4), bank_size=8)
+    assert not paper.policy.probe.any()  # the paper's policy: none
+    with pytest.raises(SystemExit):
+        main(["--env", "NCPA-StaticPC-v0", "--probe", "0.9"])
