@@ -478,9 +478,6 @@ class ImitationConfig:
     beta_decay: float = 0.5
     """The teacher acts in round ``k`` with probability ``beta_decay ** k`` per step (round 0:
     the teacher alone), the student otherwise."""
-    action_noise: float = 0.0
-    """Std of Gaussian noise (action units) on the recorded episodes' commands, to visit states
-    off the loop's path; the labels stay the teacher's."""
     capacity: int = 200_000
     """Largest number of labelled states kept (the oldest go first)."""
     updates_per_round: int = 1000
@@ -492,8 +489,9 @@ class ImitationConfig:
     lr_final: float = 1e-5
     """Adam learning rate at the end."""
     seed: int = 0
-    """Seed of the probe's signs, the recorded episodes (reset seeds from ``seed * 1000003``),
-    the teacher/student draws and the minibatches."""
+    """Seed of the probe's signs, the recorded episodes (reset seeds from
+    ``10_000_000 * (seed + 1)``, clear of the evaluation seeds), the teacher/student draws and
+    the minibatches."""
 
     def __post_init__(self) -> None:
         if self.teacher not in IMITATION_TEACHERS:
@@ -504,8 +502,6 @@ class ImitationConfig:
             raise ValueError(f"probe_amplitude must be in [0, 0.5], got {self.probe_amplitude}")
         if not 0.0 <= self.beta_decay <= 1.0:
             raise ValueError(f"beta_decay must be in [0, 1], got {self.beta_decay}")
-        if self.action_noise < 0:
-            raise ValueError(f"action_noise must be >= 0, got {self.action_noise}")
         for name in ("num_envs", "episode_steps", "rounds", "episodes_per_round", "capacity",
                      "updates_per_round", "batch_size"):
             if getattr(self, name) < 1:

@@ -116,7 +116,7 @@ def _dagger(agent, vec, cfg: ImitationConfig, time_limit, progress, log, tqdm):
     optimizer = torch.optim.Adam(policy.parameters(), lr=cfg.lr)
     total_updates = cfg.rounds * cfg.updates_per_round
     light = "coronagraphic_light" if "coronagraphic_light" in u.core.metrics else "strehl"
-    start, rows, seed = time.perf_counter(), [], cfg.seed * 1_000_003
+    start, rows, seed = time.perf_counter(), [], 10_000_000 * (cfg.seed + 1)
     bar = tqdm(total=cfg.rounds, desc="DAgger", unit="round", disable=None if progress else True)
     for rnd in range(cfg.rounds):
         beta = cfg.beta_decay ** rnd
@@ -134,8 +134,6 @@ def _dagger(agent, vec, cfg: ImitationConfig, time_limit, progress, log, tqdm):
                     student = policy.command(images, prev).numpy()
                     flip = ((prev * probe_t).sum(-1, keepdim=True) > 0).numpy()
                 acting = np.where(rng.random((cfg.num_envs, 1)) < beta, label, student)
-                if cfg.action_noise:
-                    acting = acting + cfg.action_noise * rng.standard_normal(acting.shape)
                 action = np.clip(acting + np.where(flip, -probe, probe), -1.0, 1.0)
                 obs, _, _, _, info = vec.step(action.astype(np.float32))
                 if t >= cfg.episode_steps - 5:
