@@ -108,7 +108,6 @@ def _dagger(agent, vec, cfg: ImitationConfig, time_limit, progress, log, tqdm):
                          cfg.seed)
     with torch.no_grad():
         policy.probe.copy_(torch.from_numpy(probe))
-    probe_t = policy.probe
     # the loss weighs each mode by its stroke, so that it is the phase error in nm^2 (relative)
     weight = torch.as_tensor((z_max / z_max.mean()) ** 2, dtype=torch.float32)
     data = _Labelled(cfg.capacity, agent.image_shape, agent.action_dim)
@@ -132,9 +131,9 @@ def _dagger(agent, vec, cfg: ImitationConfig, time_limit, progress, log, tqdm):
                 prev = torch.from_numpy(obs["prev_action"])
                 with torch.inference_mode():
                     student = policy.command(images, prev).numpy()
-                    flip = ((prev * probe_t).sum(-1, keepdim=True) > 0).numpy()
+                    probe_now = policy.probe_term(prev).numpy()
                 acting = np.where(rng.random((cfg.num_envs, 1)) < beta, label, student)
-                action = np.clip(acting + np.where(flip, -probe, probe), -1.0, 1.0)
+                action = np.clip(acting + probe_now, -1.0, 1.0)
                 obs, _, _, _, info = vec.step(action.astype(np.float32))
                 if t >= cfg.episode_steps - 5:
                     scores.append(info[light].mean())

@@ -414,9 +414,14 @@ class Policy(nn.Module):
         frames (pair-wise probing), computed from the observation alone."""
         action = self.command(images, prev_action)
         if self.probe.any():
-            flip = (prev_action * self.probe).sum(-1, keepdim=True) > 0
-            action = action + torch.where(flip, -self.probe, self.probe)
+            action = action + self.probe_term(prev_action)
         return action
+
+    def probe_term(self, prev_action: torch.Tensor) -> torch.Tensor:
+        """(B, N) the probe this frame adds: ``-probe`` after a previous command with a positive
+        projection on it, ``+probe`` otherwise."""
+        flip = (prev_action * self.probe).sum(-1, keepdim=True) > 0
+        return torch.where(flip, -self.probe, self.probe)
 
     def command(self, images: torch.Tensor, prev_action: torch.Tensor) -> torch.Tensor:
         """The network's command, without the probe."""
