@@ -107,27 +107,53 @@ from .config import ACQUISITIONS, DITHER_PATTERNS, RELOCK_FROM, TWIN_OF
 from .frozen_flow import FrozenFlowForecast, env_wind
 from .optics_model import OpticsDynamics
 from .refinement import OnlineRefinement, OnlineRefiner
-from .tracking import LinearisedFit
+from .tracking import DiversityFit, LinearisedFit
 
-ESTIMATORS = ("gauss-newton", "linearised")
-"""How a tracked state is fitted each frame; either way every sign candidate is fitted and the one
-whose images fit the last frames best is kept. ``"gauss-newton"``: :meth:`OpticsDynamics.infer`,
+ESTIMATORS = ("gauss-newton", "linearised", "diversity")
+"""How a tracked state is fitted each frame. ``"gauss-newton"``: :meth:`OpticsDynamics.infer`,
 the exact Jacobian at every iteration; ``"linearised"`` (:class:`~.tracking.LinearisedFit`): the
 candidates in one batch, with the focal field's derivative fixed at the unaberrated pupil and one
-curvature per frame (:func:`default_estimator` says where each is used)."""
+curvature per frame. Either way every sign candidate is fitted and the one whose images fit the
+last frames best is kept. ``"diversity"`` (:class:`~.tracking.DiversityFit`, beyond the paper):
+one linear solve on the differences of consecutive frames (``DIVERSITY`` per focal plane), with
+no sign candidates: the DM's known change between the frames sets the sign, and the first fit
+after the probes is the same solve from a zero prior. :func:`default_estimator` says where each
+is used."""
+
+DIVERSITY = {"none": {"passes": 2, "absolute_weight": 1.0, "candidates": True},
+             "perfect": {"passes": 1, "absolute_weight": 0.0, "candidates": False},
+             "vortex": {"passes": 2, "absolute_weight": 1.0, "candidates": False}}
+""":class:`~.tracking.DiversityFit`'s settings per focal plane. Behind the perfect coronagraph the
+differences alone (300 steps of dynamic PC, seed 7, the shipped forecast policy, mean / median
+coronagraphic light over steps 20..; Gauss-Newton 0.208 / 0.179 %): 0.150 / 0.147 % with one
+pass, the same with two; the newest frame's image beside them (weight 1, two passes) lost the
+lock (21 %), and a Gauss-Newton refinement of the absolute images after the solve raised the
+light (1 / 2 / 3 iterations: 1.27 / 0.22 / 0.28 %). Behind the vector vortex (photon noise; the
+shipped forecast policy, same steps, light): the differences alone lost the lock (8.6 %; 8.3 %
+on four frames), a prior weight of 0.03 / 0.3 held it (0.224 / 0.140 %), and the newest image
+beside them with two passes gave 0.083 % (one pass: 8.2 %, three: 0.089 %). On standard imaging
+the differences alone lost the lock (78 % Strehl) and the newest image with two passes matched
+the linearised fit (99.53 against 99.54 %, the shipped forecast policy) at 1.7 x its time."""
 
 def default_estimator(coronagraph: str, forecast: bool, acquisition: bool) -> str:
-    """The tracked fit of a controller: ``"linearised"`` (:class:`~.tracking.LinearisedFit`,
-    beyond the first design) on standard imaging with the frozen-flow forecast and no
-    acquisition, ``"gauss-newton"`` everywhere else, where the linearised fit was measured to
-    lose: behind the perfect coronagraph (7-11 % coronagraphic light over 300 steps against
-    0.21 %, ``docs/research_notes.md``), with an acquisition's large aberrations (r0 = 20 m,
-    tip/tilt kept, seed 0: 82.7 % mean Strehl over steps 25-60 against more than 92 %) and
-    without the forecast, whose priors lag the moving screen (a latent-state policy trained
-    without it, 5000 steps of seed 100: 97.37 % against 99.21 %)."""
+    """The tracked fit of a controller (measured on 300 steps of seed 7 of each dynamic env, the
+    shipped policies; ``DIVERSITY`` and ``docs/research_notes.md`` have the figures):
+
+    - ``"diversity"`` (:class:`~.tracking.DiversityFit`) behind the coronagraphs, and on
+      standard imaging with an acquisition's large aberrations (r0 = 20 m, tip/tilt kept, the
+      twin candidates kept: 94.70 % mean Strehl against Gauss-Newton's 94.15 %, where the
+      linearised fit lost the lock, 82.7 %);
+    - ``"linearised"`` (:class:`~.tracking.LinearisedFit`) on standard imaging with the
+      frozen-flow forecast and no acquisition (the diversity fit the same Strehl at 1.7 x its
+      time);
+    - ``"gauss-newton"`` on standard imaging without the forecast, whose priors lag the moving
+      screen (the linearised fit there: a latent-state policy trained without it, 5000 steps of
+      seed 100, 97.37 % against 99.21 %)."""
     if coronagraph not in DEFAULTS:
         raise ValueError(f"coronagraph must be one of {sorted(DEFAULTS)}, got {coronagraph!r}")
-    return "linearised" if coronagraph == "none" and forecast and not acquisition else "gauss-newton"
+    if coronagraph != "none" or acquisition:
+        return "diversity"
+    return "linearised" if forecast else "gauss-newton"
 
 
 LINEARISED_ITERATIONS = 3
@@ -155,7 +181,7 @@ HIGH_EVEN_ORDER = 6
 r0 = 20 m the error of the even modes of radial orders 6 and 8 grew largest (seed 0, against the
 true residual)."""
 
-__all__ = ["ACQUIRE_STEPS", "ACQUISITIONS", "DEFAULTS", "ESTIMATORS", "FORECAST_DEFAULTS",
+__all__ = ["ACQUIRE_STEPS", "ACQUISITIONS", "DEFAULTS", "DIVERSITY", "ESTIMATORS", "FORECAST_DEFAULTS",
            "HIGH_EVEN_ORDER", "STAGES", "TrackedStateFeedback", "acquired_from_calibration",
            "calibration_model", "default_estimator", "focal_plane", "forecast_from_calibration",
            "from_calibration", "refined_from_calibration", "with_calibration"]
@@ -218,7 +244,8 @@ class TrackedStateFeedback:
         prior_weight: weight of the pull towards the previous state (``track_episode``'s).
         frames_per_fit: frames per tracked fit (the newest and its past).
         twin_frames: frames of the twin check (0: none).
-        iterations: iterations per tracked fit (None: ``DEFAULTS``).
+        iterations: iterations per tracked fit (None: ``DEFAULTS``; the linearised fit's
+            ``LINEARISED_ITERATIONS``; the diversity fit's passes, ``DIVERSITY``).
         estimator: how the tracked fit is solved, one of ``ESTIMATORS`` (None:
             :func:`default_estimator`).
         probe_steps: known random probes at an episode's start, before the first fit.
@@ -306,7 +333,9 @@ class TrackedStateFeedback:
             estimator = default_estimator(model.coronagraph, forecast_wind is not None,
                                           acquisition is not None)
         if iterations is None:
-            iterations = LINEARISED_ITERATIONS if estimator == "linearised" else defaults["iterations"]
+            iterations = {"linearised": LINEARISED_ITERATIONS,
+                          "diversity": DIVERSITY[model.coronagraph]["passes"]}.get(
+                              estimator, defaults["iterations"])
         chord = defaults["chord"] if chord is None else chord
         if not 0 < gain <= 1:
             raise ValueError(f"gain must be in (0, 1], got {gain}")
@@ -327,6 +356,8 @@ class TrackedStateFeedback:
         if estimator not in ESTIMATORS:
             raise ValueError(f"estimator must be one of {ESTIMATORS}, got {estimator!r}")
         self.estimator = estimator
+        if estimator == "diversity" and frames_per_fit < 2:
+            raise ValueError("the diversity estimator fits frame differences: frames_per_fit >= 2")
         if dither_pattern not in DITHER_PATTERNS:
             raise ValueError(f"dither_pattern must be one of {DITHER_PATTERNS}, got {dither_pattern!r}")
         self.dither_pattern = dither_pattern
@@ -388,7 +419,12 @@ class TrackedStateFeedback:
         self.forecast_wind = forecast_wind
         self._transition = (None if forecast_wind is None
                             else FrozenFlowForecast.for_model(model).transition(forecast_wind))
-        self._fit = LinearisedFit(model, self.iterations) if estimator == "linearised" else None
+        self._fit = None
+        if estimator == "linearised":
+            self._fit = LinearisedFit(model, self.iterations)
+        elif estimator == "diversity":
+            self._fit = DiversityFit(model, self.iterations,
+                                     DIVERSITY[model.coronagraph]["absolute_weight"])
         if refinement is not None and (forecast_wind is not None
                                        or type(self)._command is not TrackedStateFeedback._command):
             raise ValueError("refinement needs the integrator without the forecast (its frames "
@@ -578,7 +614,11 @@ class TrackedStateFeedback:
             # weak diversity of F&F's converged commands, often lands on the twin)
             self._state = torch.zeros(model.n_modal)
         elif self._state is None:  # the first fit: every frame since the episode's start
-            self._state = model.infer(frames[None], self._dm(rel)[None])[0]
+            if self.estimator == "diversity":
+                self._state = self._fit.fit(frames, self._dm(rel), torch.zeros(1, model.n_modal),
+                                            self.prior_weight)[0]
+            else:
+                self._state = model.infer(frames[None], self._dm(rel)[None])[0]
             return frames, rel
         t0 = time.perf_counter()
         drift = self._drift(positions[-2])
@@ -587,7 +627,9 @@ class TrackedStateFeedback:
         age = torch.arange(len(frames) - 1, -1, -1, dtype=rel.dtype)[:, None]
         offsets = self._dm(rel) - age * drift
         first = len(frames) - min(self.frames_per_fit, len(frames))
-        starts = self._starts if self.twin_frames and not self._hold_sign else self._starts[:1]
+        one = (not self.twin_frames or self._hold_sign
+               or (self.estimator == "diversity" and not DIVERSITY[model.coronagraph]["candidates"]))
+        starts = self._starts[:1] if one else self._starts
         self._hold_sign = False
         if self.twin_of == "prior":
             priors = [(self._state + moved + drift) @ m.T for m in starts]
@@ -598,8 +640,12 @@ class TrackedStateFeedback:
         self.stage_seconds["forecast"] += t1 - t0
         k = len(frames) - min(self.twin_frames, len(frames))
         if self._fit is not None:
-            fit = self._fit.fit(frames[first:], offsets[first:], torch.stack(priors),
-                                self.prior_weight, torch.stack(starts))
+            if self.estimator == "diversity":
+                fit = self._fit.fit(frames[first:], offsets[first:], torch.stack(priors),
+                                    self.prior_weight)
+            else:
+                fit = self._fit.fit(frames[first:], offsets[first:], torch.stack(priors),
+                                    self.prior_weight, torch.stack(starts))
             t2 = time.perf_counter()
             self.stage_seconds["fit"] += t2 - t1
             if len(fit) > 1:

@@ -192,13 +192,13 @@ def _closed_loop_light(controller, env, steps: int) -> np.ndarray:
 @pytest.mark.slow
 def test_behind_the_vector_vortex_with_photon_noise_and_the_forecast():
     """``optics-feedback-forecast`` on the METIS case (ELT pupil, vector vortex, photon and
-    background noise): the model of the env's calibration behind the vortex, the four sign
-    candidates, the dither on every mode and the chord fits of ``DEFAULTS``; after its probes
-    the coronagraphic light is below a fifth of open loop's (about 1 % on this screen)."""
+    background noise): the model of the env's calibration behind the vortex, the dither on every
+    mode and the diversity fit; after its probes the coronagraphic light is below a fifth of open
+    loop's (about 1 % on this screen)."""
     env = gym.make("NCPA-DynamicVVC-v0", max_episode_steps=30)
     controller = make_agent("optics-feedback-forecast", env)
-    assert controller.model.coronagraph == "vortex" and len(controller._starts) == 4
-    assert controller._dithered.sum() == 55 and controller.chord and controller.iterations == 3
+    assert controller.model.coronagraph == "vortex" and controller.estimator == "diversity"
+    assert controller._dithered.sum() == 55 and controller.iterations == 2
     assert np.median(_closed_loop_light(controller, env, 30)[15:]) < 0.2 * 0.01
 
 
@@ -275,10 +275,10 @@ def test_the_true_state_leaves_no_estimate_error_and_does_better(capsys):
 
 @pytest.mark.slow
 def test_defaults_follow_the_focal_plane():
-    """``DEFAULTS``: SI gain 1.0, dither 0.06, 100 extra calibration modes; the perfect
-    coronagraph gain 1.0, dither 0.08, 50; both 6 full Gauss-Newton iterations (the linearised
-    fit's 3 with the forecast on SI); the vortex 50 extra modes, dither 0.05 and 3 chord
-    iterations; a non-NCPA env is refused by name."""
+    """``DEFAULTS``: SI gain 1.0, dither 0.06, 100 extra calibration modes, 6 full Gauss-Newton
+    iterations (the linearised fit's 3 with the forecast); the perfect coronagraph gain 1.0,
+    dither 0.08, 50, the diversity fit's one pass; the vortex 50 extra modes, dither 0.05 and
+    the diversity fit's two passes; a non-NCPA env is refused by name."""
     from po4ncpa_agent.feedback import DEFAULTS, from_calibration
 
     si = from_calibration(gym.make("NCPA-DynamicSI-v0"))
@@ -286,12 +286,13 @@ def test_defaults_follow_the_focal_plane():
     assert (si.gain, si.dither, si.model.n_extra) == (1.0, 0.06, 100) and si.state is None
     assert (pc.gain, pc.dither, pc.model.n_extra) == (1.0, 0.08, 50)
     assert DEFAULTS["none"]["gain"] == si.gain and DEFAULTS["perfect"]["dither"] == pc.dither
-    assert (si.iterations, si.chord, pc.iterations, pc.chord) == (6, False, 6, False)
+    assert (si.estimator, si.iterations, pc.estimator, pc.iterations) == (
+        "gauss-newton", 6, "diversity", 1)
     forecast = forecast_from_calibration(gym.make("NCPA-DynamicSI-v0"))
     assert (forecast.estimator, forecast.iterations) == ("linearised", 3)
     vvc = from_calibration(gym.make("NCPA-DynamicVVC-v0"))
     assert (vvc.gain, vvc.dither, vvc.model.n_extra) == (1.0, 0.05, 50)
-    assert (vvc.iterations, vvc.chord) == (3, True)
+    assert (vvc.estimator, vvc.iterations) == ("diversity", 2)
     chosen = from_calibration(gym.make("NCPA-DynamicSI-v0"), extra_modes=7, gain=0.5)
     assert (chosen.gain, chosen.model.n_extra) == (0.5, 7)
     with pytest.raises(ValueError, match="ncpa_gym env"):
@@ -344,9 +345,12 @@ def test_the_acquisition_commands_fast_and_furious_then_tracks():
 def test_a_lost_lock_hands_the_loop_back_to_the_acquisition(relock_from):
     """A tracked state made wrong on purpose spoils the next frames; once their sum(o^2) exceeds
     ``relock`` times the acquisition's, F&F commands again for ``probe_steps`` steps (taking over
-    from the DM as it is, or after one step that flattens it) and the tracking restarts."""
+    from the DM as it is, or after one step that flattens it) and the tracking restarts. Under the
+    Gauss-Newton fit: the diversity fit recovers from this error by itself."""
+    from po4ncpa_agent.feedback import acquired_from_calibration
+
     env = large_aberration_env(80)
-    hybrid = make_agent("optics-feedback-acquired", env)
+    hybrid = acquired_from_calibration(env, estimator="gauss-newton")
     hybrid.relock_from = relock_from
     obs, _ = env.reset(seed=0)
     for _ in range(30):
@@ -374,15 +378,18 @@ def test_the_twin_check_of_the_last_state_undoes_a_flipped_sign_at_once():
     """A tracked state flipped to its twin on purpose (even modes negated) at r0 = 20 m: the next
     frame's estimate has the even modes' sign back with ``twin_of="state"`` (cosine with the true
     residual's even modes > 0.5), not with the first design, whose twin candidate negates the
-    prior: at gain 1 the prior's DM modes are about zero, and so is their twin."""
+    prior: at gain 1 the prior's DM modes are about zero, and so is their twin. Both under the
+    Gauss-Newton fit; the diversity fit's solve of the frames' difference undoes the flip under
+    either check."""
     from benchmarks.research.feedback_tuning import StateTruth
     from po4ncpa_agent.feedback import acquired_from_calibration
 
     after = {}
-    for twin_of in ("prior", "state"):
+    for estimator, twin_of in (("gauss-newton", "prior"), ("gauss-newton", "state"),
+                               ("diversity", "prior"), ("diversity", "state")):
         env = large_aberration_env(40)
         ctl = acquired_from_calibration(env, extra_modes=20, twin_of=twin_of, relock_from="flat",
-                                        relock=1.4)
+                                        relock=1.4, estimator=estimator)
         truth = StateTruth(ctl.model, env)
         even = torch.diagonal(ctl._twin)[:55] < 0
         obs, _ = env.reset(seed=0)
@@ -394,8 +401,9 @@ def test_the_twin_check_of_the_last_state_undoes_a_flipped_sign_at_once():
             obs, _, _, _, _ = env.step(action)
         ctl.predict(obs)  # the state of the frame in obs, the one truth() reads
         estimate, true = ctl.state[:55][even].double(), truth()[:55][even]
-        after[twin_of] = float(estimate @ true / (estimate.norm() * true.norm()))
-    assert after["state"] > 0.5 and after["prior"] < 0.0, after
+        after[estimator, twin_of] = float(estimate @ true / (estimate.norm() * true.norm()))
+    assert after["gauss-newton", "state"] > 0.5 and after["gauss-newton", "prior"] < 0.0, after
+    assert after["diversity", "state"] > 0.5 and after["diversity", "prior"] > 0.5, after
 
 
 @pytest.mark.slow
@@ -404,13 +412,14 @@ def test_a_twin_relock_flips_the_state_first_then_hands_over():
     first design's check (which cannot undo it, see above), so that the lock is lost ~35 frames
     later: that first loss flips the state back and keeps the DM and the tracking; as the drift
     has gone beyond a flip, the loss persists and, past the grace frames and within the window,
-    F&F takes the loop from a flattened DM."""
+    F&F takes the loop from a flattened DM. Under the Gauss-Newton fit: the diversity fit undoes
+    the flip at the next frame (above), so no lock is lost."""
     from po4ncpa_agent.feedback import (TWIN_RELOCK_GRACE, TWIN_RELOCK_WINDOW,
                                         acquired_from_calibration)
 
     env = large_aberration_env(80)
     ctl = acquired_from_calibration(env, extra_modes=20, relock_from="flat", relock=1.4,
-                                    relock_twin=True)
+                                    relock_twin=True, estimator="gauss-newton")
     obs, _ = env.reset(seed=0)
     flipped = handed_over = None
     for step in range(80):

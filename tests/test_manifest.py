@@ -19,7 +19,8 @@ import torch
 import ncpa_gym  # noqa: F401  (registers the envs)
 from benchmarks.manifest import EXPERIMENTS, MANIFEST_PATH, ManifestError, load_manifest
 from po4ncpa_agent import PO4NCPA, LatentPolicyAgent
-from po4ncpa_agent.latent_policy import FORMAT, LEGACY_FORMAT, VERSION, LegacyCheckpointError
+from po4ncpa_agent.latent_policy import (FORMAT, LEGACY_FORMAT, VERSION, LatentPolicyController,
+                                         LegacyCheckpointError)
 
 torch.set_num_threads(1)
 MANIFEST = load_manifest()
@@ -64,6 +65,11 @@ def test_every_entry_loads_matches_builds_its_env_and_acts(name):
     env.close()
 
 
+RECORDED_ESTIMATOR = {"po4ncpa_latent_forecast_dynamic_si": "linearised"}
+"""The tracked fit the recordings were made with: Gauss-Newton unless named here (the diversity
+fit, the default behind the coronagraphs and with an acquisition, came after them)."""
+
+
 def _recorded() -> dict[str, dict[str, np.ndarray]]:
     out: dict[str, dict[str, np.ndarray]] = {}
     with np.load(RECORDED) as data:
@@ -76,15 +82,18 @@ def _recorded() -> dict[str, dict[str, np.ndarray]]:
 @pytest.mark.parametrize("name", sorted(_recorded()))
 def test_converted_latent_checkpoints_act_as_before(name):
     """Frames and commands recorded in closed loop (seed 7) with the checkpoint before its
-    conversion to schema 2 (an acquisition's frames and the actor's after them): the converted
-    file gives the same commands, bit for bit."""
+    conversion to schema 2 (an acquisition's frames and the actor's after them), with the tracked
+    fit of that time (``RECORDED_ESTIMATOR``): the converted file gives the same commands with
+    it, bit for bit."""
     rec = _recorded()[name]
     agent = LatentPolicyAgent.load(MANIFEST_PATH.parent / f"{name}.pt")
+    controller = LatentPolicyController(agent.model, agent.actor, **{
+        **agent.controller_kwargs, "estimator": RECORDED_ESTIMATOR.get(name, "gauss-newton")})
     for images, prev, expected in zip(rec["images"], rec["prev_action"], rec["actions"]):
-        action, _ = agent.predict({"images": images, "prev_action": prev})
+        action, _ = controller.predict({"images": images, "prev_action": prev})
         assert action.dtype == expected.dtype
         np.testing.assert_array_equal(action, expected)
-    assert agent.controller.state is not None  # past the probes / the acquisition
+    assert controller.state is not None  # past the probes / the acquisition
 
 
 def _legacy_copy(path: Path, out: Path) -> None:

@@ -9,10 +9,10 @@ import pytest
 import torch
 
 import ncpa_gym  # noqa: F401
-from po4ncpa_agent.feedback import (ESTIMATORS, STAGES, acquired_from_calibration,
+from po4ncpa_agent.feedback import (DIVERSITY, ESTIMATORS, STAGES, acquired_from_calibration,
                                    default_estimator, forecast_from_calibration, from_calibration)
 from po4ncpa_agent.optics_model import OpticsDynamics
-from po4ncpa_agent.tracking import LinearisedFit
+from po4ncpa_agent.tracking import DiversityFit, LinearisedFit
 
 torch.set_num_threads(1)
 
@@ -116,20 +116,24 @@ def test_bad_input_is_refused():
 
 
 @pytest.mark.slow
-def test_the_estimator_is_linearised_only_where_it_was_measured_to_hold():
-    """Standard imaging with the forecast and no acquisition; never behind a coronagraph."""
-    assert set(ESTIMATORS) == {"gauss-newton", "linearised"}
+def test_each_focal_plane_gets_the_estimator_measured_best_there():
+    """The diversity fit behind the coronagraphs and with an acquisition; the linearised fit on
+    standard imaging with the forecast; Gauss-Newton on standard imaging without it."""
+    assert set(ESTIMATORS) == {"gauss-newton", "linearised", "diversity"}
     assert default_estimator("none", forecast=True, acquisition=False) == "linearised"
-    for args in (("none", False, False), ("none", True, True), ("perfect", True, False),
-                 ("vortex", True, False)):
-        assert default_estimator(*args) == "gauss-newton", args
+    assert default_estimator("none", forecast=False, acquisition=False) == "gauss-newton"
+    for args in (("none", True, True), ("perfect", True, False), ("perfect", False, False),
+                 ("vortex", True, False), ("vortex", False, False)):
+        assert default_estimator(*args) == "diversity", args
     with pytest.raises(ValueError, match="coronagraph must be one of"):
         default_estimator("lyot", True, False)
     assert from_calibration(gym.make("NCPA-DynamicSI-v0"), extra_modes=0).estimator == "gauss-newton"
     controller = forecast_from_calibration(gym.make("NCPA-DynamicSI-v0"))
     assert controller.estimator == "linearised" and controller.iterations == 3
     acquired = acquired_from_calibration(gym.make("NCPA-DynamicSI-v0"), extra_modes=0)
-    assert acquired.estimator == "gauss-newton" and acquired.iterations == 6
+    assert acquired.estimator == "diversity" and acquired.iterations == DIVERSITY["none"]["passes"]
+    pc = from_calibration(gym.make("NCPA-DynamicPC-v0"), extra_modes=0)
+    assert pc.estimator == "diversity" and pc.iterations == DIVERSITY["perfect"]["passes"]
 
 
 @pytest.mark.slow
@@ -149,3 +153,37 @@ def test_closes_the_loop_in_real_time_steps_on_dynamic_si():
     assert np.median(strehl[20:]) > 0.99 and strehl[20:].mean() > 0.985
     assert set(controller.stage_seconds) == set(STAGES)
     assert controller.stage_seconds["fit"] > 0 and controller.stage_seconds["twin check"] > 0
+
+
+@pytest.mark.parametrize("env_id, absolute_weight",
+                         [("NCPA-DynamicPC-v0", 0.0), ("NCPA-DynamicVVC-v0", 1.0),
+                          ("NCPA-DynamicSI-v0", 1.0)])
+def test_the_diversity_fit_finds_the_state_and_its_sign_from_the_frames_difference(
+        env_id, absolute_weight):
+    """Two frames of a known state, the older one at a known DM offset, fitted from the wrong
+    sign candidate (behind the coronagraphs the negated state, whose single image is the state's
+    to first order; on SI its twin): the relinearised solves land near the state, within a quarter
+    of the candidate's distance, and their images are the frames. Started at the state the fit
+    stays within 15 % of it: the ridge shrinks what two frames barely see."""
+    model = OpticsDynamics.from_env(gym.make(env_id), extra_modes=0).eval()
+    z, frames, offsets, _ = _case(model, seed=1)
+    fit = DiversityFit(model, passes=8, absolute_weight=absolute_weight)
+    start = -z if model.coronagraph != "none" else z @ model.twin_matrix().T
+    found = fit.fit(frames, offsets, start[None], prior_weight=1e-4)[0]
+    assert (found - z).norm() < (start - z).norm() / 4, float((found - z).norm() / z.norm())
+    rendered = fit.render(found[None] + offsets).reshape(frames.shape)
+    assert (rendered - frames).norm() < 0.1 * frames.norm()
+    again = fit.fit(frames, offsets, z[None], prior_weight=1e-4)[0]
+    assert (again - z).norm() < 0.15 * z.norm()
+
+
+def test_the_diversity_fits_bad_input_is_refused(model):
+    with pytest.raises(ValueError, match="passes"):
+        DiversityFit(model, passes=0, absolute_weight=1.0)
+    with pytest.raises(ValueError, match="absolute_weight"):
+        DiversityFit(model, passes=1, absolute_weight=-1.0)
+    z, frames, offsets, prior = _case(model)
+    with pytest.raises(ValueError, match="at least two frames"):
+        DiversityFit(model, 1, 1.0).fit(frames[:1], offsets[:1], prior[None], 0.003)
+    with pytest.raises(ValueError, match="frames_per_fit >= 2"):
+        forecast_from_calibration(gym.make("NCPA-DynamicPC-v0"), extra_modes=0, frames_per_fit=1)
