@@ -162,10 +162,10 @@ def main(argv: list[str] | None = None) -> int:
     return 0
 
 
-def _controllers() -> list[tuple[str, str, object]]:
-    """(label, env id, factory of the controller given the env) of every latent-state policy of
-    the manifest (``benchmarks/data/models.toml``; labelled by file stem) and of the state
-    feedback with the forecast on each dynamic env."""
+def _controllers() -> list[tuple[str, str, dict, object]]:
+    """(label, env id, env kwargs, factory of the controller given the env) of every latent-state
+    policy of the manifest (``benchmarks/data/models.toml``; labelled by file stem, on the env
+    its entry names) and of the state feedback with the forecast on each dynamic env."""
     from pathlib import Path
 
     from benchmarks.manifest import load_manifest
@@ -174,7 +174,7 @@ def _controllers() -> list[tuple[str, str, object]]:
 
     out = []
     for env_id in ("NCPA-DynamicSI-v0", "NCPA-DynamicPC-v0", "NCPA-DynamicVVC-v0"):
-        out.append(("optics-feedback-forecast", env_id,
+        out.append(("optics-feedback-forecast", env_id, {},
                     lambda env, **kw: forecast_from_calibration(env, **kw)))
     for model in load_manifest().find(kind="po4ncpa-latent"):
         agent = LatentPolicyAgent.load(model.path)
@@ -184,7 +184,8 @@ def _controllers() -> list[tuple[str, str, object]]:
 
             return LatentPolicyController(agent.model, agent.actor,
                                           **{**agent.controller_kwargs, **kw})
-        out.append((Path(model.file).stem, agent.env_id, factory))
+        kwargs = {k: v for k, v in model.env_kwargs.items() if k != "max_episode_steps"}
+        out.append((Path(model.file).stem, agent.env_id, kwargs, factory))
     return out
 
 
@@ -219,11 +220,12 @@ def controller_table(steps: int, seed: int, compare: bool, match: str = "") -> i
             + " | ".join(STAGES) + " | other | x median |")
     print(head)
     print("|" + "---|" * (head.count("|") - 1))
-    for label, env_id, factory in _controllers():
+    for label, env_id, env_kwargs, factory in _controllers():
         if match not in label and match not in env_id:
             continue
         # dynamic envs: one episode of all the frames; static ones: their 20-step episodes
-        env = gym.make(env_id, **({"max_episode_steps": steps} if "Dynamic" in env_id else {}))
+        env = gym.make(env_id, **env_kwargs,
+                       **({"max_episode_steps": steps} if "Dynamic" in env_id else {}))
         own = factory(env)
         variants = [own.estimator] + (["gauss-newton"] if compare and own.estimator != "gauss-newton"
                                       else [])

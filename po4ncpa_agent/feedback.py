@@ -135,6 +135,17 @@ beside them with two passes gave 0.083 % (one pass: 8.2 %, three: 0.089 %). On s
 the differences alone lost the lock (78 % Strehl) and the newest image with two passes matched
 the linearised fit (99.53 against 99.54 %, the shipped forecast policy) at 1.7 x its time."""
 
+STATIC_DIVERSITY_DITHER = 0.0
+"""The dither of the diversity fit on a static env (:func:`with_env`): the screen does not move, the
+probes and the first corrections give the differences their diversity, and a dither left on
+lights the last frame. 20 episodes of static PC (seeds 7-26, the last frame's light): the
+shipped latent-state policy 0.199 / 0.121 / 0.100 / 0.093 % at dither 0.08 (``DEFAULTS``) / 0.04
+/ 0.02 / 0, the integrator on the env's calibration 0.203 / 0.104 % at 0.08 / 0 (fitting 0.108 %
+and EFC 0.098 % over 500 held-out episodes). On the dynamic envs the dither stays: dynamic PC
+0.159 / 0.216 / 2.6 % at 0.05 / 0.02 / 0, VVC 0.084 / 3.9 / 1.9 % at 0.05 / 0.02 / 0 (300 steps
+of seed 7)."""
+
+
 def default_estimator(coronagraph: str, forecast: bool, acquisition: bool) -> str:
     """The tracked fit of a controller (measured on 300 steps of seed 7 of each dynamic env, the
     shipped policies; ``DIVERSITY`` and ``docs/research_notes.md`` have the figures):
@@ -181,10 +192,11 @@ HIGH_EVEN_ORDER = 6
 r0 = 20 m the error of the even modes of radial orders 6 and 8 grew largest (seed 0, against the
 true residual)."""
 
-__all__ = ["ACQUIRE_STEPS", "ACQUISITIONS", "DEFAULTS", "DIVERSITY", "ESTIMATORS", "FORECAST_DEFAULTS",
+__all__ = ["ACQUIRE_STEPS", "ACQUISITIONS", "DEFAULTS", "DIVERSITY", "ESTIMATORS",
+           "STATIC_DIVERSITY_DITHER", "FORECAST_DEFAULTS",
            "HIGH_EVEN_ORDER", "STAGES", "TrackedStateFeedback", "acquired_from_calibration",
            "calibration_model", "default_estimator", "focal_plane", "forecast_from_calibration",
-           "from_calibration", "refined_from_calibration", "with_calibration"]
+           "from_calibration", "refined_from_calibration", "with_env"]
 
 DEFAULTS = {
     "none": {"gain": 1.0, "dither": 0.06, "extra_modes": 100, "iterations": 6, "chord": False},
@@ -446,7 +458,7 @@ class TrackedStateFeedback:
         # a PO4NCPA checkpoint's model has refined maps, whose twin is no sign map: there the
         # linearised fit lost (60 steps of dynamic SI, po4ncpa_dynamic_si.pt: median Strehl
         # 98.3 % against more than 99 % with Gauss-Newton)
-        kwargs = with_calibration({"estimator": "gauss-newton", **kwargs}, env)
+        kwargs = with_env({"estimator": "gauss-newton", **kwargs}, env)
         out = cls(agent.dynamics, **kwargs)
         out.env_id, out.image_shape = agent.env_id, getattr(agent, "image_shape", None)
         return out
@@ -677,7 +689,7 @@ def from_calibration(env: Any, extra_modes: int | None = None, **kwargs: Any
     pupil, DM mode maps and stroke, focal sampling, ``extra_modes`` Zernike modes beyond the DM's;
     nothing learnt, never the aberration), for an env no PO4NCPA checkpoint was trained on: agent
     spec ``optics-feedback``. ``extra_modes`` None: ``DEFAULTS`` of the env's focal plane."""
-    return TrackedStateFeedback(calibration_model(env, extra_modes), **with_calibration(kwargs, env))
+    return TrackedStateFeedback(calibration_model(env, extra_modes), **with_env(kwargs, env))
 
 
 def refined_from_calibration(env: Any, refinement: OnlineRefinement | None = None, **kwargs: Any
@@ -705,16 +717,24 @@ def acquired_from_calibration(env: Any, **kwargs: Any) -> TrackedStateFeedback:
     return forecast_from_calibration(env, **kwargs)
 
 
-def with_calibration(kwargs: dict, env: Any) -> dict:
-    """``kwargs`` of :class:`TrackedStateFeedback`, with the env's ``calibration`` added when an
-    acquisition asks for one and none is given."""
-    if kwargs.get("acquisition") is None or kwargs.get("calibration") is not None:
-        return kwargs
+def with_env(kwargs: dict, env: Any) -> dict:
+    """``kwargs`` of :class:`TrackedStateFeedback` completed from the env (None: as given): the
+    env's ``calibration`` when an acquisition asks for one and none is given, and on a static env
+    whose tracked fit is the diversity fit no dither (``STATIC_DIVERSITY_DITHER``) unless one is
+    given."""
+    out = dict(kwargs)
+    if env is not None and "dither" not in out and not env.unwrapped.dynamic:
+        estimator = out.get("estimator") or default_estimator(
+            focal_plane(env), out.get("forecast_wind") is not None, out.get("acquisition") is not None)
+        if estimator == "diversity":
+            out["dither"] = STATIC_DIVERSITY_DITHER
+    if out.get("acquisition") is None or out.get("calibration") is not None:
+        return out
     if env is None:
         raise ValueError("an acquisition needs the env's calibration: pass the env")
     from ncpa_gym.calibration import BenchCalibration
 
-    return {**kwargs, "calibration": BenchCalibration.from_env(env)}
+    return {**out, "calibration": BenchCalibration.from_env(env)}
 
 
 def calibration_model(env: Any, extra_modes: int | None = None) -> OpticsDynamics:

@@ -41,7 +41,7 @@ import torch
 from torch import nn
 
 from .config import LatentPolicyConfig
-from .feedback import TrackedStateFeedback, calibration_model, with_calibration
+from .feedback import TrackedStateFeedback, calibration_model, with_env
 from .optics_model import OpticsDynamics
 
 __all__ = ["LatentActor", "LatentPolicyConfig", "LatentPolicyController", "LatentPolicyAgent",
@@ -145,7 +145,7 @@ class LatentPolicyAgent:
         torch.manual_seed(self.config.seed)
         self.actor = LatentActor(model.n_modal, model.n_commands, self.config.hidden,
                                  self.config.actor_inputs)
-        self.controller_kwargs = with_calibration(dict(controller_kwargs or {}), env)
+        self.controller_kwargs = with_env(dict(controller_kwargs or {}), env)
         self.controller = LatentPolicyController(self.model, self.actor, **self.controller_kwargs)
         self.action_dim = model.n_commands
         self.optimizer = torch.optim.Adam(self.actor.parameters(), lr=self.config.lr)

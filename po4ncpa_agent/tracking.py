@@ -1,16 +1,28 @@
-"""Beyond the paper: a real-time fit of the tracked optics-model state on standard imaging.
+"""Beyond the paper: real-time fits of the tracked optics-model state.
 
 :meth:`OpticsDynamics.infer` fits a state by damped Gauss-Newton with the exact Jacobian of the
 images, rebuilt at every iteration: one focal transform per mode and frame (155 modes and two
 frames: ~25 ms on one core of the 2-core reference machine), six iterations per fit and one fit
-per sign candidate, 150-400 ms per frame. :class:`LinearisedFit` keeps the images exact and
-approximates only the curvature and the derivative:
+per sign candidate, 150-900 ms per frame. Both fits here fix the focal field's derivative
+``dF/dz`` at the unaberrated pupil (:class:`FocalDerivative`, computed once; its relative error
+is first order in the residual phase) and keep every image exact.
+
+:class:`DiversityFit` (the default behind the coronagraphs and with an acquisition) fits the
+*differences* of consecutive frames. With the field affine in the state, the quadratic term of
+every frame's image is the same and cancels in a difference, which is linear in the state
+through the DM's known change of the field: one linear least-squares solve per fit, and no sign
+candidate behind the coronagraphs, since the known change sets the sign that one frame leaves
+open. Where a reference field makes the image itself linear (standard imaging, the vortex's leak)
+the newest frame's image joins the solve. Measured over 300 steps of seed 7 with the shipped
+policies (``DIVERSITY`` in :mod:`.feedback` has every variant): 0.159 % coronagraphic light on
+dynamic PC against Gauss-Newton's 0.208 %, at 5.4 against 848 ms per frame.
+
+:class:`LinearisedFit` (the default on standard imaging with the forecast) is damped
+Gauss-Newton on the images themselves:
 
 - every trial's images, residual and cost are the model's own (the full non-linear image);
 - the image's Jacobian ``2 Re(conj(F) dF/dz) / peak`` takes the exact focal field ``F`` of the
-  iterate and the focal field's derivative ``dF/dz`` fixed at the unaberrated pupil (computed
-  once): its relative error is first order in the residual phase, and a gradient costs two
-  products with fixed matrices;
+  iterate and the fixed ``dF/dz``: a gradient costs two products with fixed matrices;
 - the curvature ``J^T W J`` is built once per frame, from the newest frame at the first
   candidate's prior (times the number of frames), and serves every iteration and every sign
   candidate (the twin of a state has the same image, so its curvature is the twin map's
@@ -19,18 +31,15 @@ approximates only the curvature and the derivative:
 - a heavy Levenberg damping (``damping`` times the mean curvature) keeps the steps short;
   trials that raise the exact cost are refused.
 
-The sign candidates are all fitted, in one batch, and compared as before by their fit of the last
-frames (``TrackedStateFeedback``, ``estimator="linearised"``, the default on standard imaging).
-
-Measured (300 steps of dynamic SI, seed 7, mean Strehl over steps 20..; one thread, the machine
-shared): the shipped latent-state policy 99.54 % against 99.51 % with Gauss-Newton, the state
-feedback 99.54 % against 99.50 %; over 5000 steps of the held-out seeds, see
-``docs/research_notes.md``. A damping of 0.01 / 0.1 / 1 gave the policy 92.1 / 99.09 / 99.54 %;
-comparing the candidates' priors instead of their fits lost the lock (81 %). Behind the perfect
-coronagraph, where the image is second order in the phase and its curvature moves with the state,
-the same fit lost the lock (7-11 % coronagraphic light against 0.21 %), and a curvature rebuilt
-at every iteration per candidate gave 0.48 % for half Gauss-Newton's time: the coronagraphs keep
-:meth:`OpticsDynamics.infer`.
+The sign candidates are all fitted, in one batch, and compared by their fit of the last frames
+(``TrackedStateFeedback``, ``estimator="linearised"``). Measured (300 steps of dynamic SI, seed 7,
+mean Strehl over steps 20..; one thread, the machine shared): the shipped latent-state policy
+99.54 % against 99.51 % with Gauss-Newton, the state feedback 99.54 % against 99.50 %; over 5000
+steps of the held-out seeds, see ``docs/research_notes.md``. A damping of 0.01 / 0.1 / 1 gave the
+policy 92.1 / 99.09 / 99.54 %; comparing the candidates' priors instead of their fits lost the
+lock (81 %). Behind the perfect coronagraph, where the image is second order in the phase and
+its curvature moves with the state, the same fit lost the lock (7-11 % coronagraphic light
+against 0.21 %).
 """
 
 from __future__ import annotations

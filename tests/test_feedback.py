@@ -293,6 +293,10 @@ def test_defaults_follow_the_focal_plane():
     vvc = from_calibration(gym.make("NCPA-DynamicVVC-v0"))
     assert (vvc.gain, vvc.dither, vvc.model.n_extra) == (1.0, 0.05, 50)
     assert (vvc.estimator, vvc.iterations) == ("diversity", 2)
+    # a static env under the diversity fit: no dither (STATIC_DIVERSITY_DITHER) unless given
+    assert from_calibration(gym.make("NCPA-StaticPC-v0"), extra_modes=0).dither == 0.0
+    assert from_calibration(gym.make("NCPA-StaticPC-v0"), extra_modes=0, dither=0.05).dither == 0.05
+    assert from_calibration(gym.make("NCPA-StaticSI-v0"), extra_modes=0).dither == si.dither
     chosen = from_calibration(gym.make("NCPA-DynamicSI-v0"), extra_modes=7, gain=0.5)
     assert (chosen.gain, chosen.model.n_extra) == (0.5, 7)
     with pytest.raises(ValueError, match="ncpa_gym env"):

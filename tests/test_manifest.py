@@ -65,9 +65,12 @@ def test_every_entry_loads_matches_builds_its_env_and_acts(name):
     env.close()
 
 
-RECORDED_ESTIMATOR = {"po4ncpa_latent_forecast_dynamic_si": "linearised"}
-"""The tracked fit the recordings were made with: Gauss-Newton unless named here (the diversity
-fit, the default behind the coronagraphs and with an acquisition, came after them)."""
+RECORDED_SETTINGS = {"po4ncpa_latent_forecast_dynamic_si": {"estimator": "linearised"},
+                     "po4ncpa_latent_static_pc": {"estimator": "gauss-newton", "dither": 0.08}}
+"""The controller settings the recordings were made with, where the checkpoint's now differ: the
+tracked fit was Gauss-Newton unless named here (the diversity fit, the default behind the
+coronagraphs and with an acquisition, came after them), and the static-PC checkpoint's dither
+was ``DEFAULTS``' 0.08 (rewritten to 0 for the diversity fit)."""
 
 
 def _recorded() -> dict[str, dict[str, np.ndarray]]:
@@ -83,12 +86,13 @@ def _recorded() -> dict[str, dict[str, np.ndarray]]:
 def test_converted_latent_checkpoints_act_as_before(name):
     """Frames and commands recorded in closed loop (seed 7) with the checkpoint before its
     conversion to schema 2 (an acquisition's frames and the actor's after them), with the tracked
-    fit of that time (``RECORDED_ESTIMATOR``): the converted file gives the same commands with
-    it, bit for bit."""
+    fit and dither of that time (``RECORDED_SETTINGS``): the converted file gives the same
+    commands with them, bit for bit."""
     rec = _recorded()[name]
     agent = LatentPolicyAgent.load(MANIFEST_PATH.parent / f"{name}.pt")
-    controller = LatentPolicyController(agent.model, agent.actor, **{
-        **agent.controller_kwargs, "estimator": RECORDED_ESTIMATOR.get(name, "gauss-newton")})
+    settings = RECORDED_SETTINGS.get(name, {"estimator": "gauss-newton"})
+    controller = LatentPolicyController(agent.model, agent.actor,
+                                        **{**agent.controller_kwargs, **settings})
     for images, prev, expected in zip(rec["images"], rec["prev_action"], rec["actions"]):
         action, _ = controller.predict({"images": images, "prev_action": prev})
         assert action.dtype == expected.dtype

@@ -187,7 +187,7 @@ def main(argv: list[str] | None = None) -> int:
               "frame (--forecast).\n")
     names = list(grid)
     if args.acquisition is not None:
-        from po4ncpa_agent.feedback import ACQUIRE_STEPS, with_calibration
+        from po4ncpa_agent.feedback import ACQUIRE_STEPS, with_env
 
         print(f"The acquisition {args.acquisition}, {ACQUIRE_STEPS} steps at the start and after "
               "each lost lock (--acquisition).\n")
@@ -199,7 +199,7 @@ def main(argv: list[str] | None = None) -> int:
         if args.forecast and model is not None:
             settings["forecast_wind"] = env_wind(env)
         if args.acquisition is not None:
-            settings = with_calibration({"acquisition": args.acquisition,
+            settings = with_env({"acquisition": args.acquisition,
                                          "probe_steps": ACQUIRE_STEPS, **settings}, env)
         try:
             if model is not None:
