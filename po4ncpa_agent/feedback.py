@@ -120,9 +120,10 @@ no sign candidates: the DM's known change between the frames sets the sign, and 
 after the probes is the same solve from a zero prior. :func:`default_estimator` says where each
 is used."""
 
-DIVERSITY = {"none": {"passes": 2, "absolute_weight": 1.0, "candidates": True},
-             "perfect": {"passes": 1, "absolute_weight": 0.0, "candidates": False},
-             "vortex": {"passes": 2, "absolute_weight": 1.0, "candidates": False}}
+DIVERSITY = {
+    "none": {"passes": 2, "absolute_weight": 1.0, "candidates": True, "prior_weight": 0.003},
+    "perfect": {"passes": 1, "absolute_weight": 0.0, "candidates": False, "prior_weight": 0.003},
+    "vortex": {"passes": 2, "absolute_weight": 1.0, "candidates": False, "prior_weight": 0.03}}
 """:class:`~.tracking.DiversityFit`'s settings per focal plane. Behind the perfect coronagraph the
 differences alone (300 steps of dynamic PC, seed 7, the shipped forecast policy, mean / median
 coronagraphic light over steps 20..; Gauss-Newton 0.208 / 0.179 %): 0.150 / 0.147 % with one
@@ -131,9 +132,15 @@ lock (21 %), and a Gauss-Newton refinement of the absolute images after the solv
 light (1 / 2 / 3 iterations: 1.27 / 0.22 / 0.28 %). Behind the vector vortex (photon noise; the
 shipped forecast policy, same steps, light): the differences alone lost the lock (8.6 %; 8.3 %
 on four frames), a prior weight of 0.03 / 0.3 held it (0.224 / 0.140 %), and the newest image
-beside them with two passes gave 0.083 % (one pass: 8.2 %, three: 0.089 %). On standard imaging
+beside them with two passes gave 0.083 % (one pass: 8.2 %, three: 0.089 %); over 5000 steps of
+the held-out seed 100 that last design lost the lock at the prior weight 0.003 (8.1 %; fitting +
+delay 0.109 %) and held it at 0.03 / 0.3 (0.081 / 0.103 %), hence 0.03 there. On standard imaging
 the differences alone lost the lock (78 % Strehl) and the newest image with two passes matched
 the linearised fit (99.53 against 99.54 %, the shipped forecast policy) at 1.7 x its time."""
+
+PRIOR_WEIGHT = 0.003
+"""The tracked fits' pull towards the prior, relative to the fit's mean curvature, except the
+diversity fit's (``DIVERSITY``)."""
 
 STATIC_DIVERSITY_DITHER = 0.0
 """The dither of the diversity fit on a static env (:func:`with_env`): the screen does not move, the
@@ -253,7 +260,8 @@ class TrackedStateFeedback:
         model: the (modal) optics model; :meth:`load` takes a PO4NCPA checkpoint's.
         gain: integrator gain on the estimated residual (None: ``DEFAULTS`` of the model's
             coronagraph).
-        prior_weight: weight of the pull towards the previous state (``track_episode``'s).
+        prior_weight: weight of the pull towards the previous state (``track_episode``'s; None:
+            ``PRIOR_WEIGHT``, the diversity fit's ``DIVERSITY``).
         frames_per_fit: frames per tracked fit (the newest and its past).
         twin_frames: frames of the twin check (0: none).
         iterations: iterations per tracked fit (None: ``DEFAULTS``; the linearised fit's
@@ -327,7 +335,7 @@ class TrackedStateFeedback:
     name = "po4ncpa-feedback"
 
     def __init__(self, model: OpticsDynamics, gain: float | None = None,
-                 prior_weight: float = 0.003, frames_per_fit: int = 2, twin_frames: int = 4,
+                 prior_weight: float | None = None, frames_per_fit: int = 2, twin_frames: int = 4,
                  iterations: int | None = None, probe_steps: int = 6, probe_std: float = 0.1,
                  dither: float | None = None, seed: int = 0,
                  forecast_wind: tuple[float, float] | None = None, chord: bool | None = None,
@@ -349,6 +357,9 @@ class TrackedStateFeedback:
                           "diversity": DIVERSITY[model.coronagraph]["passes"]}.get(
                               estimator, defaults["iterations"])
         chord = defaults["chord"] if chord is None else chord
+        if prior_weight is None:
+            prior_weight = (DIVERSITY[model.coronagraph]["prior_weight"] if estimator == "diversity"
+                            else PRIOR_WEIGHT)
         if not 0 < gain <= 1:
             raise ValueError(f"gain must be in (0, 1], got {gain}")
         if not prior_weight > 0:
