@@ -115,9 +115,10 @@ the exact Jacobian at every iteration; ``"linearised"`` (:class:`~.tracking.Line
 candidates in one batch, with the focal field's derivative fixed at the unaberrated pupil and one
 curvature per frame. Either way every sign candidate is fitted and the one whose images fit the
 last frames best is kept. ``"diversity"`` (:class:`~.tracking.DiversityFit`, beyond the paper):
-one linear solve on the differences of consecutive frames (``DIVERSITY`` per focal plane), with
-no sign candidates: the DM's known change between the frames sets the sign, and the first fit
-after the probes is the same solve from a zero prior. :func:`default_estimator` says where each
+one linear solve on the differences of consecutive frames (``DIVERSITY`` per focal plane); behind
+the coronagraphs with no sign candidates, the DM's known change between the frames setting the
+sign (on standard imaging the twin candidate is kept); the first fit after the probes is the same
+solve from a zero prior. :func:`default_estimator` says where each
 is used."""
 
 DIVERSITY = {
@@ -200,7 +201,7 @@ r0 = 20 m the error of the even modes of radial orders 6 and 8 grew largest (see
 true residual)."""
 
 __all__ = ["ACQUIRE_STEPS", "ACQUISITIONS", "DEFAULTS", "DIVERSITY", "ESTIMATORS",
-           "STATIC_DIVERSITY_DITHER", "FORECAST_DEFAULTS",
+           "FORECAST_DEFAULTS", "PRIOR_WEIGHT", "STATIC_DIVERSITY_DITHER",
            "HIGH_EVEN_ORDER", "STAGES", "TrackedStateFeedback", "acquired_from_calibration",
            "calibration_model", "default_estimator", "focal_plane", "forecast_from_calibration",
            "from_calibration", "refined_from_calibration", "with_env"]
