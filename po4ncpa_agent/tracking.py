@@ -225,13 +225,11 @@ class DiversityFit(FocalDerivative):
 
     @torch.no_grad()
     def fit(self, frames: torch.Tensor, offsets: torch.Tensor, priors: torch.Tensor,
-            prior_weight: float, starts: torch.Tensor | None = None,
-            passes: int | None = None) -> torch.Tensor:
+            prior_weight: float) -> torch.Tensor:
         """States (B, P) of the newest of ``frames`` (J >= 2, m, m), one per prior of ``priors``
-        (B, P), frame j being the image of ``z + offsets[j]`` (``offsets`` (J, P)), each pulled
-        towards its prior by ``prior_weight * c * |z - prior|^2`` (c the mean curvature of its
-        first solve). The solves start from ``starts`` (B, P; default the priors); ``passes``
-        overrides the fit's own."""
+        (B, P; the sign candidates, each solved on its own), frame j being the image of
+        ``z + offsets[j]`` (``offsets`` (J, P)), each started at its prior and pulled towards it
+        by ``prior_weight * c * |z - prior|^2`` (c the mean curvature of its first solve)."""
         if len(frames) < 2:
             raise ValueError(f"a diversity fit needs at least two frames, got {len(frames)}")
         model = self.model
@@ -243,8 +241,8 @@ class DiversityFit(FocalDerivative):
         weight = (positive[1:] + positive[:-1] + 2 * model.floor).rsqrt()
         newest = (positive[-1] + model.floor).rsqrt() * self.absolute_weight ** 0.5
         eye = torch.eye(priors.shape[1], dtype=priors.dtype)
-        z, pull = (priors if starts is None else starts).clone(), None
-        for _ in range(self.passes if passes is None else passes):
+        z, pull = priors.clone(), None
+        for _ in range(self.passes):
             focal, image = self.fields(z[:, None] + offsets)  # (B, J, C*m*m), (B, J, m*m)
             focal = focal.unflatten(-1, shape)
             jac = [self.jacobian(focal[:, 1:] - focal[:, :-1], weight).flatten(1, 2)]
