@@ -22,7 +22,7 @@ With ``--controllers``, one table of the tracked-state controllers instead (each
 policy of the manifest, ``benchmarks/data/models.toml``, and the state feedback with the
 frozen-flow forecast on each dynamic env):
 the per-frame compute of ``predict`` (median and p99 over ``--steps`` frames after the first 20,
-one env, seed ``--seed``) and each stage's share of it (``TrackedStateFeedback.stage_seconds``:
+one env, seed ``--seed``) and each stage's share of it (``TrackedController.stage_seconds``:
 the tracked fit, the sign candidates' comparison, the forecast, the control law; "other" is the
 rest: the first fit after the probes, the probes and the bookkeeping). ``--compare-estimators``
 adds, for each controller on the linearised fit, a row with the exact Gauss-Newton fit it
@@ -163,29 +163,32 @@ def main(argv: list[str] | None = None) -> int:
 
 
 def _controllers() -> list[tuple[str, str, dict, object]]:
-    """(label, env id, env kwargs, factory of the controller given the env) of every latent-state
-    policy of the manifest (``benchmarks/data/models.toml``; labelled by file stem, on the env
-    its entry names) and of the state feedback with the forecast on each dynamic env."""
+    """(label, env id, env kwargs, factory of the controller given the env and estimator options)
+    of every tracked controller of the manifest (``benchmarks/data/models.toml``; labelled by file
+    stem, on the env its entry names) and of ``optics-feedback`` on each dynamic env."""
+    import dataclasses
     from pathlib import Path
 
     from benchmarks.manifest import load_manifest
-    from po4ncpa_agent.feedback import forecast_from_calibration
-    from po4ncpa_agent.latent_policy import LatentPolicyAgent
+    from po4ncpa_agent.controller import TrackedController, optics_feedback, read_checkpoint
+    from po4ncpa_agent.tracked_config import TrackedConfig
 
     out = []
     for env_id in ("NCPA-DynamicSI-v0", "NCPA-DynamicPC-v0", "NCPA-DynamicVVC-v0"):
-        out.append(("optics-feedback-forecast", env_id, {},
-                    lambda env, **kw: forecast_from_calibration(env, **kw)))
-    for model in load_manifest().find(kind="po4ncpa-latent"):
-        agent = LatentPolicyAgent.load(model.path)
+        out.append(("optics-feedback", env_id, {}, lambda env, **kw: optics_feedback(env, **kw)))
+    for model in load_manifest().find(kind="po4ncpa-tracked"):
+        data = read_checkpoint(model.path)
 
-        def factory(env, agent=agent, **kw):
-            from po4ncpa_agent.latent_policy import LatentPolicyController
-
-            return LatentPolicyController(agent.model, agent.actor,
-                                          **{**agent.controller_kwargs, **kw})
+        def factory(env, data=data, **kw):
+            controller = TrackedController.from_checkpoint(data)
+            if not kw:
+                return controller
+            config = TrackedConfig.from_dict(data["config"])  # a variant of its estimator
+            estimator = dataclasses.replace(config.estimator, iterations=None, prior_weight=None, **kw)
+            return TrackedController(controller.model, dataclasses.replace(config, estimator=estimator),
+                                     controller.actor, controller.calibration)
         kwargs = {k: v for k, v in model.env_kwargs.items() if k != "max_episode_steps"}
-        out.append((Path(model.file).stem, agent.env_id, kwargs, factory))
+        out.append((Path(model.file).stem, model.env_id, kwargs, factory))
     return out
 
 
@@ -195,7 +198,7 @@ def _time_controller(controller, env, steps: int, seed: int) -> tuple[np.ndarray
     times = []
     for t in range(steps):
         if t == 20:
-            controller.stage_seconds = dict.fromkeys(controller.stage_seconds, 0.0)
+            controller.reset_timings()
         t0 = time.perf_counter()
         action, _ = controller.predict(obs)
         times.append(time.perf_counter() - t0)
@@ -211,7 +214,7 @@ def controller_table(steps: int, seed: int, compare: bool, match: str = "") -> i
     import gymnasium as gym
     import ncpa_gym  # noqa: F401
 
-    from po4ncpa_agent.feedback import STAGES
+    from po4ncpa_agent.controller import STAGES
 
     print(f"Tracked-state controllers: predict per frame on {platform.processor() or platform.machine()},"
           f" torch {torch.__version__}, {torch.get_num_threads()} thread(s); {steps - 20} frames "
@@ -227,11 +230,11 @@ def controller_table(steps: int, seed: int, compare: bool, match: str = "") -> i
         env = gym.make(env_id, **env_kwargs,
                        **({"max_episode_steps": steps} if "Dynamic" in env_id else {}))
         own = factory(env)
-        variants = [own.estimator] + (["gauss-newton"] if compare and own.estimator != "gauss-newton"
-                                      else [])
+        fit = own.config.estimator.fit
+        variants = [fit] + (["gauss-newton"] if compare and fit != "gauss-newton" else [])
         first = None
         for estimator in variants:
-            controller = own if estimator == own.estimator else factory(env, estimator=estimator)
+            controller = own if estimator == fit else factory(env, fit=estimator)
             times, stages = _time_controller(controller, env, steps, seed)
             total, median = times.sum(), 1e3 * float(np.median(times))
             first = median if first is None else first

@@ -27,7 +27,7 @@ REFERENCE_SPECS = tuple(REFERENCES)
 #: the agent specs listed in the ``--agents`` help of compare / paper
 #: the classical (non-oracle) controller of each focal-plane type, in the default agent lists
 CLASSICAL_BY_FOCAL = {"SI": "fast-and-furious", "PC": "efc", "VVC": "efc"}
-AGENT_SPECS_HELP = ", ".join(REFERENCE_SPECS) + ", fast-and-furious, efc, optics-feedback, optics-feedback-refined, optics-feedback-forecast, optics-feedback-acquired, po4ncpa:PATH, po4ncpa-feedback:PATH, po4ncpa-latent:PATH, ppo:PATH, sac:PATH, td3:PATH, a2c:PATH, ddpg:PATH"
+AGENT_SPECS_HELP = ", ".join(REFERENCE_SPECS) + ", fast-and-furious, efc, optics-feedback, optics-feedback-refined, optics-feedback-acquired, po4ncpa:PATH, po4ncpa-tracked:PATH, ppo:PATH, sac:PATH, td3:PATH, a2c:PATH, ddpg:PATH"
 
 
 def shipped_models(env_id: str) -> list:
@@ -82,7 +82,7 @@ def default_agents(env_id: str, po4ncpa: Optional[str] = None, shipped: bool = T
     """The references, the classical controller of the env's focal plane (``fast-and-furious`` on
     SI, ``efc`` on PC and VVC), then, with ``shipped``, the controllers the manifest ships for
     ``env_id`` (the paper's agent, ``po4ncpa:PATH``, and the best PO4NCPA controller, beyond the
-    paper where it is ``po4ncpa-latent:PATH``). ``po4ncpa`` (a checkpoint) takes the place of the
+    paper where it is ``po4ncpa-tracked:PATH``). ``po4ncpa`` (a checkpoint) takes the place of the
     paper's agent, with or without ``shipped``; an experiment that changes the env's physics,
     such as the r0 sweep's kept tip/tilt, passes ``shipped=False``, as these were trained on
     the defaults."""

@@ -10,7 +10,7 @@ their default PO4NCPA agents from it, ``ncpa-bench models`` lists it.
     manifest = load_manifest()
     best = manifest.find(experiment="dynamic-si", role="best")[0]
     best.verify()                                   # sha256 of the file
-    best.spec                                       # 'po4ncpa-latent:benchmarks/data/....pt'
+    best.spec                                       # 'po4ncpa-tracked:benchmarks/data/....pt'
 
 A malformed manifest (a missing or unknown key, an unknown kind / role / experiment, a file that
 is not there, an experiment without its two roles) raises :class:`ManifestError` with one line.
@@ -39,7 +39,7 @@ DATA_DIR = Path(__file__).resolve().parent / "data"
 MANIFEST_PATH = DATA_DIR / "models.toml"
 SCHEMA = 1
 #: agent-spec prefixes of the shipped checkpoints
-KINDS = ("po4ncpa", "po4ncpa-latent")
+KINDS = ("po4ncpa", "po4ncpa-tracked")
 ROLES = ("paper", "best")
 #: the experiments of ``ncpa-bench paper``
 EXPERIMENTS = tuple(PAPER_EXPERIMENTS)

@@ -25,14 +25,13 @@ __all__ = ["REFERENCES", "CLASSICAL", "AGENT_LOADERS", "register_agent_loader", 
 CLASSICAL: dict[str, str] = {
     "fast-and-furious": "baselines.fast_and_furious:FastAndFurious",
     "efc": "baselines.efc:EFC",
-    # beyond the paper: the optics model of the env's calibration with state feedback (SI, PC, VVC)
-    "optics-feedback": "po4ncpa_agent.feedback:from_calibration",
-    # beyond the paper: the same, with the frozen-flow forecast at the env's configured wind
-    "optics-feedback-forecast": "po4ncpa_agent.feedback:forecast_from_calibration",
-    # beyond the paper: optics-feedback whose model refines its command maps online on its frames
-    "optics-feedback-refined": "po4ncpa_agent.feedback:refined_from_calibration",
-    # ... and with the Fast & Furious acquisition (large aberrations on SI)
-    "optics-feedback-acquired": "po4ncpa_agent.feedback:acquired_from_calibration",
+    # beyond the paper: the tracked-state controller (po4ncpa_agent.controller.TrackedController),
+    # the integrator on the optics model of the env's calibration, the env's defaults
+    "optics-feedback": "po4ncpa_agent.controller:optics_feedback",
+    # ... whose model refines the DM's coupling online on its frames (bench errors)
+    "optics-feedback-refined": "po4ncpa_agent.controller:optics_feedback_refined",
+    # ... with the Fast & Furious acquisition (large aberrations on SI)
+    "optics-feedback-acquired": "po4ncpa_agent.controller:optics_feedback_acquired",
 }
 
 
@@ -66,10 +65,9 @@ AGENT_LOADERS: dict[str, Callable[[str, Any], Any]] = {
     "a2c": _sb3_loader("A2C"),
     "ddpg": _sb3_loader("DDPG"),
     "po4ncpa": _lazy_loader("po4ncpa_agent", "PO4NCPA"),
-    # beyond the paper: the checkpoint's optics model with state feedback in place of its policy
-    "po4ncpa-feedback": _lazy_loader("po4ncpa_agent.feedback", "TrackedStateFeedback"),
-    # beyond the paper: a PO4NCPA policy on the optics model's tracked state (po4ncpa train-latent)
-    "po4ncpa-latent": _lazy_loader("po4ncpa_agent.latent_policy", "LatentPolicyAgent"),
+    # beyond the paper: a saved tracked-state controller, the PO4NCPA policy on the optics model's
+    # tracked state (po4ncpa train-latent) or the integrator (po4ncpa train-latent --law integrator)
+    "po4ncpa-tracked": _lazy_loader("po4ncpa_agent.controller", "TrackedController"),
 }
 
 
@@ -94,7 +92,7 @@ def make_agent(spec: str, env: Any = None, **kwargs: Any) -> Any:
     ``"efc"`` (PC, VVC envs) (classical controllers, bound to ``env`` the same way; they raise a
     ``ValueError`` on an env they do not apply to), or ``"ALGO:PATH"`` with ALGO one of
     :data:`AGENT_LOADERS` (``ppo``, ``sac``, ``td3``, ``a2c``, ``ddpg``, ``po4ncpa``,
-    ``po4ncpa-feedback``, ``po4ncpa-latent``; ``_`` reads as ``-``) to load saved parameters.
+    ``po4ncpa-tracked``; ``_`` reads as ``-``) to load saved parameters.
 
     Raises:
         ValueError: unknown name, or a reference given a path / a learned agent given none.

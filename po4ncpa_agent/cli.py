@@ -26,8 +26,16 @@ import time
 from pathlib import Path
 from typing import Any, Sequence
 
-from .config import (ACQUISITIONS, DITHER_PATTERNS, IMITATION_FIELD_DOCS, LATENT_FIELD_DOCS, PRESETS,
-                     RELOCK_FROM, TWIN_OF, ImitationConfig, LatentPolicyConfig, PO4NCPAConfig)
+from .config import (IMITATION_FIELD_DOCS, LATENT_FIELD_DOCS, PRESETS, ImitationConfig, LatentPolicyConfig,
+                     PO4NCPAConfig, _parse_field_docs)
+from .tracked_config import (ACQUISITIONS, ESTIMATORS, RELOCK_FROM, TWIN_OF, ControlConfig, EstimatorConfig,
+                             SupervisorConfig, TrackedConfig)
+
+#: the TrackedConfig fields the CLI sets (``--NAME``), with their choices; the others (the wind,
+#: the refinement) are not CLI options
+_TRACKED_CHOICES = {"fit": ESTIMATORS, "twin_of": TWIN_OF, "acquisition": ACQUISITIONS,
+                    "relock_from": RELOCK_FROM}
+_TRACKED_SKIPPED = ("wind", "refinement")
 
 
 def _bool(text: str) -> bool:
@@ -163,50 +171,39 @@ def build_parser() -> argparse.ArgumentParser:
                     help="kept for old command lines: ncpa-bench compare evaluates on the CPU")
     ev.add_argument("--json", action="store_true", help=argparse.SUPPRESS)
 
-    lt = sub.add_parser("train-latent", help="train the latent-state policy (beyond the paper)",
+    lt = sub.add_parser("train-latent", help="train the latent-state policy of a tracked controller, "
+                                             "or save its integrator (beyond the paper)",
                         description="Train a PO4NCPA policy on the optics model's tracked state "
-                                    "(po4ncpa_agent.latent_policy, beyond the paper).")
+                                    "(po4ncpa_agent.latent_policy, beyond the paper), or with --law "
+                                    "integrator save the integrator's controller untrained. The "
+                                    "controller's options (estimator, control law, supervisor) are "
+                                    "po4ncpa_agent.tracked_config's fields; unset, they take the "
+                                    "defaults of the env's focal plane.")
     lt.add_argument("--env", required=True, help="env id: an SI, PC or VVC env")
     lt.add_argument("--env-kwargs", type=_env_kwargs, default=None,
                     help='JSON keywords for gymnasium.make')
     lt.add_argument("--model", default="calibration", metavar="calibration|PATH",
                     help="the optics model: the env's calibration (default) or a PO4NCPA "
                          "checkpoint's")
-    lt.add_argument("--extra-modes", type=int, default=None, metavar="N",
-                    help="with --model calibration: the model's Zernike modes beyond the DM's "
-                         "(default: po4ncpa_agent.feedback.DEFAULTS of the env's focal plane, "
-                         "FORECAST_DEFAULTS with --forecast)")
-    lt.add_argument("--forecast", action="store_true",
-                    help="track and correct with the frozen-flow forecast at the env's "
-                         "configured wind (po4ncpa_agent.frozen_flow; beyond the paper)")
-    lt.add_argument("--acquisition", choices=ACQUISITIONS, default=None,
-                    help="hand the start of each episode and a lost lock to this classical "
-                         "controller (SI; large aberrations; beyond the paper)")
-    lt.add_argument("--relock-from", choices=RELOCK_FROM, default="dm",
-                    help="with --acquisition: take a lost lock back from the DM the tracker "
-                         "left (dm, the first design) or from a flattened DM (flat)")
-    lt.add_argument("--relock", type=float, default=2.0, metavar="RATIO",
-                    help="with --acquisition: the lock counts as lost when the frames' sum(o^2) "
-                         "exceeds RATIO times the acquisition's")
-    lt.add_argument("--high-even-gain", type=float, default=1.0, metavar="GAIN",
-                    help="a modal gain in [0, 1] on the command of the even modes of radial "
-                         "order >= 6 (1: none, the first design; beyond the paper)")
-    lt.add_argument("--twin-of", choices=TWIN_OF, default=None,
-                    help="what the twin check negates: the prior (the first design, the default "
-                         "but where FORECAST_DEFAULTS say otherwise) or the last state, then "
-                         "moved by the DM's known change (beyond the paper)")
-    lt.add_argument("--dither", type=float, default=None, metavar="D",
-                    help="the known dither, in action units (default: "
-                         "po4ncpa_agent.feedback.DEFAULTS of the model's focal plane, "
-                         "FORECAST_DEFAULTS with --forecast and the calibration model)")
-    lt.add_argument("--dither-pattern", choices=DITHER_PATTERNS, default="alternating",
-                    help="the known dither's signs: all modes -dither then +dither in turn (the "
-                         "first design) or a seeded random sign per mode and frame (beyond the "
-                         "paper)")
-    lt.add_argument("--relock-twin", action="store_true",
-                    help="with --acquisition: a lost lock first flips the tracked state to its "
-                         "twin and tracks on; a second one within 20 frames relocks (beyond the "
-                         "paper)")
+    lt.add_argument("--law", choices=("policy", "integrator"), default="policy",
+                    help="the control law: the latent-state policy, trained (default), or the "
+                         "integrator (saved at once, nothing trained)")
+    for part, cls in (("estimator", EstimatorConfig), ("control", ControlConfig),
+                      ("supervisor", SupervisorConfig)):
+        docs = _parse_field_docs(cls)
+        group = lt.add_argument_group(f"{part} (TrackedConfig.{part}, {cls.__name__})")
+        for f in dataclasses.fields(cls):
+            if f.name in _TRACKED_SKIPPED:
+                continue
+            flag, kind = "--" + f.name.replace("_", "-"), f.type.split(" |")[0]
+            if kind == "bool":
+                group.add_argument(flag, action=argparse.BooleanOptionalAction, default=None,
+                                   dest=f"tracked_{f.name}", help=docs.get(f.name))
+            else:
+                group.add_argument(flag, type={"int": int, "float": float, "str": str}[kind], default=None,
+                                   choices=_TRACKED_CHOICES.get(f.name), dest=f"tracked_{f.name}",
+                                   metavar=None if f.name in _TRACKED_CHOICES else f.name.upper(),
+                                   help=docs.get(f.name))
     lt.add_argument("--episodes", type=int, default=1_000_000, help="training episodes")
     lt.add_argument("--time-limit", type=float, default=None, metavar="MINUTES",
                     help="stop after this much training time (schedule and lr decay follow it)")
@@ -216,11 +213,12 @@ def build_parser() -> argparse.ArgumentParser:
     lt.add_argument("--logdir", help="TensorBoard log directory")
     lt.add_argument("--threads", type=int, default=None, help="torch threads")
     lt.add_argument("--no-progress", action="store_true", help="no progress bar")
+    training = lt.add_argument_group("training (LatentPolicyConfig)")
     for f in dataclasses.fields(LatentPolicyConfig):  # its scalar options, annotations as text
         typ = {"int": int, "float": float, "str": str}.get(f.type)
         if typ is not None:
-            lt.add_argument("--" + f.name.replace("_", "-"), type=typ, default=None,
-                            dest=f"latent_{f.name}", help=LATENT_FIELD_DOCS.get(f.name))
+            training.add_argument("--" + f.name.replace("_", "-"), type=typ, default=None,
+                                  dest=f"latent_{f.name}", help=LATENT_FIELD_DOCS.get(f.name))
 
     im = sub.add_parser("imitate", help="train the paper's image policy by imitation (DAgger) of "
                                         "a simulation teacher (beyond the paper)",
@@ -251,13 +249,14 @@ def build_parser() -> argparse.ArgumentParser:
     info = sub.add_parser("info", help="print a checkpoint's config and counters")
     info.add_argument("--checkpoint", required=True)
 
-    cv = sub.add_parser("convert", help="rewrite a latent-policy checkpoint of the old format "
-                                        "(po4ncpa-latent-1) in the present schema")
-    cv.add_argument("old", help="the old checkpoint (read with full unpickling: only files you trust)")
+    cv = sub.add_parser("convert", help="rewrite a latent-policy checkpoint of an earlier format "
+                                        "(po4ncpa-latent-1, po4ncpa-latent 2) as a tracked-controller one")
+    cv.add_argument("old", help="the old checkpoint (the first format is read with full unpickling: "
+                                "only files you trust)")
     cv.add_argument("new", help="where to write the converted checkpoint")
-    cv.add_argument("--env-kwargs", type=_env_kwargs, required=True,
-                    help="JSON object: the kwargs of the env it was trained on, which the old format "
-                         "did not record ('{}' for the registered defaults)")
+    cv.add_argument("--env-kwargs", type=_env_kwargs, default=None,
+                    help="first format only: JSON object, the kwargs of the env it was trained on, "
+                         "which that format did not record ('{}' for the registered defaults)")
 
     pl = sub.add_parser("plot", help="learning curve (PNG) from a checkpoint's training history")
     pl.add_argument("--checkpoint", required=True)
@@ -425,61 +424,40 @@ def cmd_train_latent(args: argparse.Namespace) -> int:
     import ncpa_gym  # noqa: F401  (registers the NCPA envs)
     import torch
 
-    from .feedback import FORECAST_DEFAULTS, calibration_model, focal_plane
+    from .controller import TrackedController
     from .latent_policy import LatentPolicyAgent
 
     changes = {k[len("latent_"):]: v for k, v in vars(args).items()
                if k.startswith("latent_") and v is not None}
+    options = {k[len("tracked_"):]: v for k, v in vars(args).items()
+               if k.startswith("tracked_") and v is not None}
     if args.time_limit is not None and not args.time_limit > 0:
         raise SystemExit("po4ncpa train-latent: --time-limit must be > 0 minutes")
     if args.episodes < 1 or args.checkpoint_every < 1:
         raise SystemExit("po4ncpa train-latent: --episodes and --checkpoint-every must be >= 1")
+    if args.law == "integrator" and changes:
+        raise SystemExit(f"po4ncpa train-latent: --law integrator trains nothing: "
+                         f"{', '.join('--' + k.replace('_', '-') for k in changes)} do not apply")
     try:
         cfg = LatentPolicyConfig(**changes)
+        tracked = TrackedConfig.from_options(**options)
         env = gym.make(args.env, **(args.env_kwargs or {}))
     except (TypeError, ValueError, gym.error.Error) as exc:
         raise SystemExit(f"po4ncpa train-latent: {exc}")
     if args.threads is not None:
         torch.set_num_threads(args.threads)
-    # the calibration model with --forecast: the forecast's defaults where they differ (saved
-    # with the model and the controller, so a checkpoint keeps what it was trained with)
-    forecast_defaults = (FORECAST_DEFAULTS.get(focal_plane(env), {})
-                         if args.forecast and args.model == "calibration" else {})
-    extra_modes = forecast_defaults.get("extra_modes") if args.extra_modes is None else args.extra_modes
-    dither = forecast_defaults.get("dither") if args.dither is None else args.dither
     model = None
-    if extra_modes is not None:
-        if args.model != "calibration":
-            raise SystemExit("po4ncpa train-latent: --extra-modes is for --model calibration (a "
-                             "checkpoint's model keeps the extra modes it was trained with)")
-        if extra_modes < 0:
-            raise SystemExit(f"po4ncpa train-latent: --extra-modes must be >= 0, got {extra_modes}")
-        model = calibration_model(env, extra_modes)
-    elif args.model != "calibration":
+    if args.model != "calibration":
         if not Path(args.model).is_file():
             raise SystemExit(f"po4ncpa train-latent: --model {args.model}: no such file")
         from .agent import PO4NCPA
         model = PO4NCPA.load(args.model, verbose=0).dynamics
-    controller_kwargs = {} if args.high_even_gain == 1.0 else {"high_even_gain": args.high_even_gain}
-    twin_of = forecast_defaults.get("twin_of", "prior") if args.twin_of is None else args.twin_of
-    if twin_of != "prior":
-        controller_kwargs["twin_of"] = twin_of
-    if dither is not None:
-        controller_kwargs["dither"] = dither
-    if args.dither_pattern != "alternating":
-        controller_kwargs["dither_pattern"] = args.dither_pattern
-    if args.relock_twin:  # without --acquisition the controller refuses it (a ValueError below)
-        controller_kwargs["relock_twin"] = True
-    if args.forecast:
-        from .frozen_flow import env_wind
-        controller_kwargs["forecast_wind"] = env_wind(env)
-    if args.acquisition:
-        from .feedback import ACQUIRE_STEPS
-        controller_kwargs.update(acquisition=args.acquisition, probe_steps=ACQUIRE_STEPS,
-                                 relock_from=args.relock_from, relock=args.relock)
     try:
-        agent = LatentPolicyAgent(env, cfg, model=model, controller_kwargs=controller_kwargs,
-                                  tensorboard_log=args.logdir)
+        if args.law == "integrator":
+            TrackedController.from_env(env, tracked, model=model).save(args.checkpoint)
+            print(f"saved the integrator's controller: {args.checkpoint}")
+            return 0
+        agent = LatentPolicyAgent(env, cfg, model=model, tracked=tracked, tensorboard_log=args.logdir)
     except ValueError as exc:
         raise SystemExit(f"po4ncpa train-latent: {exc}")
     t0 = time.perf_counter()
@@ -580,14 +558,14 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
 
 
 def cmd_convert(args: argparse.Namespace) -> int:
-    from .latent_policy import convert_legacy_checkpoint
+    from .checkpoint_conversion import convert_checkpoint
 
     if not Path(args.old).is_file():
         raise SystemExit(f"po4ncpa convert: {args.old}: no such file")
     if Path(args.new).resolve() == Path(args.old).resolve():
         raise SystemExit("po4ncpa convert: NEW must differ from OLD (the old file is kept)")
     try:
-        out = convert_legacy_checkpoint(args.old, args.new, args.env_kwargs)
+        out = convert_checkpoint(args.old, args.new, args.env_kwargs)
     except ValueError as exc:
         raise SystemExit(f"po4ncpa convert: {exc}")
     print(f"wrote {out}")
@@ -595,7 +573,7 @@ def cmd_convert(args: argparse.Namespace) -> int:
 
 
 def cmd_info(args: argparse.Namespace) -> int:
-    from .latent_policy import load_plain
+    from .controller import load_plain
 
     if not Path(args.checkpoint).is_file():
         raise SystemExit(f"po4ncpa info: --checkpoint {args.checkpoint}: no such file")
@@ -634,7 +612,8 @@ def cmd_plot(args: argparse.Namespace) -> int:
                 out[name] = float(value)
             except ValueError:
                 raise SystemExit(f"po4ncpa plot: expected {flag}, got {item!r}")
-    from .latent_policy import LatentPolicyAgent, LegacyCheckpointError
+    from .controller import LegacyCheckpointError
+    from .latent_policy import LatentPolicyAgent
 
     try:  # either kind of checkpoint: the two histories share their keys
         agent = LatentPolicyAgent.load(args.checkpoint)

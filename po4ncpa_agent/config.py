@@ -518,19 +518,3 @@ LATENT_FIELD_DOCS = _parse_field_docs(LatentPolicyConfig)
 IMITATION_FIELD_DOCS = _parse_field_docs(ImitationConfig)
 """Field name -> docstring of :class:`LatentPolicyConfig` (the ``po4ncpa train-latent`` help)."""
 
-
-ACQUISITIONS = ("fast-and-furious",)
-"""Controllers that :class:`~po4ncpa_agent.feedback.TrackedStateFeedback` can hand an episode's
-start (and a lost lock) to (its ``acquisition``; kept here, free of torch, for the CLI)."""
-
-RELOCK_FROM = ("dm", "flat")
-"""What the acquisition takes a lost lock back from (``TrackedStateFeedback``'s ``relock_from``):
-the DM the tracker left, or a flattened DM."""
-
-TWIN_OF = ("prior", "state")
-"""What the twin check negates (``TrackedStateFeedback``'s ``twin_of``): the prior (the last
-state moved by the DM's change, the first design) or the last state, then moved by that change."""
-
-DITHER_PATTERNS = ("alternating", "random")
-"""The signs of the known dither (``TrackedStateFeedback``'s ``dither_pattern``): one pattern, all
-modes ``+dither`` then all ``-dither`` (the first design), or a fresh seeded sign per mode and frame."""

@@ -1,32 +1,25 @@
-"""Beyond the paper: a PO4NCPA policy that acts on the optics model's tracked state.
+"""Beyond the paper: train the PO4NCPA policy on the optics model's tracked state.
 
 The paper's policy maps images ``(o_t, o_{t-1}, a_{t-1})`` to a command, and so must solve the
 phase retrieval (the even modes' sign included) inside a CNN. Here the optics model does that
-part, as the state feedback of :mod:`.feedback` does (tracked state, twin check, known dither),
-and the policy is a small network on its latent state, the design of latent-state actors in
-model-based RL (PlaNet, Dreamer). What stays the paper's: the policy is trained only by
-back-propagating the env's differentiable reward through imagined roll-outs of the model
-(random horizon H in [2, 7], minibatches of stored states, Adam), on the states its own live
-episodes visit (Algorithm 1's loop, with the dynamic envs' continuing schedule).
+part (a :class:`~.controller.TrackedController`'s estimator: tracked state, twin check, known
+dither), and the policy is a small network on its latent state (:class:`~.control_law.LatentActor`),
+the design of latent-state actors in model-based RL (PlaNet, Dreamer). What stays the paper's: the
+policy is trained only by back-propagating the env's differentiable reward through imagined
+roll-outs of the model (random horizon H in [2, 7], minibatches of stored states, Adam), on the
+states its own live episodes visit (Algorithm 1's loop, with the dynamic envs' continuing schedule).
 
-The model is the optics model (:class:`OpticsDynamics`) of the env's calibration (or of a PO4NCPA
-checkpoint); it is not refined here. An untrained policy commands nothing (open loop plus the
-known probes and dither); what it learns is measured against the integrator on the same tracked
-state (``docs/reproduction.md``).
+The model is the optics model (:class:`OpticsDynamics`) of the env's calibration (or a given
+one); it is not refined here. An untrained policy commands nothing (open loop plus the known
+probes and dither); what it learns is measured against the integrator on the same tracked state
+(``docs/reproduction.md``).
 
     agent = LatentPolicyAgent(gym.make("NCPA-DynamicSI-v0"))
     agent.learn(total_episodes=200, time_limit=3600)
-    agent.save("latent.pt")
-    agent = LatentPolicyAgent.load("latent.pt")     # no env needed
-    action, _ = agent.predict(obs)                  # SB3 signature, one env
-
-Checkpoints (schema ``FORMAT`` / ``VERSION`` 2) hold the resolved :class:`LatentPolicyConfig`, the
-controller's options (an acquisition's calibration as tensors), the env id and kwargs, the model
-and the actor: plain data and tensors, so they load with ``torch.load(weights_only=True)``. A
-checkpoint of the earlier format (``LEGACY_FORMAT``) is refused with a
-:class:`LegacyCheckpointError` that names the one-off conversion, ``po4ncpa convert OLD NEW
---env-kwargs JSON`` (:func:`convert_legacy_checkpoint`; the old format did not record the env's
-kwargs, so the conversion is told them).
+    agent.save("latent.pt")                          # a TrackedController checkpoint
+    controller = TrackedController.load("latent.pt")  # no env needed
+    action, _ = controller.predict(obs)               # SB3 signature, one env
+    agent = LatentPolicyAgent.load("latent.pt", env)  # to train further
 """
 
 from __future__ import annotations
@@ -41,46 +34,12 @@ import torch
 from torch import nn
 
 from .config import LatentPolicyConfig
-from .feedback import TrackedStateFeedback, calibration_model, with_env
+from .control_law import LatentActor
+from .controller import TrackedController, config_for_env, calibration_model, read_checkpoint
 from .optics_model import OpticsDynamics
+from .tracked_config import TrackedConfig
 
-__all__ = ["LatentActor", "LatentPolicyConfig", "LatentPolicyController", "LatentPolicyAgent",
-           "LegacyCheckpointError", "convert_legacy_checkpoint", "imagined_return"]
-
-#: the checkpoint schema of :meth:`LatentPolicyAgent.save`: ``format`` and ``version`` keys
-FORMAT = "po4ncpa-latent"
-VERSION = 2
-#: the format before version 2 (no version, no env kwargs, an acquisition's calibration pickled
-#: as numpy arrays): refused by :meth:`LatentPolicyAgent.load`, converted by
-#: :func:`convert_legacy_checkpoint` (``po4ncpa convert OLD NEW --env-kwargs JSON``)
-LEGACY_FORMAT = "po4ncpa-latent-1"
-
-
-class LatentActor(nn.Module):
-    """Command ``a = W s + MLP(s)`` of a latent state ``s = (z, d)``: the model's modal state z
-    (DM modes, then the extra ones; with ``inputs="dm"`` the DM modes only) and the DM position d
-    (action units). Both output layers start at zero, so an untrained actor commands nothing."""
-
-    INPUTS = ("all", "dm")
-
-    def __init__(self, n_modal: int, n_commands: int, hidden: int = 256, inputs: str = "all"):
-        super().__init__()
-        if hidden < 1:
-            raise ValueError("hidden must be >= 1")
-        if inputs not in self.INPUTS:
-            raise ValueError(f"inputs must be one of {self.INPUTS}, got {inputs!r}")
-        self.n_modal, self.n_commands, self.hidden = int(n_modal), int(n_commands), int(hidden)
-        self.inputs = inputs
-        n_in = (self.n_modal if inputs == "all" else self.n_commands) + self.n_commands
-        self.linear = nn.Linear(n_in, n_commands)
-        self.mlp = nn.Sequential(nn.Linear(n_in, hidden), nn.Tanh(), nn.Linear(hidden, n_commands))
-        for layer in (self.linear, self.mlp[-1]):
-            nn.init.zeros_(layer.weight)
-            nn.init.zeros_(layer.bias)
-
-    def forward(self, z: torch.Tensor, position: torch.Tensor) -> torch.Tensor:
-        s = torch.cat([z if self.inputs == "all" else z[..., : self.n_commands], position], dim=-1)
-        return self.linear(s) + self.mlp(s)
+__all__ = ["LatentPolicyAgent", "LatentPolicyConfig", "imagined_return"]
 
 
 def imagined_return(model: OpticsDynamics, actor: LatentActor, z: torch.Tensor,
@@ -98,71 +57,55 @@ def imagined_return(model: OpticsDynamics, actor: LatentActor, z: torch.Tensor,
     return total
 
 
-class LatentPolicyController(TrackedStateFeedback):
-    """:class:`TrackedStateFeedback` with the actor's command in place of the integrator's (the
-    same tracking, probes, twin check and known dither)."""
-
-    name = "po4ncpa-latent"
-
-    def __init__(self, model: OpticsDynamics, actor: LatentActor, **kwargs: Any):
-        super().__init__(model, **kwargs)
-        if actor.n_modal != model.n_modal or actor.n_commands != model.n_commands:
-            raise ValueError(f"the actor takes {actor.n_modal} modal + {actor.n_commands} DM inputs, "
-                             f"the model has {model.n_modal} + {model.n_commands}")
-        self.actor = actor
-
-    def _command(self, state: torch.Tensor, position: torch.Tensor) -> torch.Tensor:
-        return self.actor(state, position)
-
-
 class LatentPolicyAgent:
-    """Train and run the latent-state PO4NCPA policy on one SI, PC or VVC env (beyond the paper).
+    """Train the latent-state PO4NCPA policy of a :class:`~.controller.TrackedController` on one SI,
+    PC or VVC env (beyond the paper).
 
     Args:
         env: the env to train on (None for an agent loaded for prediction only).
-        config: :class:`LatentPolicyConfig`.
-        model: the optics model (default: ``OpticsDynamics.from_env`` of ``env``, with the extra
-            modes of :data:`feedback.DEFAULTS`).
-        controller_kwargs: options of the tracking controller (dither, probes, twin check...;
-            :class:`TrackedStateFeedback`).
+        config: :class:`LatentPolicyConfig`, the training's.
+        model: the optics model (default: ``calibration_model`` of ``env``, with the extra modes
+            of the tracked config).
+        tracked: the controller's :class:`~.tracked_config.TrackedConfig` (its control law is the
+            policy; None: the defaults of the env).
         tensorboard_log: folder for TensorBoard scalars (None: none).
     """
 
-    name = "po4ncpa-latent"
+    name = "po4ncpa-tracked"
 
     def __init__(self, env: Any = None, config: LatentPolicyConfig | None = None,
-                 model: OpticsDynamics | None = None, controller_kwargs: dict | None = None,
-                 tensorboard_log: str | Path | None = None):
+                 model: OpticsDynamics | None = None, tracked: TrackedConfig | None = None,
+                 tensorboard_log: str | Path | None = None, controller: TrackedController | None = None):
         self.config = config or LatentPolicyConfig()
         self.env = env
-        if model is None:
+        if controller is None:
             if env is None:
-                raise ValueError("LatentPolicyAgent needs an env or a model")
-            model = calibration_model(env)
-        self.model = model.eval()
+                raise ValueError("LatentPolicyAgent needs an env (or a loaded controller)")
+            tracked = config_for_env(env, tracked, model)
+            if model is None:
+                model = calibration_model(env, tracked.estimator.extra_modes)
+            torch.manual_seed(self.config.seed)
+            actor = LatentActor(model.n_modal, model.n_commands, self.config.hidden, self.config.actor_inputs)
+            controller = TrackedController.from_env(env, tracked, model=model, actor=actor)
+        elif controller.actor is None:
+            raise ValueError("the controller has no policy to train (its law is the integrator)")
+        self.controller = controller
+        self.model, self.actor = controller.model, controller.actor
         for p in self.model.parameters():
             p.requires_grad_(False)
-        torch.manual_seed(self.config.seed)
-        self.actor = LatentActor(model.n_modal, model.n_commands, self.config.hidden,
-                                 self.config.actor_inputs)
-        self.controller_kwargs = with_env(dict(controller_kwargs or {}), env)
-        self.controller = LatentPolicyController(self.model, self.actor, **self.controller_kwargs)
-        self.action_dim = model.n_commands
+        self.action_dim = self.model.n_commands
         self.optimizer = torch.optim.Adam(self.actor.parameters(), lr=self.config.lr)
-        self.env_id, self.env_kwargs = _env_spec(env)
-        self.image_shape = tuple(env.observation_space["images"].shape[1:]) if env is not None else None
         self.num_episodes = self.num_timesteps = 0
         self.train_seconds = 0.0
         self.history: list[dict[str, float]] = []
         self.tensorboard_log = tensorboard_log
-        self._states = torch.zeros(0, model.n_modal)
-        self._positions = torch.zeros(0, model.n_commands)
+        self._states = torch.zeros(0, self.model.n_modal)
+        self._positions = torch.zeros(0, self.model.n_commands)
         self._rng = np.random.default_rng(self.config.seed)
         self._obs = None
 
-    # ------------------------------------------------------------------------------- acting
     def predict(self, observation, state=None, episode_start=None, deterministic=True):
-        """The next command of one env (SB3 signature; see :meth:`TrackedStateFeedback.predict`)."""
+        """The next command of one env (SB3 signature): the controller's (:meth:`TrackedController.predict`)."""
         return self.controller.predict(observation, state, episode_start, deterministic)
 
     # ------------------------------------------------------------------------------- training
@@ -304,140 +247,25 @@ class LatentPolicyAgent:
 
     # ------------------------------------------------------------------------------- files
     def save(self, path: str | Path) -> None:
-        """Model, actor, controller options, config, env id and kwargs, and history (a small
-        inference file, schema ``FORMAT`` version ``VERSION``)."""
-        path = Path(path)
-        path.parent.mkdir(parents=True, exist_ok=True)
+        """The controller's checkpoint (:meth:`TrackedController.save`) with the training's record:
+        the config, counters and history."""
         config = dataclasses.asdict(self.config)
         config["horizon"] = list(config["horizon"])
-        torch.save({"format": FORMAT, "version": VERSION, "config": config,
-                    "model_meta": self.model.meta, "model": self.model.state_dict(),
-                    "actor": self.actor.state_dict(), "controller_kwargs": _plain_kwargs(self.controller_kwargs),
-                    "env_id": self.env_id, "env_kwargs": dict(self.env_kwargs),
-                    "image_shape": list(self.image_shape) if self.image_shape else None,
-                    "num_episodes": self.num_episodes, "num_timesteps": self.num_timesteps,
-                    "train_seconds": self.train_seconds, "history": self.history}, path)
+        self.controller.save(path, training={
+            "config": config, "num_episodes": self.num_episodes, "num_timesteps": self.num_timesteps,
+            "train_seconds": self.train_seconds, "history": self.history})
 
     @classmethod
     def load(cls, path: str | Path, env: Any = None) -> "LatentPolicyAgent":
-        """An agent saved by :meth:`save` (``env`` only to train further); ``torch.load`` with
-        ``weights_only=True``. A checkpoint of the format before version 2 raises
-        :class:`LegacyCheckpointError` (convert it once: ``po4ncpa convert OLD NEW``)."""
-        data = load_plain(Path(path))
-        if not isinstance(data, dict) or data.get("format") not in (FORMAT, LEGACY_FORMAT):
-            raise ValueError(f"{path} is not a latent-policy checkpoint ({FORMAT})")
-        if data["format"] == LEGACY_FORMAT:
-            raise LegacyCheckpointError(path)
-        if data.get("version") != VERSION:
-            raise ValueError(f"{path}: latent-policy checkpoint version {data.get('version')}, this "
-                             f"code reads version {VERSION}")
-        return cls._from_data(data, env)
-
-    @classmethod
-    def _from_data(cls, data: dict, env: Any) -> "LatentPolicyAgent":
-        """The agent of a checkpoint's contents (this version's, or a legacy one's being
-        converted: :func:`convert_legacy_checkpoint`)."""
-        cfg = dict(data["config"])
+        """A trained policy's checkpoint (``env`` to train further), its training record restored."""
+        data = read_checkpoint(path)
+        if data["training"] is None:
+            raise ValueError(f"{path} holds no trained policy (an integrator's controller): "
+                             "TrackedController.load reads it")
+        training = data["training"]
+        cfg = dict(training["config"])
         cfg["horizon"] = tuple(cfg["horizon"])
-        model = OpticsDynamics.from_state_dict(data["model"], **data["model_meta"])
-        model.load_state_dict(data["model"])
-        kwargs = dict(data["controller_kwargs"])
-        if isinstance(kwargs.get("calibration"), dict):  # an acquisition's, saved as tensors
-            from ncpa_gym.calibration import BenchCalibration
-
-            kwargs["calibration"] = BenchCalibration(**{
-                k: v.numpy() if isinstance(v, torch.Tensor) else v
-                for k, v in kwargs["calibration"].items()})
-        agent = cls(env, LatentPolicyConfig(**cfg), model=model, controller_kwargs=kwargs)
-        agent.actor.load_state_dict(data["actor"])
-        agent.actor.eval()
-        if env is None:
-            agent.env_id, agent.env_kwargs = data["env_id"], dict(data["env_kwargs"])
-        agent.image_shape = tuple(data["image_shape"]) if data["image_shape"] else None
+        agent = cls(env, LatentPolicyConfig(**cfg), controller=TrackedController.from_checkpoint(data))
         for key in ("num_episodes", "num_timesteps", "train_seconds", "history"):
-            setattr(agent, key, data[key])
+            setattr(agent, key, training[key])
         return agent
-
-
-class LegacyCheckpointError(ValueError):
-    """A latent-policy checkpoint of the format before version 2, with the command that converts it."""
-
-    def __init__(self, path: str | Path, what: str | None = None):
-        what = what or f"{path} is a latent-policy checkpoint of the old format ({LEGACY_FORMAT})"
-        super().__init__(f"{what}; convert it once with `po4ncpa convert {path} NEW.pt --env-kwargs "
-                         "JSON` (the env kwargs it was trained with, '{}' for the defaults)")
-
-
-def load_plain(path: Path) -> Any:
-    """``torch.load(weights_only=True)`` of ``path``. A file that needs full unpickling is refused
-    with :class:`LegacyCheckpointError` (the legacy format pickled an acquisition's numpy
-    arrays), one torch cannot read with a ValueError."""
-    import pickle
-
-    try:
-        return torch.load(path, map_location="cpu", weights_only=True)
-    except pickle.UnpicklingError as exc:
-        if "unsupported global" not in str(exc).lower():
-            raise ValueError(f"{path} is not a checkpoint torch.load can read") from None
-        raise LegacyCheckpointError(path, f"{path} holds pickled Python objects (torch.load with "
-                                          f"weights_only=True refuses it): if it is a latent-policy "
-                                          f"checkpoint of the old format ({LEGACY_FORMAT})") from None
-
-
-def convert_legacy_checkpoint(src: str | Path, dst: str | Path, env_kwargs: dict) -> Path:
-    """Rewrite the legacy-format checkpoint ``src`` (``LEGACY_FORMAT``) as ``dst`` in the present
-    schema: ``env_kwargs`` (the kwargs of the env it was trained on; the old format did not record
-    them) added, the config resolved in full, an acquisition's calibration as tensors, the
-    model's metadata of the checkpoints that saved the coronagraph alone. The weights, options
-    and history are unchanged, so the agent's actions are the same bit for bit.
-
-    ``src`` is read with full unpickling (``weights_only=False``: only for files you trust).
-    """
-    src, dst = Path(src), Path(dst)
-    data = torch.load(src, map_location="cpu", weights_only=False)
-    if not isinstance(data, dict) or data.get("format") != LEGACY_FORMAT:
-        raise ValueError(f"{src} is not a legacy latent-policy checkpoint ({LEGACY_FORMAT})")
-    if not isinstance(env_kwargs, dict):
-        raise ValueError(f"env_kwargs must be a dict, got {type(env_kwargs).__name__}")
-    data = dict(data, env_kwargs=dict(env_kwargs))
-    data["config"] = dataclasses.asdict(LatentPolicyConfig(**{**data["config"],
-                                                              "horizon": tuple(data["config"]["horizon"])}))
-    # checkpoints before the vortex model saved the coronagraph alone
-    data["model_meta"] = data.get("model_meta") or {"coronagraph": data["coronagraph"]}
-    LatentPolicyAgent._from_data(data, None).save(dst)
-    return dst
-
-
-def _env_spec(env: Any) -> tuple[str | None, dict]:
-    """The env id of ``env``'s spec and the kwargs it was made with beyond the registered ones
-    (``gym.make(env_id, **kwargs)`` makes it again; ``max_episode_steps`` where it differs from
-    the registration's), or (None, {}) without a spec. Kwargs that are not plain data are
-    refused (ValueError): the checkpoint must be able to record them."""
-    import gymnasium as gym
-
-    from .agent import _json_like
-
-    spec = getattr(env, "spec", None)
-    if spec is None:
-        return None, {}
-    registered = gym.spec(spec.id)
-    kw = {k: v for k, v in (spec.kwargs or {}).items()
-          if k not in (registered.kwargs or {}) or registered.kwargs[k] != v}
-    if spec.max_episode_steps != registered.max_episode_steps:
-        kw["max_episode_steps"] = spec.max_episode_steps
-    odd = sorted(k for k, v in kw.items() if not _json_like(v))
-    if odd:
-        raise ValueError(f"env kwargs {', '.join(odd)} of {spec.id} are not plain data (numbers, "
-                         "strings, lists, dicts): a checkpoint could not record them")
-    return spec.id, kw
-
-
-def _plain_kwargs(kwargs: dict) -> dict:
-    """Controller options as plain data for a checkpoint: an acquisition's calibration as a
-    dict of tensors and plain values (rebuilt by :meth:`LatentPolicyAgent.load`)."""
-    calibration = kwargs.get("calibration")
-    if calibration is None:
-        return dict(kwargs)
-    fields = calibration if isinstance(calibration, dict) else dataclasses.asdict(calibration)
-    return {**kwargs, "calibration": {k: torch.from_numpy(np.array(v, order="K")) if isinstance(v, np.ndarray)
-                                      else v for k, v in fields.items()}}

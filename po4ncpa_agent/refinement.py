@@ -1,6 +1,6 @@
 """Beyond the paper: online refinement of a tracked controller's DM model on its own frames.
 
-:class:`~.feedback.TrackedStateFeedback` builds its :class:`~.optics_model.OpticsDynamics` from
+:class:`~.controller.TrackedController` builds its :class:`~.optics_model.OpticsDynamics` from
 the bench's nominal calibration, and a bench is never its design (``docs/bench_errors.md``): with
 a DM gain error or a shifted DM, a command does not move the pupil phase the way the model's
 command maps say. The model's latent state is a residual phase on a fixed basis (the nominal DM

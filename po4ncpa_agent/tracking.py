@@ -14,7 +14,7 @@ through the DM's known change of the field: one linear least-squares solve per f
 candidate behind the coronagraphs, since the known change sets the sign that one frame leaves
 open. Where a reference field makes the image itself linear (standard imaging, the vortex's leak)
 the newest frame's image joins the solve. Measured over 300 steps of seed 7 with the shipped
-policies (``DIVERSITY`` in :mod:`.feedback` has every variant): 0.159 % coronagraphic light on
+policies (``DIVERSITY`` in :mod:`.tracked_config` has the settings): 0.159 % coronagraphic light on
 dynamic PC against Gauss-Newton's 0.208 %, at 5.4 against 848 ms per frame.
 
 :class:`LinearisedFit` (the default on standard imaging with the forecast) is damped
@@ -32,7 +32,7 @@ Gauss-Newton on the images themselves:
   trials that raise the exact cost are refused.
 
 The sign candidates are all fitted, in one batch, and compared by their fit of the last frames
-(``TrackedStateFeedback``, ``estimator="linearised"``). Measured (300 steps of dynamic SI, seed 7,
+(``EstimatorConfig(fit="linearised")``). Measured (300 steps of dynamic SI, seed 7,
 mean Strehl over steps 20..; one thread, the machine shared): the shipped latent-state policy
 99.54 % against 99.51 % with Gauss-Newton, the state feedback 99.54 % against 99.50 %; over 5000
 steps of the held-out seeds, see ``docs/research_notes.md``. A damping of 0.01 / 0.1 / 1 gave the

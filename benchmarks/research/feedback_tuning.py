@@ -1,4 +1,4 @@
-"""The state-feedback controller (``po4ncpa_agent.feedback``) over a grid of its settings.
+"""The tracked controller's integrator (``po4ncpa_agent.controller``) over a grid of its settings.
 
 Examples::
 
@@ -8,14 +8,15 @@ Examples::
     python -m benchmarks.research.feedback_tuning --calibration --forecast --steps 300 --grid dither=0.04,0.06
     python -m benchmarks.research.feedback_tuning --calibration --forecast --acquisition fast-and-furious \
         --env-kwargs '{"remove_tip_tilt": false, "r0": 20}' --grid relock_from=flat \
-        --grid relock=1.4 --grid high_even_gain=0.5,1
+        --grid relock=1.4 --grid twin_of=prior,state
 
 One episode per setting on the same screen (``--seed``), from a flat DM; prints the mean and median
 of the env's figure over steps ``--discard``.. (Strehl on SI, coronagraphic light on PC), the error
 budget of the state estimate, the lost locks (with ``--acquisition``) and the wall time. The
 controller's defaults were chosen this way on seed 0 (the first 1000 steps of SI, 300 of PC);
-evaluate a choice on other seeds with ``ncpa-bench paper``. With ``--calibration --forecast`` the
-controller is ``optics-feedback-forecast``'s, ``FORECAST_DEFAULTS`` included.
+evaluate a choice on other seeds with ``ncpa-bench paper``. With ``--calibration`` the
+controller is ``optics-feedback``'s, the focal plane's defaults included (``--forecast`` /
+``--no-forecast``: on or off; unset, the env's default, on for a dynamic env).
 
 The error budget: each step, the estimated state's DM-mode part against the true residual's
 coefficients in the model's modes (a least-squares fit of the env's residual phase over the
@@ -41,9 +42,8 @@ from benchmarks.agents import DATA_DIR
 SETTINGS = {"gain": float, "dither": float, "prior_weight": float, "frames_per_fit": int,
             "twin_frames": int, "iterations": int, "probe_steps": int, "probe_std": float,
             "extra_modes": int, "chord": lambda v: bool(int(v)), "relock": float,
-            "relock_from": str, "high_even_gain": float, "twin_of": str,
-            "dither_pattern": str}
-"""The settings ``--grid`` takes; ``extra_modes`` (the model's Zernike modes beyond the DM's) only
+            "relock_from": str, "twin_of": str, "fit": str}
+"""The settings ``--grid`` takes (``TrackedConfig`` fields); ``extra_modes`` (the model's Zernike modes beyond the DM's) only
 with ``--calibration``: a checkpoint's model keeps those it was trained with; ``relock`` and
 ``relock_from`` only with ``--acquisition``."""
 
@@ -125,9 +125,9 @@ def main(argv: list[str] | None = None) -> int:
                         help=f"a setting and its values (repeatable): {', '.join(SETTINGS)}")
     parser.add_argument("--true-state", action="store_true",
                         help="the true state in place of the estimate: the control law's limit")
-    parser.add_argument("--forecast", action="store_true",
-                        help="the frozen-flow forecast at the env's configured wind (beyond the "
-                             "paper; po4ncpa_agent.frozen_flow)")
+    parser.add_argument("--forecast", action=argparse.BooleanOptionalAction, default=None,
+                        help="the frozen-flow forecast at the env's configured wind on or off "
+                             "(default: the env's, on for a dynamic env; beyond the paper)")
     parser.add_argument("--acquisition", default=None, metavar="NAME",
                         help="hand the start and a lost lock to this classical controller "
                              "(fast-and-furious; SI, large aberrations; beyond the paper)")
@@ -153,9 +153,9 @@ def main(argv: list[str] | None = None) -> int:
     if not isinstance(env_kwargs, dict):
         parser.error("--env-kwargs must be a JSON object")
     torch.set_num_threads(args.threads)
-    from po4ncpa_agent.feedback import (TrackedStateFeedback, forecast_from_calibration,
-                                        from_calibration)
+    from po4ncpa_agent.controller import TrackedController
     from po4ncpa_agent.optics_model import OpticsDynamics
+    from po4ncpa_agent.tracked_config import ACQUIRE_STEPS, TrackedConfig
 
     kwargs = {}
     if args.calibration:
@@ -180,33 +180,19 @@ def main(argv: list[str] | None = None) -> int:
           f"steps {args.discard}..\n")
     if args.true_state:
         print("The true state in place of the estimate (--true-state).\n")
-    if args.forecast:
-        from po4ncpa_agent.frozen_flow import env_wind
-
-        print(f"The frozen-flow forecast at the env's wind, {env_wind(env)[0]:.3f} pixels per "
-              "frame (--forecast).\n")
     names = list(grid)
     if args.acquisition is not None:
-        from po4ncpa_agent.feedback import ACQUIRE_STEPS, with_env
-
         print(f"The acquisition {args.acquisition}, {ACQUIRE_STEPS} steps at the start and after "
               "each lost lock (--acquisition).\n")
     print("| " + " | ".join(names + [f"{metric} mean (%)", "median (%)", "error even (rad^2)",
                                      "error odd (rad^2)", "lost locks", "wall (s)"]) + " |")
     print("|" + "---:|" * (len(names) + 6))
     for values in itertools.product(*grid.values()) if grid else [()]:
-        settings = dict(zip(names, values))
-        if args.forecast and model is not None:
-            settings["forecast_wind"] = env_wind(env)
-        if args.acquisition is not None:
-            settings = with_env({"acquisition": args.acquisition,
-                                         "probe_steps": ACQUIRE_STEPS, **settings}, env)
+        settings = dict(zip(names, values), forecast=args.forecast, acquisition=args.acquisition)
+        if model is not None:  # a PO4NCPA checkpoint's refined maps: their twin is no sign map,
+            settings.setdefault("fit", "gauss-newton")  # and only Gauss-Newton tracked on them
         try:
-            if model is not None:
-                controller = TrackedStateFeedback(model, **settings)
-            else:  # the forecast's defaults where they differ (FORECAST_DEFAULTS)
-                build = forecast_from_calibration if args.forecast else from_calibration
-                controller = build(env, **settings)
+            controller = TrackedController.from_env(env, TrackedConfig.from_options(**settings), model=model)
         except ValueError as exc:
             parser.error(str(exc))
         truth = StateTruth(controller.model, env)
@@ -225,13 +211,14 @@ def main(argv: list[str] | None = None) -> int:
 
 def _with_true_state(controller, truth):
     """``controller`` that replaces its fitted state by the truth after each update."""
-    update = controller._update_state
+    estimator = controller.estimator
+    update = estimator.update
 
     def update_then_replace():
-        update()
-        if controller._state is not None:
-            controller._state = truth().float()
-    controller._update_state = update_then_replace
+        out = update()
+        estimator.state = truth().float()
+        return out
+    estimator.update = update_then_replace
     return controller
 
 
