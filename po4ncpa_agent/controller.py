@@ -178,9 +178,8 @@ class TrackedController:
         tracked = None
         if supervisor.tracking:
             if estimator.state is None and supervisor.acquirer is not None:
-                estimator.start_from_zero()
-            else:
-                tracked = estimator.update()
+                estimator.start_from_zero()  # then tracked from it
+            tracked = estimator.update()
         if estimator.state is None:
             action = supervisor.command(observation, self._position)
         else:

@@ -90,8 +90,9 @@ class TrackedEstimator:
         self._positions = (self._positions + [position.clone()])[-self._keep:]
 
     def start_from_zero(self) -> None:
-        """Track from a zero state (an acquisition left a small residual: a free fit on its weak
-        diversity often lands on the twin)."""
+        """Take a zero state as the last one, the next :meth:`update` a tracked fit from it (an
+        acquisition left a small residual: a free fit on its weak diversity often lands on the
+        twin)."""
         self.state = torch.zeros(self.model.n_modal)
 
     def flip(self) -> None:

@@ -190,7 +190,8 @@ def main(argv: list[str] | None = None) -> int:
     for values in itertools.product(*grid.values()) if grid else [()]:
         settings = dict(zip(names, values), forecast=args.forecast, acquisition=args.acquisition)
         if model is not None:  # a PO4NCPA checkpoint's refined maps: their twin is no sign map,
-            settings.setdefault("fit", "gauss-newton")  # and only Gauss-Newton tracked on them
+            settings.setdefault("fit", "gauss-newton")  # and only Gauss-Newton tracked on them;
+            settings["forecast"] = bool(args.forecast)  # the forecast is on only when asked for
         try:
             controller = TrackedController.from_env(env, TrackedConfig.from_options(**settings), model=model)
         except ValueError as exc:

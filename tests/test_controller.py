@@ -1,6 +1,8 @@
-"""po4ncpa_agent.feedback: state feedback on the optics model's tracked state, on the real env."""
+"""po4ncpa_agent.controller: the tracked-state controller (estimator, control law, supervisor) on the real env."""
 
 from __future__ import annotations
+
+import re
 
 import gymnasium as gym
 import numpy as np
@@ -10,12 +12,12 @@ import torch
 import ncpa_gym  # noqa: F401
 from benchmarks.registry import make_agent
 from benchmarks.research import state_fit_quality as sfq
-from benchmarks.agents import DATA_DIR, parse_agent_specs
-from po4ncpa_agent.feedback import TrackedStateFeedback, forecast_from_calibration
+from benchmarks.agents import parse_agent_specs
+from po4ncpa_agent.controller import TrackedController, optics_feedback, optics_feedback_acquired
 from po4ncpa_agent.optics_model import OpticsDynamics
+from po4ncpa_agent.tracked_config import TrackedConfig
 
 torch.set_num_threads(1)
-CHECKPOINT = DATA_DIR / "po4ncpa_dynamic_si.pt"
 
 
 def run(controller, steps, seed=0):
@@ -32,20 +34,23 @@ def run(controller, steps, seed=0):
 
 @pytest.fixture(scope="module")
 def controller():
-    return make_agent(f"po4ncpa-feedback:{CHECKPOINT}")
+    """The integrator on dynamic SI's calibration, without the forecast (Gauss-Newton)."""
+    return optics_feedback(gym.make("NCPA-DynamicSI-v0"), forecast=False)
 
 
-def test_the_spec_loads_the_checkpoints_model(controller):
-    assert parse_agent_specs(f"po4ncpa-feedback:{CHECKPOINT}") == [f"po4ncpa-feedback:{CHECKPOINT}"]
-    assert isinstance(controller, TrackedStateFeedback)
-    assert isinstance(controller.model, OpticsDynamics) and controller.action_dim == 55
-    assert controller.env_id == "NCPA-DynamicSI-v0"
+def test_the_spec_builds_the_controller_of_the_envs_calibration(controller):
+    assert parse_agent_specs("optics-feedback") == ["optics-feedback"]
+    env = gym.make("NCPA-DynamicSI-v0")
+    built = make_agent("optics-feedback", env, forecast=False)
+    assert isinstance(built, TrackedController) and built.actor is None
+    assert isinstance(built.model, OpticsDynamics) and built.action_dim == 55
+    assert built.env_id == "NCPA-DynamicSI-v0" and built.config == controller.config
+    assert built.config.estimator.fit == "gauss-newton" and not built.config.estimator.forecast
 
 
 @pytest.mark.slow
 def test_closes_the_loop_on_the_moving_screen(controller):
-    """After its 6 probes the loop converges well above open loop (96.9 %): at steps 10-60 of
-    seed 0 a median and a mean of 99.4 %, none below 98.3 %."""
+    """After its 6 probes the loop converges well above open loop (96.9 %) on steps 10-60 of seed 0."""
     strehl, actions = run(controller, 60)
     assert np.median(strehl[10:]) > 0.99 and strehl[10:].mean() > 0.985
     assert np.all(np.abs(actions) <= 1.0) and actions.dtype == np.float32
@@ -57,8 +62,8 @@ def test_the_dither_alternates_on_the_even_modes(controller):
     less the dither: +-dither on exactly the modes of even radial order (Noll 4-6, 11-15, ...)."""
     env = gym.make("NCPA-DynamicSI-v0")
     obs, _ = env.reset(seed=2)
-    plain = TrackedStateFeedback(controller.model, dither=0.0)
-    dithered = TrackedStateFeedback(controller.model, dither=0.1)
+    plain = optics_feedback(env, forecast=False, dither=0.0)
+    dithered = optics_feedback(env, forecast=False, dither=0.1)
     for step in range(8):
         a_plain, _ = plain.predict(obs)
         a_dither, _ = dithered.predict(obs)
@@ -75,76 +80,6 @@ def test_the_dither_alternates_on_the_even_modes(controller):
 
 
 @pytest.mark.slow
-def test_the_random_dither_pattern_turns_at_the_same_amplitude(controller):
-    """``dither_pattern="random"``: the same +-dither on exactly the even modes as the alternating
-    pattern, with signs that differ between modes and between frames, the same again after a
-    reset (seeded)."""
-    env = gym.make("NCPA-DynamicSI-v0")
-    plain = TrackedStateFeedback(controller.model, dither=0.0)
-    dithered = TrackedStateFeedback(controller.model, dither=0.1, dither_pattern="random")
-    even = sfq.even_radial_order(4, 55)
-    signs = []
-    for _ in range(2):  # the second episode replays the first
-        obs, _ = env.reset(seed=2)
-        episode = []
-        for step in range(9):
-            a_plain, _ = plain.predict(obs)
-            a_dither, _ = dithered.predict(obs)
-            if step >= 6:  # tracking: the same fits, as both saw the same frames and commands
-                diff = a_dither - a_plain
-                free = even & (np.abs(a_plain) < 0.85)
-                np.testing.assert_allclose(np.abs(diff[free]), 0.1, atol=1e-4)
-                np.testing.assert_allclose(diff[~even], 0.0, atol=1e-4)
-                episode.append(np.sign(diff[free][:20]))
-                # keep the DM of both alike: the plain controller's command, dither added
-                dithered._position, dithered._state = plain._position.clone(), plain._state.clone()
-            obs, _, _, _, _ = env.step(a_plain)
-        signs.append(np.array(episode))
-    first = signs[0]
-    assert first.shape == (3, 20)
-    assert all(0 < (row > 0).sum() < 20 for row in first)  # mixed across modes
-    assert not np.array_equal(first[0], first[1]) and not np.array_equal(first[1], first[2])
-    np.testing.assert_array_equal(signs[0], signs[1])
-
-
-@pytest.mark.slow
-def test_the_high_even_gain_scales_the_command_of_the_high_even_modes_only():
-    """``high_even_gain``: fed the same frames, the first fitted command (no dither) is scaled by
-    the gain on the modes of even radial order >= 6 (hcipy's Noll-to-Zernike orders, tip/tilt kept
-    and removed) and equal elsewhere. A model that does not know its Noll indices is refused."""
-    import hcipy
-
-    from po4ncpa_agent.feedback import HIGH_EVEN_ORDER, from_calibration
-
-    for remove_tip_tilt in (True, False):
-        env = gym.make("NCPA-DynamicSI-v0", remove_tip_tilt=remove_tip_tilt)
-        plain = from_calibration(env, extra_modes=5, dither=0.0)
-        damped = TrackedStateFeedback(plain.model, dither=0.0, high_even_gain=0.5)
-        first = env.unwrapped.core.config.first_noll
-        orders = np.array([hcipy.noll_to_zernike(j)[0] for j in range(first, first + 55)])
-        high = (orders % 2 == 0) & (orders >= HIGH_EVEN_ORDER)
-        assert high.sum() == (19 if remove_tip_tilt else 17)  # orders 6 and 8, and some of 10
-        obs, _ = env.reset(seed=2)
-        for step in range(7):
-            a_plain, _ = plain.predict(obs)
-            a_damped, _ = damped.predict(obs)
-            if step == 6:
-                break
-            obs, _, _, _, _ = env.step(a_plain)
-        free = np.abs(a_plain) < 0.99  # not cut by the clip at +-1
-        assert free[high].sum() >= 10
-        np.testing.assert_allclose(a_damped[high & free], 0.5 * a_plain[high & free], atol=1e-5)
-        np.testing.assert_allclose(a_damped[~high], a_plain[~high], atol=1e-5)
-    with pytest.raises(ValueError, match="high_even_gain must be in"):
-        TrackedStateFeedback(plain.model, high_even_gain=1.5)
-    unknown = OpticsDynamics.from_state_dict(plain.model.state_dict(), "none")
-    assert unknown.first_noll is None
-    TrackedStateFeedback(unknown)  # the first design needs no Noll index
-    with pytest.raises(ValueError, match="Noll indices"):
-        TrackedStateFeedback(unknown, high_even_gain=0.5)
-
-
-@pytest.mark.slow
 def test_a_new_episode_replays_the_same_probes(controller):
     _, first = run(controller, 8, seed=1)
     _, again = run(controller, 8, seed=1)
@@ -158,12 +93,52 @@ def test_bad_input_is_refused(controller):
     batched = {k: np.stack([v, v]) for k, v in obs.items()}
     with pytest.raises(ValueError, match="controls one env"):
         controller.predict(batched)
-    with pytest.raises(ValueError, match="gain"):
-        TrackedStateFeedback(controller.model, gain=1.5)
-    with pytest.raises(ValueError, match="diversity"):
-        TrackedStateFeedback(controller.model, probe_steps=0)
-    with pytest.raises(ValueError, match="modal optics model"):
-        TrackedStateFeedback(torch.nn.Linear(2, 2))
+    with pytest.raises(ValueError, match="needs an OpticsDynamics model"):
+        TrackedController(torch.nn.Linear(2, 2))
+    with pytest.raises(ValueError, match="config must be a TrackedConfig"):
+        TrackedController(controller.model, {"gain": 0.5})
+
+
+@pytest.mark.parametrize("options, message", [
+    ({"gain": 1.5}, "gain must be in (0, 1], got 1.5"),
+    ({"probe_steps": 0}, "probe_steps must be >= 1 (the first fit needs diversity), got 0"),
+    ({"fit": "newton"}, "fit must be None or one of ('gauss-newton', 'linearised', 'diversity'), got 'newton'"),
+    ({"twin_of": "twin"}, "twin_of must be None or one of ('prior', 'state'), got 'twin'"),
+    ({"dither": 1.0}, "dither must be in [0, 1), got 1.0"),
+    ({"fit": "diversity", "frames_per_fit": 1}, "the diversity fit fits frame differences: frames_per_fit >= 2"),
+    ({"wind": (1.0,)}, "wind must be None or (x, y) pupil pixels per frame, got (1.0,)"),
+    ({"forecast": False, "wind": (1.0, 0.0)}, "a wind is given with forecast=False"),
+    ({"acquisition": "efc"}, "acquisition must be None or one of ('fast-and-furious',), got 'efc'"),
+    ({"acquisition": "fast-and-furious", "relock": 1.0}, "relock must be > 1, got 1.0"),
+    ({"relock_from": "open-loop"}, "relock_from must be one of ('dm', 'flat'), got 'open-loop'"),
+    ({"relock_twin": True}, "relock_twin needs an acquisition (its relock test is the one it answers)"),
+    ({"gains": 1.0}, "unknown tracked-controller option 'gains'; known: "),
+    ({"high_even_gain": 0.5}, "unknown tracked-controller option 'high_even_gain'; known: "),
+])
+def test_a_bad_config_is_refused_with_one_line(options, message):
+    """Every config error is a ValueError of one line that names the field and the value (the
+    options measured no better, such as ``high_even_gain``, are gone)."""
+    with pytest.raises(ValueError, match=re.escape(message)) as refused:
+        TrackedConfig.from_options(**options)
+    assert "\n" not in str(refused.value)
+
+
+def test_the_config_resolves_per_focal_plane_and_round_trips():
+    """``resolve`` fills every None (a resolved config resolves to itself); ``to_dict`` /
+    ``from_dict`` round-trip it; the forecast without a wind and a dict with a missing part are
+    refused."""
+    config = TrackedConfig.from_options(wind=(1.0, 0.0))
+    for plane in ("none", "perfect", "vortex"):
+        done = config.resolve(plane, dynamic=True)
+        assert None not in (done.estimator.fit, done.estimator.dither, done.estimator.iterations,
+                            done.estimator.twin_of, done.estimator.prior_weight, done.control.gain,
+                            done.supervisor.probe_steps)
+        assert done.estimator.forecast and done.resolve(plane, dynamic=True) == done
+        assert TrackedConfig.from_dict(done.to_dict()) == done
+    with pytest.raises(ValueError, match="the forecast needs its wind"):
+        TrackedConfig().resolve("none", dynamic=True)
+    with pytest.raises(ValueError, match="a tracked config has the parts estimator, control and supervisor"):
+        TrackedConfig.from_dict({"estimator": {}, "control": {}})
 
 
 @pytest.mark.slow
@@ -172,9 +147,9 @@ def test_on_a_calibration_alone_behind_the_perfect_coronagraph():
     coronagraph it takes the negated fits as candidates and dithers every mode; after its probes
     the coronagraphic light falls below open loop's (2.8 % on this screen)."""
     env = gym.make("NCPA-DynamicPC-v0", max_episode_steps=40)
-    controller = make_agent("optics-feedback", env)
-    assert isinstance(controller, TrackedStateFeedback) and len(controller._starts) == 4
-    assert controller._dithered.sum() == 55
+    controller = make_agent("optics-feedback", env, forecast=False)
+    assert isinstance(controller, TrackedController) and len(controller.estimator._starts) == 4
+    assert controller.estimator.dithered.sum() == 55
     assert np.median(_closed_loop_light(controller, env, 40)[15:]) < 0.5 * 0.0276
 
 
@@ -191,27 +166,28 @@ def _closed_loop_light(controller, env, steps: int) -> np.ndarray:
 
 @pytest.mark.slow
 def test_behind_the_vector_vortex_with_photon_noise_and_the_forecast():
-    """``optics-feedback-forecast`` on the METIS case (ELT pupil, vector vortex, photon and
+    """``optics-feedback`` on the METIS case (ELT pupil, vector vortex, photon and
     background noise): the model of the env's calibration behind the vortex, the dither on every
     mode and the diversity fit; after its probes the coronagraphic light is below a fifth of open
     loop's (about 1 % on this screen)."""
     env = gym.make("NCPA-DynamicVVC-v0", max_episode_steps=30)
-    controller = make_agent("optics-feedback-forecast", env)
-    assert controller.model.coronagraph == "vortex" and controller.estimator == "diversity"
-    assert controller._dithered.sum() == 55 and controller.iterations == 2
+    controller = make_agent("optics-feedback", env)
+    est = controller.config.estimator
+    assert controller.model.coronagraph == "vortex" and est.fit == "diversity" and est.forecast
+    assert controller.estimator.dithered.sum() == 55 and est.iterations == 2
     assert np.median(_closed_loop_light(controller, env, 30)[15:]) < 0.2 * 0.01
 
 
 @pytest.mark.slow
 def test_the_forecast_defaults_behind_the_perfect_coronagraph():
-    """``optics-feedback-forecast`` on dynamic PC takes ``FORECAST_DEFAULTS`` (100 extra modes,
+    """``optics-feedback`` on dynamic PC (the forecast on) takes ``FORECAST_DEFAULTS`` (100 extra modes,
     dither 0.05, the twin of the last state; given keywords win) and closes the loop: after its probes the light is below
     0.5 % (open loop about 2.7 %)."""
     env = gym.make("NCPA-DynamicPC-v0", max_episode_steps=30)
-    controller = make_agent("optics-feedback-forecast", env)
-    assert controller.model.n_modal == 55 + 100 and controller.dither == 0.05
-    assert controller.twin_of == "state"
-    assert forecast_from_calibration(env, dither=0.08, extra_modes=4).dither == 0.08
+    controller = make_agent("optics-feedback", env)
+    est = controller.config.estimator
+    assert controller.model.n_modal == 55 + 100 and est.dither == 0.05 and est.twin_of == "state"
+    assert optics_feedback(env, dither=0.08, extra_modes=4).config.estimator.dither == 0.08
     assert np.median(_closed_loop_light(controller, env, 30)[15:]) < 0.005
 
 
@@ -243,12 +219,12 @@ def test_the_tuning_benchmark_takes_env_keywords_and_the_acquisition(capsys):
     assert feedback_tuning.main([
         "--calibration", "--forecast", "--acquisition", "fast-and-furious", "--steps", "24",
         "--discard", "21", "--env-kwargs", '{"remove_tip_tilt": false, "r0": 20}',
-        "--grid", "relock_from=flat", "--grid", "high_even_gain=0.5,1"]) == 0
+        "--grid", "relock_from=flat", "--grid", "twin_of=prior,state"]) == 0
     out = capsys.readouterr().out
     assert "'remove_tip_tilt': False, 'r0': 20" in out and "fast-and-furious" in out
-    assert "| relock_from | high_even_gain | strehl mean (%) |" in out and "lost locks" in out
+    assert "| relock_from | twin_of | strehl mean (%) |" in out and "lost locks" in out
     rows = [line.split("|")[1:-1] for line in out.splitlines() if line.startswith("| flat |")]
-    assert [float(r[1]) for r in rows] == [0.5, 1.0]
+    assert [r[1].strip() for r in rows] == ["prior", "state"]
     assert all(float(r[2]) > 80 and int(r[6]) == 0 for r in rows)  # tracked after 20 F&F steps
     for bad in (["--grid", "relock=1.4"], ["--env-kwargs", "[1]"], ["--env-kwargs", "{"],
                 ["--calibration", "--env-kwargs", '{"r0": -1}']):
@@ -264,7 +240,7 @@ def test_the_true_state_leaves_no_estimate_error_and_does_better(capsys):
 
     means = []
     for extra in ([], ["--true-state"]):
-        assert feedback_tuning.main(["--calibration", "--steps", "20", "--discard", "8", "--grid",
+        assert feedback_tuning.main(["--calibration", "--no-forecast", "--steps", "20", "--discard", "8", "--grid",
                                      "gain=1", "--grid", "dither=0", *extra]) == 0
         row = [line for line in capsys.readouterr().out.splitlines() if line.startswith("| 1 ")][0]
         cells = row.split("|")[1:-1]
@@ -276,31 +252,35 @@ def test_the_true_state_leaves_no_estimate_error_and_does_better(capsys):
 @pytest.mark.slow
 def test_defaults_follow_the_focal_plane():
     """``DEFAULTS``: SI gain 1.0, dither 0.06, 100 extra calibration modes, 6 full Gauss-Newton
-    iterations (the linearised fit's 3 with the forecast); the perfect coronagraph gain 1.0,
-    dither 0.08, 50, the diversity fit's one pass; the vortex 50 extra modes, dither 0.05 and
-    the diversity fit's two passes; a non-NCPA env is refused by name."""
-    from po4ncpa_agent.feedback import DEFAULTS, from_calibration
+    iterations without the forecast, the linearised fit's 3 with it (the default on a dynamic
+    env); the perfect coronagraph gain 1.0, dither 0.08, 50, the diversity fit's one pass; the
+    vortex 50 extra modes, dither 0.05 and the diversity fit's two passes; a static env under
+    the diversity fit no dither unless given; a non-NCPA env is refused by name."""
+    from po4ncpa_agent.tracked_config import DEFAULTS
 
-    si = from_calibration(gym.make("NCPA-DynamicSI-v0"))
-    pc = from_calibration(gym.make("NCPA-DynamicPC-v0"))
-    assert (si.gain, si.dither, si.model.n_extra) == (1.0, 0.06, 100) and si.state is None
-    assert (pc.gain, pc.dither, pc.model.n_extra) == (1.0, 0.08, 50)
-    assert DEFAULTS["none"]["gain"] == si.gain and DEFAULTS["perfect"]["dither"] == pc.dither
-    assert (si.estimator, si.iterations, pc.estimator, pc.iterations) == (
-        "gauss-newton", 6, "diversity", 1)
-    forecast = forecast_from_calibration(gym.make("NCPA-DynamicSI-v0"))
-    assert (forecast.estimator, forecast.iterations) == ("linearised", 3)
-    vvc = from_calibration(gym.make("NCPA-DynamicVVC-v0"))
-    assert (vvc.gain, vvc.dither, vvc.model.n_extra) == (1.0, 0.05, 50)
-    assert (vvc.estimator, vvc.iterations) == ("diversity", 2)
-    # a static env under the diversity fit: no dither (STATIC_DIVERSITY_DITHER) unless given
-    assert from_calibration(gym.make("NCPA-StaticPC-v0"), extra_modes=0).dither == 0.0
-    assert from_calibration(gym.make("NCPA-StaticPC-v0"), extra_modes=0, dither=0.05).dither == 0.05
-    assert from_calibration(gym.make("NCPA-StaticSI-v0"), extra_modes=0).dither == si.dither
-    chosen = from_calibration(gym.make("NCPA-DynamicSI-v0"), extra_modes=7, gain=0.5)
-    assert (chosen.gain, chosen.model.n_extra) == (0.5, 7)
+    def est(env_id, **options):
+        controller = optics_feedback(gym.make(env_id), **options)
+        return controller, controller.config.estimator
+
+    si, e_si = est("NCPA-DynamicSI-v0", forecast=False)
+    pc, e_pc = est("NCPA-DynamicPC-v0", forecast=False)
+    assert (si.config.control.gain, e_si.dither, si.model.n_extra) == (1.0, 0.06, 100) and si.state is None
+    assert (pc.config.control.gain, e_pc.dither, pc.model.n_extra) == (1.0, 0.08, 50)
+    assert DEFAULTS["none"]["gain"] == si.config.control.gain and DEFAULTS["perfect"]["dither"] == e_pc.dither
+    assert (e_si.fit, e_si.iterations, e_pc.fit, e_pc.iterations) == ("gauss-newton", 6, "diversity", 1)
+    _, forecast = est("NCPA-DynamicSI-v0")
+    assert (forecast.forecast, forecast.fit, forecast.iterations) == (True, "linearised", 3)
+    vvc, e_vvc = est("NCPA-DynamicVVC-v0")
+    assert (vvc.config.control.gain, e_vvc.dither, vvc.model.n_extra) == (1.0, 0.05, 50)
+    assert (e_vvc.fit, e_vvc.iterations) == ("diversity", 2)
+    assert est("NCPA-StaticPC-v0", extra_modes=0)[1].dither == 0.0
+    assert not est("NCPA-StaticPC-v0", extra_modes=0)[1].forecast
+    assert est("NCPA-StaticPC-v0", extra_modes=0, dither=0.05)[1].dither == 0.05
+    assert est("NCPA-StaticSI-v0", extra_modes=0)[1].dither == e_si.dither
+    chosen, e_chosen = est("NCPA-DynamicSI-v0", extra_modes=7, gain=0.5)
+    assert (chosen.config.control.gain, chosen.model.n_extra) == (0.5, 7)
     with pytest.raises(ValueError, match="ncpa_gym env"):
-        from_calibration(gym.make("CartPole-v1"))
+        optics_feedback(gym.make("CartPole-v1"))
 
 
 def large_aberration_env(steps):
@@ -314,12 +294,13 @@ def test_the_acquisition_commands_fast_and_furious_then_tracks():
     a Fast & Furious fed the same frames, then it tracks from a zero state; over steps 25-45 of
     seed 0 its Strehl is far above open loop's (about 65 %) and above F&F alone's."""
     from baselines.fast_and_furious import FastAndFurious
-    from po4ncpa_agent.feedback import ACQUIRE_STEPS
+    from po4ncpa_agent.tracked_config import ACQUIRE_STEPS
 
     env = large_aberration_env(45)
     hybrid = make_agent("optics-feedback-acquired", env)
     alone = FastAndFurious(env)
-    assert hybrid.acquisition == "fast-and-furious" and hybrid.probe_steps == ACQUIRE_STEPS
+    sup = hybrid.config.supervisor
+    assert sup.acquisition == "fast-and-furious" and sup.probe_steps == ACQUIRE_STEPS
     obs, _ = env.reset(seed=0)
     strehl = []
     for step in range(45):
@@ -351,16 +332,14 @@ def test_a_lost_lock_hands_the_loop_back_to_the_acquisition(relock_from):
     ``relock`` times the acquisition's, F&F commands again for ``probe_steps`` steps (taking over
     from the DM as it is, or after one step that flattens it) and the tracking restarts. Under the
     Gauss-Newton fit: the diversity fit recovers from this error by itself."""
-    from po4ncpa_agent.feedback import acquired_from_calibration
-
     env = large_aberration_env(80)
-    hybrid = acquired_from_calibration(env, estimator="gauss-newton")
-    hybrid.relock_from = relock_from
+    hybrid = optics_feedback_acquired(env, fit="gauss-newton", relock_from=relock_from)
+    supervisor, estimator, probes = hybrid.supervisor, hybrid.estimator, hybrid.config.supervisor.probe_steps
     obs, _ = env.reset(seed=0)
     for _ in range(30):
         obs, _, _, _, _ = env.step(hybrid.predict(obs)[0])
-    assert hybrid.state is not None and hybrid._acquire_until == hybrid.probe_steps
-    hybrid._state = hybrid._state + 0.3 * torch.randn(hybrid.model.n_modal, generator=torch.Generator().manual_seed(0))
+    assert hybrid.state is not None and supervisor.track_from == probes
+    estimator.state = estimator.state + 0.3 * torch.randn(hybrid.model.n_modal, generator=torch.Generator().manual_seed(0))
     dropped = None
     for step in range(30, 80):
         obs, _, _, _, info = env.step(hybrid.predict(obs)[0])
@@ -368,13 +347,13 @@ def test_a_lost_lock_hands_the_loop_back_to_the_acquisition(relock_from):
             dropped = step  # the DM after this step's command: flat, or as the tracker left it
             assert np.allclose(info["dm_coeffs"], 0.0, atol=1e-3) == (relock_from == "flat")
     assert dropped is not None
-    assert hybrid._acquire_until == dropped + hybrid.probe_steps + (relock_from == "flat")
+    assert supervisor.track_from == dropped + probes + (relock_from == "flat")
     assert hybrid.state is not None and info["strehl"] > 0.9
     if relock_from == "flat":  # an acquisition's reference is at most relock x the best so far
-        assert hybrid._best_reference < np.inf
-        hybrid._state, hybrid._best_reference = None, 1e-6
-        hybrid._check_lock(obs["images"][0], obs["prev_action"])
-        assert hybrid._reference == pytest.approx(hybrid.relock * 1e-6)
+        assert supervisor._best_reference < np.inf
+        estimator.state, supervisor._best_reference = None, 1e-6
+        supervisor.check_lock(obs["images"][0], obs["prev_action"], estimator, hybrid._position)
+        assert supervisor._reference == pytest.approx(hybrid.config.supervisor.relock * 1e-6)
 
 
 @pytest.mark.slow
@@ -386,22 +365,22 @@ def test_the_twin_check_of_the_last_state_undoes_a_flipped_sign_at_once():
     Gauss-Newton fit; the diversity fit's solve of the frames' difference undoes the flip under
     either check."""
     from benchmarks.research.feedback_tuning import StateTruth
-    from po4ncpa_agent.feedback import acquired_from_calibration
 
     after = {}
     for estimator, twin_of in (("gauss-newton", "prior"), ("gauss-newton", "state"),
                                ("diversity", "prior"), ("diversity", "state")):
         env = large_aberration_env(40)
-        ctl = acquired_from_calibration(env, extra_modes=20, twin_of=twin_of, relock_from="flat",
-                                        relock=1.4, estimator=estimator)
+        ctl = optics_feedback_acquired(env, extra_modes=20, twin_of=twin_of, relock_from="flat",
+                                       relock=1.4, fit=estimator)
         truth = StateTruth(ctl.model, env)
-        even = torch.diagonal(ctl._twin)[:55] < 0
+        twin = ctl.estimator.twin
+        even = torch.diagonal(twin)[:55] < 0
         obs, _ = env.reset(seed=0)
         for step in range(35):
             action, _ = ctl.predict(obs)
             if step == 34:
                 assert ctl.state is not None
-                ctl._state = ctl._state @ ctl._twin.T
+                ctl.estimator.state = ctl.state @ twin.T
             obs, _, _, _, _ = env.step(action)
         ctl.predict(obs)  # the state of the frame in obs, the one truth() reads
         estimate, true = ctl.state[:55][even].double(), truth()[:55][even]
@@ -418,55 +397,43 @@ def test_a_twin_relock_flips_the_state_first_then_hands_over():
     has gone beyond a flip, the loss persists and, past the grace frames and within the window,
     F&F takes the loop from a flattened DM. Under the Gauss-Newton fit: the diversity fit undoes
     the flip at the next frame (above), so no lock is lost."""
-    from po4ncpa_agent.feedback import (TWIN_RELOCK_GRACE, TWIN_RELOCK_WINDOW,
-                                        acquired_from_calibration)
+    from po4ncpa_agent.supervisor import TWIN_RELOCK_GRACE, TWIN_RELOCK_WINDOW
 
     env = large_aberration_env(80)
-    ctl = acquired_from_calibration(env, extra_modes=20, relock_from="flat", relock=1.4,
-                                    relock_twin=True, estimator="gauss-newton")
+    ctl = optics_feedback_acquired(env, extra_modes=20, relock_from="flat", relock=1.4,
+                                   relock_twin=True, fit="gauss-newton")
+    twin_matrix = ctl.estimator.twin
     obs, _ = env.reset(seed=0)
     flipped = handed_over = None
     for step in range(80):
         before = None if ctl.state is None else ctl.state.clone()
         action, _ = ctl.predict(obs)
         if step == 34:
-            ctl._state = ctl._state @ ctl._twin.T
-        if ctl.twin_relocks and flipped is None:
+            ctl.estimator.state = ctl.state @ twin_matrix.T
+        if ctl.supervisor.twin_relocks and flipped is None:
             flipped = step
-            assert ctl.state is not None and not ctl._flatten
+            assert ctl.state is not None and not ctl.supervisor.flatten
             # the twin of the last state was the one prior, no twin candidate: close to it
-            twin = before @ ctl._twin.T
+            twin = before @ twin_matrix.T
             assert (ctl.state - twin).norm() < 0.5 * (ctl.state - before).norm()
         if step > 34 and ctl.state is None and handed_over is None:
             handed_over = step
         obs, _, _, _, info = env.step(action)
     assert flipped is not None and handed_over is not None, (flipped, handed_over)
     assert flipped + TWIN_RELOCK_GRACE <= handed_over <= flipped + TWIN_RELOCK_WINDOW
-    assert ctl.twin_relocks == 1
+    assert ctl.supervisor.twin_relocks == 1
 
 
 @pytest.mark.slow
 def test_the_acquisitions_bad_input_is_refused():
     from ncpa_gym.calibration import BenchCalibration
     from baselines.fast_and_furious import FastAndFurious
-    from po4ncpa_agent.feedback import from_calibration
 
     env = large_aberration_env(20)
-    with pytest.raises(ValueError, match="acquisition must be None or one of"):
-        from_calibration(env, acquisition="efc")
-    with pytest.raises(ValueError, match="relock must be > 1"):
-        from_calibration(env, acquisition="fast-and-furious", relock=1.0)
-    with pytest.raises(ValueError, match="relock_from must be one of"):
-        from_calibration(env, acquisition="fast-and-furious", relock_from="open-loop")
-    with pytest.raises(ValueError, match="twin_of must be one of"):
-        from_calibration(env, twin_of="twin")
-    with pytest.raises(ValueError, match="dither_pattern must be one of"):
-        from_calibration(env, dither_pattern="sine")
-    with pytest.raises(ValueError, match="relock_twin needs an acquisition"):
-        from_calibration(env, relock_twin=True)
+    model = optics_feedback(env, extra_modes=0).model
     with pytest.raises(ValueError, match="needs the env's calibration"):
-        TrackedStateFeedback(from_calibration(env).model, acquisition="fast-and-furious")
+        TrackedController(model, TrackedConfig.from_options(acquisition="fast-and-furious", forecast=False))
     with pytest.raises(ValueError, match="fast-and-furious works on standard imaging"):
-        from_calibration(gym.make("NCPA-DynamicPC-v0"), acquisition="fast-and-furious")
+        optics_feedback_acquired(gym.make("NCPA-DynamicPC-v0"))
     with pytest.raises(ValueError, match="take_over needs dm and last_change of shape"):
         FastAndFurious(BenchCalibration.from_env(env)).take_over(np.zeros(3), np.zeros(3))
