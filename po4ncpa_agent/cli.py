@@ -573,7 +573,7 @@ def cmd_convert(args: argparse.Namespace) -> int:
 
 
 def cmd_info(args: argparse.Namespace) -> int:
-    from .controller import load_plain
+    from .controller import LEGACY_FORMATS, LegacyCheckpointError, load_plain
 
     if not Path(args.checkpoint).is_file():
         raise SystemExit(f"po4ncpa info: --checkpoint {args.checkpoint}: no such file")
@@ -583,6 +583,11 @@ def cmd_info(args: argparse.Namespace) -> int:
         raise SystemExit(f"po4ncpa info: {exc}")
     if not isinstance(data, dict):
         raise SystemExit(f"po4ncpa info: {args.checkpoint} is not a PO4NCPA checkpoint")
+    if data.get("format") in LEGACY_FORMATS:
+        raise SystemExit(f"po4ncpa info: {LegacyCheckpointError(args.checkpoint, 'a latent-policy checkpoint of an earlier format')}")
+    if data.get("training"):  # a tracked controller's trained policy: its counters
+        data = {**data, "counters": {k: data["training"][k] for k in ("num_episodes", "num_timesteps",
+                                                                     "train_seconds")}}
     out = {"format": data.get("format"), "version": data.get("version"),
            "env_id": data.get("env_id"), "env_kwargs": data.get("env_kwargs"),
            "counters": data.get("counters"), "timings": data.get("timings"),

@@ -19,7 +19,7 @@ import torch
 
 from .frozen_flow import FrozenFlowForecast
 from .optics_model import OpticsDynamics
-from .refinement import OnlineRefiner
+from .refinement import OnlineRefinement, OnlineRefiner
 from .tracked_config import DIVERSITY, EstimatorConfig
 from .tracking import DiversityFit, LinearisedFit
 
@@ -70,6 +70,8 @@ class TrackedEstimator:
         elif config.fit == "diversity":
             self._fit = DiversityFit(model, config.iterations,
                                      DIVERSITY[model.coronagraph]["absolute_weight"])
+        if config.refinement is not None and not isinstance(config.refinement, OnlineRefinement):
+            raise ValueError(f"refinement must be an OnlineRefinement, got {type(config.refinement).__name__}")
         self.refiner = None if config.refinement is None else OnlineRefiner(model, config.refinement)
         self.stage_seconds = dict.fromkeys(ESTIMATOR_STAGES, 0.0)
         if self.refiner is not None:

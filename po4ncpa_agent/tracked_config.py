@@ -321,8 +321,11 @@ class TrackedConfig:
             est["refinement"] = OnlineRefinement(**est["refinement"])
         if est.get("wind") is not None:
             est["wind"] = tuple(est["wind"])
-        return cls(EstimatorConfig(**est), ControlConfig(**data["control"]),
-                   SupervisorConfig(**data["supervisor"]))
+        try:
+            return cls(EstimatorConfig(**est), ControlConfig(**data["control"]),
+                       SupervisorConfig(**data["supervisor"]))
+        except TypeError as exc:  # a field this version does not know
+            raise ValueError(f"a tracked config of another version: {exc}") from None
 
 
 OPTION_PART = {f.name: part for part, cls in (("estimator", EstimatorConfig), ("control", ControlConfig),

@@ -288,7 +288,7 @@ def test_r0_sweep_loads_no_shipped_policy_of_the_registered_physics():
     assert default_agents("NCPA-DynamicSI-v0", "x.pt", shipped=False)[-1] == "po4ncpa:x.pt"
     # with the shipped ones, a given checkpoint takes the place of the paper's agent only
     assert default_agents("NCPA-DynamicSI-v0", "x.pt")[-2:] == [
-        "po4ncpa:x.pt", "po4ncpa-latent:benchmarks/data/po4ncpa_latent_forecast_dynamic_si.pt"]
+        "po4ncpa:x.pt", "po4ncpa-tracked:benchmarks/data/po4ncpa_latent_forecast_dynamic_si.pt"]
 
 
 @pytest.mark.slow
@@ -300,21 +300,21 @@ def test_r0_sweep_runs_the_policy_shipped_for_each_r0(runs):
     from benchmarks.agents import r0_sweep_agents, shipped_r0_checkpoint
 
     assert shipped_r0_checkpoint(95) is not None and shipped_r0_checkpoint(15) is None
-    assert list(r0_sweep_agents(95)) == ["po4ncpa (trained at this r0)", "po4ncpa-latent (trained at this r0)"]
-    assert list(r0_sweep_agents(15)) == ["po4ncpa (r0 = 20 m policy)", "po4ncpa-latent (r0 = 20 m policy)"]
+    assert list(r0_sweep_agents(95)) == ["po4ncpa (trained at this r0)", "po4ncpa-tracked (trained at this r0)"]
+    assert list(r0_sweep_agents(15)) == ["po4ncpa (r0 = 20 m policy)", "po4ncpa-tracked (r0 = 20 m policy)"]
     rc, out, err = runs["r0"]
     assert rc == 0, err[-3000:]
     rows = [line for line in out.splitlines() if line.startswith("| ") and "po4ncpa" in line]
     assert len(rows) == 4 and rows[0].startswith("| 95 | po4ncpa (trained at this r0) |")
-    assert rows[1].startswith("| 95 | po4ncpa-latent (trained at this r0) |")
+    assert rows[1].startswith("| 95 | po4ncpa-tracked (trained at this r0) |")
     assert rows[2].startswith("| 15 | po4ncpa (r0 = 20 m policy) |")
-    assert rows[3].startswith("| 15 | po4ncpa-latent (r0 = 20 m policy) |")
+    assert rows[3].startswith("| 15 | po4ncpa-tracked (r0 = 20 m policy) |")
     # the frames at the DM stroke, k of the 6 summary frames (frames 20-25)
     assert "| frames at DM stroke |" in out
     assert all(re.search(r"\| \d / 6 \|", row) for row in rows)
     data = json.loads((runs.tmp / "r0" / "results.json").read_text())
     refs = ["open-loop", "fitting", "fitting-delay", "fast-and-furious"]
     assert [sorted(run["agents"]) for run in data["runs"]] == [
-        sorted(refs + ["po4ncpa (trained at this r0)", "po4ncpa-latent (trained at this r0)"]),
-        sorted(refs + ["po4ncpa (r0 = 20 m policy)", "po4ncpa-latent (r0 = 20 m policy)"])]
+        sorted(refs + ["po4ncpa (trained at this r0)", "po4ncpa-tracked (trained at this r0)"]),
+        sorted(refs + ["po4ncpa (r0 = 20 m policy)", "po4ncpa-tracked (r0 = 20 m policy)"])]
     _check_png(runs.tmp / "r0" / "strehl_vs_r0.png")

@@ -6,7 +6,8 @@ import pytest
 import torch
 
 import ncpa_gym  # noqa: F401
-from po4ncpa_agent.feedback import TrackedStateFeedback, calibration_model
+from po4ncpa_agent.controller import TrackedController, calibration_model
+from po4ncpa_agent.tracked_config import TrackedConfig
 from po4ncpa_agent.frozen_flow import FrozenFlowForecast, env_wind
 
 
@@ -75,8 +76,8 @@ def test_the_forecast_predicts_the_moving_screen(env, model):
 def test_the_controller_corrects_the_forecast(env, model):
     """With a forecast, the command corrects the tracked state moved by ``a @ T - a``; without
     one, the tracked state itself."""
-    plain = TrackedStateFeedback(model)
-    ahead = TrackedStateFeedback(model, forecast_wind=env_wind(env))
+    plain = TrackedController(model, TrackedConfig.from_options(forecast=False))
+    ahead = TrackedController(model, TrackedConfig.from_options(wind=env_wind(env)))
     transition = FrozenFlowForecast.for_model(model).transition(env_wind(env))
     obs, _ = env.reset(seed=0)
     for _ in range(10):
@@ -89,5 +90,5 @@ def test_the_controller_corrects_the_forecast(env, model):
     torch.testing.assert_close(ahead.command_state, ahead.state + drift)
     assert drift.abs().max() > 1e-3
     for bad in ((1.0,), (np.nan, 0.0), "east"):
-        with pytest.raises(ValueError, match="forecast_wind"):
-            TrackedStateFeedback(model, forecast_wind=bad)
+        with pytest.raises(ValueError, match="wind must be None or"):
+            TrackedConfig.from_options(wind=bad)

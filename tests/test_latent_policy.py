@@ -12,8 +12,11 @@ from benchmarks.registry import make_agent
 from benchmarks.agents import parse_agent_specs
 from po4ncpa_agent import LatentPolicyAgent, LatentPolicyConfig
 from po4ncpa_agent.cli import main as po4ncpa_main
-from po4ncpa_agent.latent_policy import LatentActor, imagined_return
+from po4ncpa_agent.control_law import LatentActor
+from po4ncpa_agent.controller import TrackedController
+from po4ncpa_agent.latent_policy import imagined_return
 from po4ncpa_agent.optics_model import OpticsDynamics
+from po4ncpa_agent.tracked_config import TrackedConfig
 
 torch.set_num_threads(1)
 
@@ -99,7 +102,7 @@ def test_learn_follows_the_continuing_schedule_and_round_trips(env, model, tmp_p
     assert agent.num_timesteps == 40 and len(agent._states) == 2 * 4 + 2 * 10
     assert all(0.5 < h["strehl_last"] <= 1.0 for h in agent.history)
     loaded = LatentPolicyAgent.load(tmp_path / "a.pt")
-    assert loaded.num_episodes == 4 and loaded.env_id == "NCPA-DynamicSI-v0"
+    assert loaded.num_episodes == 4 and loaded.controller.env_id == "NCPA-DynamicSI-v0"
     obs, _ = env.reset(seed=5)
     for _ in range(8):
         a, _ = agent.predict(obs)
@@ -139,13 +142,15 @@ def test_the_cli_the_spec_and_the_learning_curve(tmp_path):
                          "--policy-iterations", "1", "--checkpoint", str(path), "--no-progress",
                          "--threads", "1", "--forecast", "--extra-modes", "4",
                          "--dither", "0.03"]) == 0
-    assert parse_agent_specs(f"po4ncpa-latent:{path}") == [f"po4ncpa-latent:{path}"]
-    agent = make_agent(f"po4ncpa_latent:{path}")
-    assert isinstance(agent, LatentPolicyAgent) and agent.action_dim == 55
-    assert agent.env_id == "NCPA-StaticPC-v0" and agent.image_shape == (33, 33)
+    assert parse_agent_specs(f"po4ncpa-tracked:{path}") == [f"po4ncpa-tracked:{path}"]
+    controller = make_agent(f"po4ncpa_tracked:{path}")
+    assert isinstance(controller, TrackedController) and controller.action_dim == 55
+    assert controller.env_id == "NCPA-StaticPC-v0" and controller.image_shape == (33, 33)
+    est = controller.config.estimator
+    assert est.forecast and est.wind == (0.0, 0.0)  # --forecast: a static env's wind
+    assert controller.model.n_modal == 55 + 4 and est.dither == 0.03
+    agent = LatentPolicyAgent.load(path)
     assert agent.figure_key == "coronagraphic_light_last"
-    assert agent.controller.forecast_wind == (0.0, 0.0)  # --forecast: a static env's wind
-    assert agent.model.n_modal == 55 + 4 and agent.controller.dither == 0.03
     assert 0 < agent.history[0]["coronagraphic_light_last"] < 1
     assert po4ncpa_main(["plot", "--checkpoint", str(path), "--out", str(tmp_path / "c.png")]) == 0
     assert (tmp_path / "c.png").stat().st_size > 10_000
@@ -154,21 +159,31 @@ def test_the_cli_the_spec_and_the_learning_curve(tmp_path):
 @pytest.mark.training
 def test_the_cli_sets_the_acquisition_and_its_relock(tmp_path):
     """``--acquisition fast-and-furious --relock-from flat --relock 1.4 --twin-of state
-    --high-even-gain 0.5 --dither-pattern random --relock-twin`` reach the saved controller, which the loaded agent rebuilds (the
-    model's Noll indices, which the modal gain needs, saved with it)."""
+    --relock-twin --fit gauss-newton`` reach the saved controller's config, which the loaded
+    agent rebuilds; ``--law integrator`` saves the integrator's controller at once, and training
+    flags with it are refused."""
     path = tmp_path / "acq_cli.pt"
     assert po4ncpa_main(["train-latent", "--env", "NCPA-DynamicSI-v0", "--env-kwargs",
                          '{"remove_tip_tilt": false, "r0": 30, "max_episode_steps": 22}',
                          "--episodes", "1", "--hidden", "8", "--policy-iterations", "1",
                          "--acquisition", "fast-and-furious", "--relock-from", "flat",
-                         "--relock", "1.4", "--twin-of", "state", "--high-even-gain", "0.5",
-                         "--dither-pattern", "random", "--relock-twin", "--checkpoint", str(path), "--no-progress", "--threads", "1"]) == 0
-    controller = LatentPolicyAgent.load(path).controller
-    assert controller.acquisition == "fast-and-furious"
-    assert controller.relock_from == "flat" and controller.relock == 1.4
-    assert controller.twin_of == "state" and controller.high_even_gain == 0.5
-    assert controller.model.first_noll == 2 and controller._modal_gain.min() == 0.5
-    assert controller.dither_pattern == "random" and controller.relock_twin
+                         "--relock", "1.4", "--twin-of", "state", "--relock-twin", "--fit", "gauss-newton",
+                         "--checkpoint", str(path), "--no-progress", "--threads", "1"]) == 0
+    config = LatentPolicyAgent.load(path).controller.config
+    assert config.supervisor.acquisition == "fast-and-furious" and config.supervisor.relock_twin
+    assert config.supervisor.relock_from == "flat" and config.supervisor.relock == 1.4
+    assert config.estimator.twin_of == "state" and config.estimator.fit == "gauss-newton"
+    integrator = tmp_path / "integrator.pt"
+    assert po4ncpa_main(["train-latent", "--env", "NCPA-DynamicPC-v0", "--law", "integrator",
+                         "--extra-modes", "4", "--gain", "0.8", "--checkpoint", str(integrator)]) == 0
+    saved = TrackedController.load(integrator)
+    assert saved.actor is None and saved.config.control.gain == 0.8 and saved.model.n_extra == 4
+    assert saved.config.estimator.forecast and saved.env_id == "NCPA-DynamicPC-v0"
+    with pytest.raises(ValueError, match="holds no trained policy"):
+        LatentPolicyAgent.load(integrator)
+    with pytest.raises(SystemExit, match="--law integrator trains nothing: --hidden do not apply"):
+        po4ncpa_main(["train-latent", "--env", "NCPA-DynamicPC-v0", "--law", "integrator",
+                      "--hidden", "8", "--checkpoint", str(integrator)])
 
 
 def test_bad_input_is_refused(env, model, tmp_path):
@@ -178,18 +193,15 @@ def test_bad_input_is_refused(env, model, tmp_path):
         LatentPolicyConfig(lr_final=0.0)
     with pytest.raises(ValueError, match="actor_inputs"):
         LatentPolicyConfig(actor_inputs="pixels")
-    with pytest.raises(ValueError, match="env or a model"):
+    with pytest.raises(ValueError, match="needs an env"):
         LatentPolicyAgent()
     torch.save({"format": "something else"}, tmp_path / "x.pt")
-    with pytest.raises(ValueError, match="not a latent-policy checkpoint"):
+    with pytest.raises(ValueError, match="not a tracked-controller checkpoint"):
         LatentPolicyAgent.load(tmp_path / "x.pt")
     with pytest.raises(SystemExit, match="no such file"):
         po4ncpa_main(["train-latent", "--env", "NCPA-StaticSI-v0", "--model", str(tmp_path / "no.pt"),
                       "--checkpoint", str(tmp_path / "y.pt")])
-    with pytest.raises(SystemExit, match="--extra-modes is for --model calibration"):
-        po4ncpa_main(["train-latent", "--env", "NCPA-StaticSI-v0", "--model", str(tmp_path / "x.pt"),
-                      "--extra-modes", "10", "--checkpoint", str(tmp_path / "y.pt")])
-    with pytest.raises(SystemExit, match="--extra-modes must be >= 0"):
+    with pytest.raises(SystemExit, match="extra_modes must be >= 0, got -1"):
         po4ncpa_main(["train-latent", "--env", "NCPA-StaticSI-v0", "--extra-modes", "-1",
                       "--checkpoint", str(tmp_path / "y.pt")])
 
@@ -202,16 +214,16 @@ def test_with_an_acquisition_the_checkpoint_keeps_its_calibration(tmp_path):
     env = gym.make("NCPA-DynamicSI-v0", remove_tip_tilt=False, r0=30.0, max_episode_steps=24)
     model = OpticsDynamics.from_env(env, extra_modes=4)
     agent = LatentPolicyAgent(env, LatentPolicyConfig(hidden=8, batch_size=4, policy_iterations=1),
-                              model=model, controller_kwargs={"acquisition": "fast-and-furious",
-                                                              "probe_steps": 20})
+                              model=model, tracked=TrackedConfig.from_options(acquisition="fast-and-furious"))
     agent.learn(1, progress_bar=False, checkpoint_path=tmp_path / "acq.pt")
     assert len(agent._states) == 4  # the tracked steps after the 20 of the acquisition
     saved = torch.load(tmp_path / "acq.pt", weights_only=True)  # tensors and plain data only
-    assert saved["format"] == "po4ncpa-latent" and saved["version"] == 2
+    assert saved["format"] == "po4ncpa-tracked" and saved["version"] == 3
     assert saved["env_kwargs"] == {"remove_tip_tilt": False, "r0": 30.0, "max_episode_steps": 24}
-    calibration = saved["controller_kwargs"]["calibration"]
+    calibration = saved["calibration"]
     assert isinstance(calibration["m1"], torch.Tensor) and calibration["m1"].dtype == torch.complex128
-    assert saved["controller_kwargs"]["acquisition"] == "fast-and-furious"
+    assert saved["config"]["supervisor"]["acquisition"] == "fast-and-furious"
+    assert saved["config"]["supervisor"]["probe_steps"] == 20
     loaded = LatentPolicyAgent.load(tmp_path / "acq.pt")
     np.testing.assert_array_equal(loaded.controller.calibration.z_max, agent.controller.calibration.z_max)
     obs, _ = env.reset(seed=3)

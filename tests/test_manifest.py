@@ -1,11 +1,12 @@
 """The manifest of the shipped controllers (``benchmarks/data/models.toml``,
 ``benchmarks.manifest``) and the checkpoint schema: every entry loads, matches its sha256, builds
 its env from the id and kwargs its checkpoint stores, and acts; the converted latent-state
-checkpoints act bit for bit as before on recorded frames; an old-format checkpoint is refused
-with the conversion command; a malformed manifest is refused with one line."""
+checkpoints act bit for bit as before on recorded frames; a checkpoint of an earlier format is
+refused with the conversion command, which rewrites it with the same weights and options; a malformed manifest is refused with one line."""
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import os
 import shutil
@@ -18,9 +19,9 @@ import torch
 
 import ncpa_gym  # noqa: F401  (registers the envs)
 from benchmarks.manifest import EXPERIMENTS, MANIFEST_PATH, ManifestError, load_manifest
-from po4ncpa_agent import PO4NCPA, LatentPolicyAgent
-from po4ncpa_agent.latent_policy import (FORMAT, LEGACY_FORMAT, VERSION, LatentPolicyController,
-                                         LegacyCheckpointError)
+from po4ncpa_agent import PO4NCPA
+from po4ncpa_agent.controller import FORMAT, LEGACY_FORMATS, VERSION, LegacyCheckpointError, TrackedController
+from po4ncpa_agent.tracked_config import TrackedConfig
 
 torch.set_num_threads(1)
 MANIFEST = load_manifest()
@@ -36,7 +37,7 @@ def test_the_manifest_names_two_controllers_per_experiment():
     assert [m.name for m in MANIFEST.find(experiment="static-pc", role="paper")] == []
     assert "no_paper_agent" in MANIFEST.experiments["static-pc"]
     for r0 in (95, 30, 20):
-        assert {m.kind for m in MANIFEST.find(experiment="r0-sweep", r0=r0)} == {"po4ncpa", "po4ncpa-latent"}
+        assert {m.kind for m in MANIFEST.find(experiment="r0-sweep", r0=r0)} == {"po4ncpa", "po4ncpa-tracked"}
     assert MANIFEST.get("dynamic-si-best").spec.endswith("po4ncpa_latent_forecast_dynamic_si.pt")
     assert all(m.budget_minutes <= 120 for m in MANIFEST.models)
 
@@ -52,8 +53,8 @@ def test_every_entry_loads_matches_builds_its_env_and_acts(name):
         agent = PO4NCPA.load(model.path, verbose=0)
     else:
         assert data["format"] == FORMAT and data["version"] == VERSION
-        assert data["num_episodes"] == model.train_episodes
-        agent = LatentPolicyAgent.load(model.path)
+        assert data["training"]["num_episodes"] == model.train_episodes
+        agent = TrackedController.load(model.path)
     assert (data["env_id"], data["env_kwargs"]) == (model.env_id, model.env_kwargs)
     assert (agent.env_id, agent.env_kwargs) == (model.env_id, model.env_kwargs)
     env = gym.make(data["env_id"], **data["env_kwargs"])
@@ -65,9 +66,9 @@ def test_every_entry_loads_matches_builds_its_env_and_acts(name):
     env.close()
 
 
-RECORDED_SETTINGS = {"po4ncpa_latent_forecast_dynamic_si": {"estimator": "linearised"},
-                     "po4ncpa_latent_static_pc": {"estimator": "gauss-newton", "dither": 0.08}}
-"""The controller settings the recordings were made with, where the checkpoint's now differ: the
+RECORDED_SETTINGS = {"po4ncpa_latent_forecast_dynamic_si": {"fit": "linearised"},
+                     "po4ncpa_latent_static_pc": {"fit": "gauss-newton", "dither": 0.08}}
+"""The estimator settings the recordings were made with, where the checkpoint's now differ: the
 tracked fit was Gauss-Newton unless named here (the diversity fit, the default behind the
 coronagraphs and with an acquisition, came after them), and the static-PC checkpoint's dither
 was ``DEFAULTS``' 0.08 (rewritten to 0 for the diversity fit)."""
@@ -85,14 +86,17 @@ def _recorded() -> dict[str, dict[str, np.ndarray]]:
 @pytest.mark.parametrize("name", sorted(_recorded()))
 def test_converted_latent_checkpoints_act_as_before(name):
     """Frames and commands recorded in closed loop (seed 7) with the checkpoint before its
-    conversion to schema 2 (an acquisition's frames and the actor's after them), with the tracked
-    fit and dither of that time (``RECORDED_SETTINGS``): the converted file gives the same
-    commands with them, bit for bit."""
+    conversions (schema 2, then the tracked-controller format: an acquisition's frames and the
+    actor's after them), with the tracked fit and dither of that time (``RECORDED_SETTINGS``):
+    the composed controller of the converted file gives the same commands with them, bit for bit."""
     rec = _recorded()[name]
-    agent = LatentPolicyAgent.load(MANIFEST_PATH.parent / f"{name}.pt")
-    settings = RECORDED_SETTINGS.get(name, {"estimator": "gauss-newton"})
-    controller = LatentPolicyController(agent.model, agent.actor,
-                                        **{**agent.controller_kwargs, **settings})
+    shipped = TrackedController.load(MANIFEST_PATH.parent / f"{name}.pt")
+    config = shipped.config
+    settings = {"fit": "gauss-newton", **RECORDED_SETTINGS.get(name, {})}
+    # the fit's own iterations and prior weight, as the recording's controller resolved them
+    estimator = dataclasses.replace(config.estimator, iterations=None, prior_weight=None, **settings)
+    controller = TrackedController(shipped.model, dataclasses.replace(config, estimator=estimator),
+                                   shipped.actor, shipped.calibration)
     for images, prev, expected in zip(rec["images"], rec["prev_action"], rec["actions"]):
         action, _ = controller.predict({"images": images, "prev_action": prev})
         assert action.dtype == expected.dtype
@@ -100,54 +104,77 @@ def test_converted_latent_checkpoints_act_as_before(name):
     assert controller.state is not None  # past the probes / the acquisition
 
 
-def _legacy_copy(path: Path, out: Path) -> None:
-    """``path`` (schema 2) written as the format before it: no version, no env kwargs, the
-    horizon a tuple and an acquisition's calibration as numpy arrays."""
+def _earlier_copies(path: Path, out: Path) -> tuple[Path, Path]:
+    """``path`` written in the two formats before the present one (``out``-v2.pt, ``out``-v1.pt):
+    version 2 held the controller's options as flat keywords of the first design, the
+    training record at the top level; the first format had no version, no env kwargs, the
+    horizon and image shape as tuples and an acquisition's calibration as numpy arrays."""
     data = torch.load(path, map_location="cpu", weights_only=True)
-    data["format"] = LEGACY_FORMAT
-    del data["version"], data["env_kwargs"]
-    data["config"]["horizon"] = tuple(data["config"]["horizon"])
-    data["image_shape"] = tuple(data["image_shape"])
-    calibration = data["controller_kwargs"].get("calibration")
-    if calibration is not None:
-        data["controller_kwargs"]["calibration"] = {
-            k: v.numpy() if isinstance(v, torch.Tensor) else v for k, v in calibration.items()}
-    torch.save(data, out)
+    config = data["config"]
+    est = dict(config["estimator"])
+    flat = {("estimator" if k == "fit" else k): v for k, v in est.items()
+            if k not in ("forecast", "wind", "extra_modes", "refinement")}
+    if est["forecast"]:
+        flat["forecast_wind"] = tuple(est["wind"])
+    sup = {("seed" if k == "probe_seed" else k): v for k, v in config["supervisor"].items()}
+    flat.update(config["control"], **sup)
+    if data["calibration"] is not None:
+        flat["calibration"] = data["calibration"]
+    training = data["training"]
+    v2 = {"format": LEGACY_FORMATS[1], "version": 2, "config": training["config"],
+          "model_meta": data["model_meta"], "model": data["model"], "actor": data["actor"]["weights"],
+          "controller_kwargs": flat, "env_id": data["env_id"], "env_kwargs": data["env_kwargs"],
+          "image_shape": data["image_shape"],
+          **{k: training[k] for k in ("num_episodes", "num_timesteps", "train_seconds", "history")}}
+    torch.save(v2, out.with_name(out.stem + "-v2.pt"))
+    v1 = dict(v2, format=LEGACY_FORMATS[0], image_shape=tuple(v2["image_shape"]),
+              config=dict(v2["config"], horizon=tuple(v2["config"]["horizon"])))
+    del v1["version"], v1["env_kwargs"]
+    if "calibration" in flat:
+        v1["controller_kwargs"] = dict(flat, calibration={
+            k: v.numpy() if isinstance(v, torch.Tensor) else v for k, v in flat["calibration"].items()})
+    torch.save(v1, out.with_name(out.stem + "-v1.pt"))
+    return out.with_name(out.stem + "-v2.pt"), out.with_name(out.stem + "-v1.pt")
 
 
-def test_an_old_format_checkpoint_is_refused_with_the_conversion_command(tmp_path, capsys):
+def test_an_earlier_format_checkpoint_is_refused_with_the_conversion_command(tmp_path, capsys):
     from po4ncpa_agent.cli import main as po4ncpa_main
 
-    shipped = MANIFEST.get("r0-sweep-30m-best").path
-    old = tmp_path / "old.pt"
-    _legacy_copy(shipped, old)
-    with pytest.raises(LegacyCheckpointError) as refused:
-        LatentPolicyAgent.load(old)
-    message = str(refused.value)
-    assert "\n" not in message and f"po4ncpa convert {old} NEW.pt --env-kwargs JSON" in message
-    for command in (["info", "--checkpoint", str(old)],
-                    ["plot", "--checkpoint", str(old), "--out", str(tmp_path / "c.png")]):
-        with pytest.raises(SystemExit, match="po4ncpa convert"):
-            po4ncpa_main(command)
-    with pytest.raises(SystemExit) as usage:  # the old format did not record them: required
-        po4ncpa_main(["convert", str(old), str(tmp_path / "new.pt")])
-    assert usage.value.code == 2
+    shipped = MANIFEST.get("r0-sweep-20m-best").path
+    v2, v1 = _earlier_copies(shipped, tmp_path / "old")
+    for old in (v2, v1):
+        with pytest.raises(LegacyCheckpointError) as refused:
+            TrackedController.load(old)
+        message = str(refused.value)
+        assert "\n" not in message and f"po4ncpa convert {old} NEW.pt" in message
+        for command in (["info", "--checkpoint", str(old)],
+                        ["plot", "--checkpoint", str(old), "--out", str(tmp_path / "c.png")]):
+            with pytest.raises(SystemExit, match="po4ncpa convert"):
+                po4ncpa_main(command)
+    with pytest.raises(SystemExit, match="did not record the env kwargs"):  # the first format: required
+        po4ncpa_main(["convert", str(v1), str(tmp_path / "new1.pt")])
+    with pytest.raises(SystemExit, match="records its env kwargs"):
+        po4ncpa_main(["convert", str(v2), str(tmp_path / "new2.pt"), "--env-kwargs", "{}"])
+    kwargs = {"remove_tip_tilt": False, "r0": 20, "max_episode_steps": 60}
+    assert po4ncpa_main(["convert", str(v1), str(tmp_path / "new1.pt"), "--env-kwargs", json.dumps(kwargs)]) == 0
+    assert po4ncpa_main(["convert", str(v2), str(tmp_path / "new2.pt")]) == 0
     capsys.readouterr()
-    kwargs = {"remove_tip_tilt": False, "r0": 30, "max_episode_steps": 60}
-    assert po4ncpa_main(["convert", str(old), str(tmp_path / "new.pt"), "--env-kwargs", json.dumps(kwargs)]) == 0
-    new = torch.load(tmp_path / "new.pt", map_location="cpu", weights_only=True)
-    assert (new["format"], new["version"], new["env_kwargs"]) == (FORMAT, VERSION, kwargs)
     again = torch.load(shipped, map_location="cpu", weights_only=True)
-    for key in ("actor", "model"):
-        assert all(torch.equal(new[key][k], again[key][k]) for k in again[key])
-    with pytest.raises(SystemExit, match="not a legacy latent-policy checkpoint"):
-        po4ncpa_main(["convert", str(tmp_path / "new.pt"), str(tmp_path / "x.pt"), "--env-kwargs", "{}"])
+    for new in ("new1.pt", "new2.pt"):
+        converted = torch.load(tmp_path / new, map_location="cpu", weights_only=True)
+        assert (converted["format"], converted["version"], converted["env_kwargs"]) == (FORMAT, VERSION, kwargs)
+        assert converted["config"] == again["config"] and converted["training"] == again["training"]
+        assert all(torch.equal(converted["model"][k], again["model"][k]) for k in again["model"])
+        assert all(torch.equal(converted["actor"]["weights"][k], again["actor"]["weights"][k])
+                   for k in again["actor"]["weights"])
+    with pytest.raises(SystemExit, match="not a latent-policy checkpoint of an earlier format"):
+        po4ncpa_main(["convert", str(tmp_path / "new2.pt"), str(tmp_path / "x.pt")])
 
 
 def test_an_unreadable_checkpoint_is_not_called_a_legacy_one(tmp_path):
     (tmp_path / "junk.pt").write_bytes(b"not a checkpoint")
     with pytest.raises(ValueError, match="is not a checkpoint torch.load can read") as refused:
-        LatentPolicyAgent.load(tmp_path / "junk.pt")
+        TrackedController.load(tmp_path / "junk.pt")
     assert not isinstance(refused.value, LegacyCheckpointError)
 
 
@@ -160,7 +187,7 @@ def _manifest_copy(tmp_path: Path, text: str | None = None) -> Path:
     return path
 
 
-_BEST_SI = 'name = "dynamic-si-best"\nkind = "po4ncpa-latent"'
+_BEST_SI = 'name = "dynamic-si-best"\nkind = "po4ncpa-tracked"'
 BAD = {
     "missing key": (('file = "po4ncpa_dynamic_pc.pt"\n', ""), "'dynamic-pc-paper': missing key(s) file"),
     "unknown kind": ((_BEST_SI, 'name = "dynamic-si-best"\nkind = "ppo"'),
@@ -220,7 +247,7 @@ def test_ncpa_bench_models(tmp_path, capsys):
     listed = json.loads(capsys.readouterr().out)
     assert [m["name"] for m in listed["models"]] == [m.name for m in MANIFEST.models]
     assert listed["models"][0]["evaluations"][0]["values"] == {"strehl": [0.9918]}
-    bad = _manifest_copy(tmp_path, MANIFEST_PATH.read_text().replace('kind = "po4ncpa-latent"', 'kind = "sac"', 1))
+    bad = _manifest_copy(tmp_path, MANIFEST_PATH.read_text().replace('kind = "po4ncpa-tracked"', 'kind = "sac"', 1))
     with pytest.raises(SystemExit) as refused:
         main(["models", "--manifest", str(bad)])
     assert refused.value.code == 2

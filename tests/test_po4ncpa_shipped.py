@@ -89,7 +89,7 @@ def test_shipped_latent_checkpoint(env_id, forecast):
     path = DATA_DIR / name
     best = [m for m in shipped_models(env_id) if "best" in m.roles]  # the manifest's
     assert [m.path for m in best] == [path] and path.stat().st_size < 5e6
-    assert any(spec.startswith("po4ncpa-latent:") and spec.endswith(name)
+    assert any(spec.startswith("po4ncpa-tracked:") and spec.endswith(name)
                for spec in default_agents(env_id))
     agent = LatentPolicyAgent.load(path)
     assert agent.env_id == env_id
@@ -127,17 +127,18 @@ def test_shipped_latent_r0_sweep_checkpoint(r0):
     schedule; it loads without the env and hands the start to F&F."""
     from benchmarks.agents import r0_sweep_agents
     from po4ncpa_agent import LatentPolicyAgent
-    from po4ncpa_agent.feedback import ACQUIRE_STEPS
+    from po4ncpa_agent.tracked_config import ACQUIRE_STEPS
 
     path = DATA_DIR / SHIPPED_LATENT_R0[r0]
-    assert shipped_r0_checkpoint(r0, "po4ncpa-latent") == path and path.stat().st_size < 5e6
-    assert r0_sweep_agents(r0)["po4ncpa-latent (trained at this r0)"].endswith(path.name)
+    assert shipped_r0_checkpoint(r0, "po4ncpa-tracked") == path and path.stat().st_size < 5e6
+    assert r0_sweep_agents(r0)["po4ncpa-tracked (trained at this r0)"].endswith(path.name)
     agent = LatentPolicyAgent.load(path)
     env = gym.make("NCPA-DynamicSI-v0", remove_tip_tilt=False, r0=r0)
     controller = agent.controller
-    assert controller.acquisition == "fast-and-furious" and controller.probe_steps == ACQUIRE_STEPS
+    sup = controller.config.supervisor
+    assert sup.acquisition == "fast-and-furious" and sup.probe_steps == ACQUIRE_STEPS
     if r0 == 20.0:  # the rules it is documented with (docs/reproduction.md, section 6)
-        assert controller.relock_from == "flat" and controller.twin_of == "state" and controller.relock_twin
+        assert sup.relock_from == "flat" and controller.config.estimator.twin_of == "state" and sup.relock_twin
     np.testing.assert_allclose(controller.calibration.z_max, env.unwrapped.core.z_max, rtol=1e-6)
     flat = np.array([h["flatten_dm"] for h in agent.history])
     seconds = np.array([h["train_seconds"] for h in agent.history])

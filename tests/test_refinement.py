@@ -11,7 +11,8 @@ import torch
 import ncpa_gym  # noqa: F401
 from benchmarks.agents import parse_agent_specs
 from benchmarks.registry import make_agent
-from po4ncpa_agent.feedback import TrackedStateFeedback, from_calibration
+from po4ncpa_agent.controller import TrackedController, optics_feedback
+from po4ncpa_agent.tracked_config import TrackedConfig
 from po4ncpa_agent.optics_model import episode_offsets
 from po4ncpa_agent.refinement import OnlineRefinement
 
@@ -46,22 +47,22 @@ def test_bad_settings_are_refused_with_one_line():
         assert "\n" not in str(exc.value)
     env = gym.make("NCPA-StaticSI-v0")
     with pytest.raises(ValueError, match="refinement must be an OnlineRefinement, got dict"):
-        from_calibration(env, extra_modes=0, refinement={"every": 5})
+        optics_feedback(env, extra_modes=0, refinement={"every": 5})
 
 
 def test_a_refinement_never_due_commands_as_none_and_keeps_frames_across_episodes():
     """Storing the frames changes nothing: with no refinement due the actions are bit for bit
     those of the controller without one; the frames outlive the episode."""
     env = gym.make("NCPA-StaticSI-v0", dm_shift=(0.02, 0.0))
-    plain = from_calibration(env, extra_modes=0)
-    kept = from_calibration(env, extra_modes=0,
+    plain = optics_feedback(env, extra_modes=0)
+    kept = optics_feedback(env, extra_modes=0,
                             refinement=OnlineRefinement(every=1000, capacity=100, frames=2))
     a = play(plain, env, [3, 4], 8)
     b = play(kept, env, [3, 4], 8)
     for (_, first), (_, second) in zip(a, b):
         assert torch.equal(first, second)
     # 8 steps, the first fit at the 7th: 2 fitted frames per episode, 2 frames stored each
-    assert len(kept.refiner) == 8 and kept.refiner.refinements == 0
+    assert len(kept.estimator.refiner) == 8 and kept.estimator.refiner.refinements == 0
     assert "refinement" in kept.stage_seconds and "refinement" not in plain.stage_seconds
 
 
@@ -69,35 +70,41 @@ def test_the_spec_builds_the_refined_controller():
     env = gym.make("NCPA-StaticSI-v0")
     assert parse_agent_specs("optics-feedback-refined") == ["optics-feedback-refined"]
     agent = make_agent("optics-feedback-refined", env)
-    assert isinstance(agent, TrackedStateFeedback) and agent.refiner is not None
-    assert agent.refiner.settings == OnlineRefinement()
-    assert make_agent("optics-feedback", env).refiner is None
+    assert isinstance(agent, TrackedController) and agent.estimator.refiner is not None
+    assert agent.estimator.refiner.settings == OnlineRefinement()
+    assert not agent.config.estimator.forecast
+    assert make_agent("optics-feedback", env).estimator.refiner is None
 
 
 def test_a_due_refinement_learns_the_coupling_and_leaves_the_model():
     env = gym.make("NCPA-StaticSI-v0", dm_gain_error=0.2)
-    controller = from_calibration(env, extra_modes=0,
+    controller = optics_feedback(env, extra_modes=0,
                                   refinement=OnlineRefinement(every=2, steps=3, batch=4, frames=2))
     model = {k: v.clone() for k, v in controller.model.state_dict().items()}
-    assert controller.refiner.coupling is None
+    assert controller.estimator.refiner.coupling is None
     play(controller, env, [0], 9)  # fitted frames at steps 6, 7, 8: one refinement after 7
-    assert controller.refiner.refinements == 1 and np.isfinite(controller.refiner.last_loss)
+    assert controller.estimator.refiner.refinements == 1 and np.isfinite(controller.estimator.refiner.last_loss)
     k = controller.action_dim
-    coupling = controller.refiner.coupling
+    coupling = controller.estimator.refiner.coupling
     assert coupling.shape == (k, controller.model.n_modal)
     assert 0 < float((coupling - torch.eye(k)).abs().max()) < 0.1  # 3 steps from [I, 0]
     # the command cancels the state's coupled part: d @ G = -gain z for z in the DM's span
     z = torch.randn(k) @ coupling
-    assert torch.allclose(controller._command(z, None) @ coupling, -z, atol=1e-4)
+    assert torch.allclose(controller.law(z, None) @ coupling, -z, atol=1e-4)
     for key, value in controller.model.state_dict().items():
         assert torch.equal(value, model[key]), key
 
 
 def test_refinement_with_the_forecast_or_a_policy_is_refused():
     env = gym.make("NCPA-DynamicSI-v0")
-    with pytest.raises(ValueError, match="refinement needs the integrator without the forecast"):
-        from_calibration(env, extra_modes=0, forecast_wind=(0.1, 0.0),
-                         refinement=OnlineRefinement())
+    with pytest.raises(ValueError, match="refinement needs the tracking without the forecast"):
+        optics_feedback(env, extra_modes=0, wind=(0.1, 0.0), refinement=OnlineRefinement())
+    with pytest.raises(ValueError, match="refinement needs the integrator"):
+        from po4ncpa_agent.control_law import LatentActor
+
+        model = optics_feedback(env, extra_modes=0, forecast=False).model
+        TrackedController.from_env(env, TrackedConfig.from_options(refinement=OnlineRefinement()),
+                                   model=model, actor=LatentActor(model.n_modal, model.n_commands, 4))
 
 
 @pytest.mark.slow
@@ -106,14 +113,14 @@ def test_on_a_shifted_dm_the_refined_coupling_predicts_held_out_frames_better():
     predicts frames it never saw better than the nominal one: in each held-out episode the state
     of frame 6 is fitted to the first 7 frames, and the last 14 are predicted from the commands."""
     env = gym.make("NCPA-StaticSI-v0", dm_shift=(0.05, 0.0))
-    refined = from_calibration(env, refinement=OnlineRefinement())
+    refined = optics_feedback(env, refinement=OnlineRefinement())
     play(refined, env, range(8), 20)
-    assert refined.refiner.refinements >= 5
+    assert refined.estimator.refiner.refinements >= 5
     model = refined.model
-    held_out = play(from_calibration(env), env, range(500, 504), 20)
+    held_out = play(optics_feedback(env), env, range(500, 504), 20)
     errors = {}
     for name, coupling in (("nominal", model.pad(torch.eye(model.n_commands), model.n_modal)),
-                           ("refined", refined.refiner.coupling)):
+                           ("refined", refined.estimator.refiner.coupling)):
         total = 0.0
         for frames, actions in held_out:
             rel = episode_offsets(actions)

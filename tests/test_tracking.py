@@ -9,8 +9,8 @@ import pytest
 import torch
 
 import ncpa_gym  # noqa: F401
-from po4ncpa_agent.feedback import (DIVERSITY, ESTIMATORS, STAGES, acquired_from_calibration,
-                                   default_estimator, forecast_from_calibration, from_calibration)
+from po4ncpa_agent.controller import STAGES, optics_feedback, optics_feedback_acquired
+from po4ncpa_agent.tracked_config import DIVERSITY, ESTIMATORS, default_estimator
 from po4ncpa_agent.optics_model import OpticsDynamics
 from po4ncpa_agent.tracking import DiversityFit, LinearisedFit
 
@@ -111,8 +111,8 @@ def test_bad_input_is_refused():
     with pytest.raises(ValueError, match="damping"):
         LinearisedFit(model, 3, damping=-1.0)
     env = gym.make("NCPA-DynamicSI-v0")
-    with pytest.raises(ValueError, match="estimator must be one of"):
-        forecast_from_calibration(env, estimator="newton")
+    with pytest.raises(ValueError, match="fit must be None or one of"):
+        optics_feedback(env, fit="newton")
 
 
 @pytest.mark.slow
@@ -125,15 +125,18 @@ def test_each_focal_plane_gets_the_estimator_measured_best_there():
     for args in (("none", True, True), ("perfect", True, False), ("perfect", False, False),
                  ("vortex", True, False), ("vortex", False, False)):
         assert default_estimator(*args) == "diversity", args
-    with pytest.raises(ValueError, match="coronagraph must be one of"):
+    with pytest.raises(ValueError, match="focal plane must be one of"):
         default_estimator("lyot", True, False)
-    assert from_calibration(gym.make("NCPA-DynamicSI-v0"), extra_modes=0).estimator == "gauss-newton"
-    controller = forecast_from_calibration(gym.make("NCPA-DynamicSI-v0"))
-    assert controller.estimator == "linearised" and controller.iterations == 3
-    acquired = acquired_from_calibration(gym.make("NCPA-DynamicSI-v0"), extra_modes=0)
-    assert acquired.estimator == "diversity" and acquired.iterations == DIVERSITY["none"]["passes"]
-    pc = from_calibration(gym.make("NCPA-DynamicPC-v0"), extra_modes=0)
-    assert pc.estimator == "diversity" and pc.iterations == DIVERSITY["perfect"]["passes"]
+
+    def fit(controller):
+        return controller.config.estimator.fit, controller.config.estimator.iterations
+
+    si = gym.make("NCPA-DynamicSI-v0")
+    assert fit(optics_feedback(si, extra_modes=0, forecast=False))[0] == "gauss-newton"
+    assert fit(optics_feedback(si)) == ("linearised", 3)
+    assert fit(optics_feedback_acquired(si, extra_modes=0)) == ("diversity", DIVERSITY["none"]["passes"])
+    assert fit(optics_feedback(gym.make("NCPA-DynamicPC-v0"), extra_modes=0, forecast=False)) == (
+        "diversity", DIVERSITY["perfect"]["passes"])
 
 
 @pytest.mark.slow
@@ -142,7 +145,7 @@ def test_closes_the_loop_in_real_time_steps_on_dynamic_si():
     and books its time in the stages."""
     steps = 80
     env = gym.make("NCPA-DynamicSI-v0", max_episode_steps=steps)
-    controller = forecast_from_calibration(env)
+    controller = optics_feedback(env)
     obs, info = env.reset(seed=3)
     strehl = []
     for _ in range(steps):
@@ -186,4 +189,4 @@ def test_the_diversity_fits_bad_input_is_refused(model):
     with pytest.raises(ValueError, match="at least two frames"):
         DiversityFit(model, 1, 1.0).fit(frames[:1], offsets[:1], prior[None], 0.003)
     with pytest.raises(ValueError, match="frames_per_fit >= 2"):
-        forecast_from_calibration(gym.make("NCPA-DynamicPC-v0"), extra_modes=0, frames_per_fit=1)
+        optics_feedback(gym.make("NCPA-DynamicPC-v0"), extra_modes=0, frames_per_fit=1)

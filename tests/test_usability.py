@@ -132,29 +132,29 @@ def test_progress_bars_still_draw_on_a_terminal(tmp_path):
 @pytest.mark.slow
 def test_labels_keep_the_hyphen_the_user_typed(tmp_path):
     run = _bench("compare", "--env", "NCPA-StaticPC-v0", "--episodes", "1", "--steps", "2", "--out", str(tmp_path),
-                 "--agents", f"open-loop,po4ncpa-latent:{LATENT_PC}", "--no-figures", "--no-progress")
+                 "--agents", f"open-loop,po4ncpa-tracked:{LATENT_PC}", "--no-figures", "--no-progress")
     assert run.returncode == 0, run.stderr
     data = json.loads((tmp_path / "results.json").read_text())
-    assert list(data["agents"]) == ["open-loop", "po4ncpa-latent:po4ncpa_latent_static_pc"]
-    assert data["agents"]["po4ncpa-latent:po4ncpa_latent_static_pc"]["metadata"]["spec"] == \
-        f"po4ncpa-latent:{LATENT_PC}"
-    assert "| po4ncpa-latent:po4ncpa_latent_static_pc |" in run.stdout
+    assert list(data["agents"]) == ["open-loop", "po4ncpa-tracked:po4ncpa_latent_static_pc"]
+    assert data["agents"]["po4ncpa-tracked:po4ncpa_latent_static_pc"]["metadata"]["spec"] == \
+        f"po4ncpa-tracked:{LATENT_PC}"
+    assert "| po4ncpa-tracked:po4ncpa_latent_static_pc |" in run.stdout
 
 
 def test_unknown_agent_error_lists_the_hyphenated_spellings(tmp_path):
     run = _bench("compare", "--agents", "po4ncpa-latnt:x.pt", "--out", str(tmp_path))
     assert run.returncode == 2
     assert "unknown agent 'po4ncpa-latnt'" in run.stderr
-    assert "po4ncpa-latent:PATH" in run.stderr and "po4ncpa-feedback:PATH" in run.stderr
-    assert "po4ncpalatent" not in run.stderr and "po4ncpafeedback" not in run.stderr
+    assert "po4ncpa-tracked:PATH" in run.stderr
+    assert "po4ncpatracked" not in run.stderr
 
 
 def test_underscores_read_as_hyphens_in_agent_specs():
     from benchmarks.agents import agent_labels, parse_agent_specs
 
-    specs = parse_agent_specs(f"po4ncpa_latent:{LATENT_PC}")
-    assert specs == [f"po4ncpa-latent:{LATENT_PC}"]
-    assert agent_labels(specs) == ["po4ncpa-latent:po4ncpa_latent_static_pc"]
+    specs = parse_agent_specs(f"po4ncpa_tracked:{LATENT_PC}")
+    assert specs == [f"po4ncpa-tracked:{LATENT_PC}"]
+    assert agent_labels(specs) == ["po4ncpa-tracked:po4ncpa_latent_static_pc"]
 
 
 def test_table_numbers_have_one_format(compare_si):
