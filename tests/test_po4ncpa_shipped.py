@@ -92,12 +92,11 @@ def test_shipped_latent_checkpoint(env_id, forecast):
     assert any(spec.startswith("po4ncpa-tracked:") and spec.endswith(name)
                for spec in default_agents(env_id))
     agent = LatentPolicyAgent.load(path)
-    assert agent.env_id == env_id
-    wind = agent.controller.forecast_wind
-    assert wind == (env_wind(gym.make(env_id)) if forecast else None)
+    est = agent.controller.config.estimator
+    assert agent.controller.env_id == env_id and est.forecast == forecast
+    assert est.wind == (env_wind(gym.make(env_id)) if forecast else None)
     if forecast and env_id == "NCPA-DynamicPC-v0":  # trained with the PC FORECAST_DEFAULTS
-        assert agent.model.n_modal == 55 + 100 and agent.controller.dither == 0.05
-        assert agent.controller.twin_of == "state"
+        assert agent.model.n_modal == 55 + 100 and est.dither == 0.05 and est.twin_of == "state"
     flat = np.array([h["flatten_dm"] for h in agent.history])
     if "Dynamic" in env_id:
         seconds = np.array([h["train_seconds"] for h in agent.history])
