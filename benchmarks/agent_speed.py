@@ -184,7 +184,8 @@ def _controllers() -> list[tuple[str, str, dict, object]]:
             if not kw:
                 return controller
             config = TrackedConfig.from_dict(data["config"])  # a variant of its estimator
-            estimator = dataclasses.replace(config.estimator, iterations=None, prior_weight=None, **kw)
+            estimator = dataclasses.replace(config.estimator, iterations=None, prior_weight=None,
+                                            twin_frames=None, **kw)
             return TrackedController(controller.model, dataclasses.replace(config, estimator=estimator),
                                      controller.actor, controller.calibration)
         kwargs = {k: v for k, v in model.env_kwargs.items() if k != "max_episode_steps"}

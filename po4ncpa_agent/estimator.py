@@ -43,7 +43,7 @@ class TrackedEstimator:
         if not isinstance(model, OpticsDynamics) or model.zonal_iterations:
             raise ValueError("the tracked controllers need the modal optics model "
                              "(dynamics_model='optics', no zonal stage)")
-        if config.fit is None or config.dither is None or config.iterations is None:
+        if None in (config.fit, config.dither, config.iterations, config.twin_frames):
             raise ValueError("TrackedEstimator takes a resolved EstimatorConfig (TrackedConfig.resolve)")
         extra = model.n_modal - model.n_commands
         if config.extra_modes != extra:
@@ -60,7 +60,6 @@ class TrackedEstimator:
             self.dithered = (torch.diagonal(self.twin)[: self.action_dim] < 0).float()
         """The modes the dither moves: those whose sign one frame does not show (SI: the even
         modes, those the twin negates; behind a coronagraph every mode)."""
-        self._single = config.fit == "diversity" and not DIVERSITY[model.coronagraph]["candidates"]
         self._keep = max(config.frames_per_fit, config.twin_frames, keep)
         self._transition = (FrozenFlowForecast.for_model(model).transition(config.wind)
                             if config.forecast else None)
@@ -164,7 +163,7 @@ class TrackedEstimator:
         age = torch.arange(len(frames) - 1, -1, -1, dtype=rel.dtype)[:, None]
         offsets = self.dm(rel) - age * drift
         first = len(frames) - min(cfg.frames_per_fit, len(frames))
-        one = not cfg.twin_frames or self._hold_sign or self._single
+        one = not cfg.twin_frames or self._hold_sign
         starts = self._starts[:1] if one else self._starts
         self._hold_sign = False
         if cfg.twin_of == "prior":

@@ -96,6 +96,9 @@ ACQUIRE_STEPS = 20
 """The probe steps with an acquisition: Fast & Furious's steps before the tracking starts (at
 r0 = 20 m its frames reach their level within ~5 steps; 20 is a margin, not a tuned value)."""
 
+DEFAULT_TWIN_FRAMES = 4
+"""The frames of the twin check where the fit has sign candidates."""
+
 DEFAULT_PROBE_STEPS = 6
 """The known random probes of an episode's start without an acquisition."""
 
@@ -134,8 +137,8 @@ class EstimatorConfig:
     """The fit, one of ``ESTIMATORS`` (None: :func:`default_estimator`)."""
     frames_per_fit: int = 2
     """Frames per tracked fit (the newest and its past; the diversity fit needs >= 2)."""
-    twin_frames: int = 4
-    """Frames whose images choose between the sign candidates (0: no twin check)."""
+    twin_frames: int | None = None
+    """Frames whose images choose between the sign candidates (0: no twin check; None: 0 where the diversity fit needs no candidate, ``DIVERSITY``, else 4)."""
     twin_of: str | None = None
     """``"prior"`` or ``"state"`` (``TWIN_OF``; None: ``"state"`` where ``FORECAST_DEFAULTS`` says so, else ``"prior"``)."""
     prior_weight: float | None = None
@@ -158,7 +161,7 @@ class EstimatorConfig:
     def __post_init__(self):
         _choice("fit", self.fit, ESTIMATORS, optional=True)
         _choice("twin_of", self.twin_of, TWIN_OF, optional=True)
-        if self.frames_per_fit < 1 or self.twin_frames < 0:
+        if self.frames_per_fit < 1 or (self.twin_frames is not None and self.twin_frames < 0):
             raise ValueError(f"frames_per_fit must be >= 1 and twin_frames >= 0, got "
                              f"{self.frames_per_fit} and {self.twin_frames}")
         if self.fit == "diversity" and self.frames_per_fit < 2:
@@ -290,8 +293,11 @@ class TrackedConfig:
             dither = STATIC_DIVERSITY_DITHER if (fit == "diversity" and not dynamic) else defaults["dither"]
         iterations = est.iterations or {"linearised": LINEARISED_ITERATIONS,
                                         "diversity": diversity["passes"]}.get(fit, defaults["iterations"])
+        twin_frames = est.twin_frames
+        if twin_frames is None:
+            twin_frames = 0 if fit == "diversity" and not diversity["candidates"] else DEFAULT_TWIN_FRAMES
         estimator = dataclasses.replace(
-            est, fit=fit, forecast=forecast, dither=float(dither),
+            est, fit=fit, forecast=forecast, dither=float(dither), twin_frames=int(twin_frames),
             iterations=int(iterations),
             twin_of=est.twin_of or defaults["twin_of"],
             prior_weight=est.prior_weight or (diversity["prior_weight"] if fit == "diversity" else PRIOR_WEIGHT),

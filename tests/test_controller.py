@@ -131,7 +131,8 @@ def test_the_config_resolves_per_focal_plane_and_round_trips():
     for plane in ("none", "perfect", "vortex"):
         done = config.resolve(plane, dynamic=True)
         assert None not in (done.estimator.fit, done.estimator.dither, done.estimator.iterations,
-                            done.estimator.twin_of, done.estimator.prior_weight, done.control.gain,
+                            done.estimator.twin_of, done.estimator.prior_weight, done.estimator.twin_frames,
+                            done.control.gain,
                             done.supervisor.probe_steps)
         assert done.estimator.forecast and done.resolve(plane, dynamic=True) == done
         assert TrackedConfig.from_dict(done.to_dict()) == done

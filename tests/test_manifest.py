@@ -53,7 +53,8 @@ def test_every_entry_loads_matches_builds_its_env_and_acts(name):
         agent = PO4NCPA.load(model.path, verbose=0)
     else:
         assert data["format"] == FORMAT and data["version"] == VERSION
-        assert data["training"]["num_episodes"] == model.train_episodes
+        # a trained policy's episodes; an integrator's controller trains nothing
+        assert (data["training"] or {"num_episodes": 0})["num_episodes"] == model.train_episodes
         agent = TrackedController.load(model.path)
     assert (data["env_id"], data["env_kwargs"]) == (model.env_id, model.env_kwargs)
     assert (agent.env_id, agent.env_kwargs) == (model.env_id, model.env_kwargs)
@@ -93,8 +94,9 @@ def test_converted_latent_checkpoints_act_as_before(name):
     shipped = TrackedController.load(MANIFEST_PATH.parent / f"{name}.pt")
     config = shipped.config
     settings = {"fit": "gauss-newton", **RECORDED_SETTINGS.get(name, {})}
-    # the fit's own iterations and prior weight, as the recording's controller resolved them
-    estimator = dataclasses.replace(config.estimator, iterations=None, prior_weight=None, **settings)
+    # the fit's own iterations, prior weight and twin check, as the recording's controller resolved them
+    estimator = dataclasses.replace(config.estimator, iterations=None, prior_weight=None, twin_frames=None,
+                                    **settings)
     controller = TrackedController(shipped.model, dataclasses.replace(config, estimator=estimator),
                                    shipped.actor, shipped.calibration)
     for images, prev, expected in zip(rec["images"], rec["prev_action"], rec["actions"]):
@@ -241,7 +243,7 @@ def test_ncpa_bench_models(tmp_path, capsys):
     out = capsys.readouterr().out
     rows = [line for line in out.splitlines() if line.startswith("| ") and not line.startswith("| name")]
     assert len(rows) == len(MANIFEST.models) == 14
-    assert rows[0].startswith("| static-si | po4ncpa | paper+best | static-si | NCPA-StaticSI-v0 | 99.18 %")
+    assert rows[0].startswith("| static-si | po4ncpa | paper | static-si | NCPA-StaticSI-v0 | 99.18 %")
     assert "all 14 files match" in out
     assert main(["models", "--json"]) == 0
     listed = json.loads(capsys.readouterr().out)
