@@ -1,0 +1,88 @@
+"""benchmarks/research/ensemble_scale.py: the sampler against the recording, pre-training improves
+the held-out model quality over no pre-training, the curve's files."""
+
+from __future__ import annotations
+
+import json
+
+import gymnasium as gym
+import numpy as np
+import pytest
+import torch
+
+import ncpa_gym  # noqa: F401
+from benchmarks.research import ensemble_scale as es
+from benchmarks.research import model_quality as mq
+
+torch.set_num_threads(1)
+ENV = "NCPA-StaticSI-v0"
+
+
+@pytest.fixture(scope="module")
+def recording():
+    train = mq.record(ENV, episodes=32, closed_fraction=0.25, seed=0, steps=5, batch=32)
+    test = mq.record(ENV, episodes=8, closed_fraction=0.25, seed=mq.EVAL_SEED, steps=5, batch=8)
+    return train, test
+
+
+def test_the_sampler_gathers_the_recorded_transitions(recording):
+    data, _ = recording
+    sampler = es.Sampler(data, n_members=3, bootstrap=True, seed=0)
+    tr = data.transitions()
+    assert len(sampler) == len(tr["action"])
+    idx = torch.arange(len(sampler))
+    b = sampler.batch(idx)
+    for key in ("images", "prev_action", "action", "next_image"):
+        np.testing.assert_array_equal(b[key].numpy(), tr[key])
+    w = b["weights"].numpy()
+    assert w.shape == (len(sampler), 3) and (w >= 0).all() and 0.8 < w.mean() < 1.2
+    assert es.Sampler(data, 3, bootstrap=False).batch(idx).get("weights") is None
+
+
+def test_default_marks_start_at_zero_and_end_at_the_budget():
+    marks = es.default_marks(50_000, every=20_000)
+    assert marks[0] == 0 and marks[-1] == 50_000 and 40_000 in marks
+    assert marks == sorted(set(marks))
+
+
+@pytest.mark.training
+def test_pretraining_on_a_small_recording_beats_no_pretraining(recording):
+    """The held-out explained fraction at steps >= 1 after 300 Adam steps of pre-training is well
+    above the untrained model's, and the training loss falls."""
+    from po4ncpa_agent import PO4NCPA
+
+    train, test = recording
+    env = gym.make(ENV)
+    _, cfg = mq.parse_config("cpu-30min:ensemble_size=2,lr_dynamics=0.001")
+    agent = PO4NCPA(env, cfg, verbose=0)
+    tr = test.transitions()
+    sel = tr["step"] >= 1
+    curve = []
+
+    def on_mark(model, info):
+        pred = mq.predict_batched(model, tr["images"][sel], tr["prev_action"][sel],
+                                  tr["action"][sel])
+        curve.append((info["steps"], info["loss"],
+                      mq.explained(pred, tr["images"][sel, 0], tr["next_image"][sel])))
+
+    out = es.pretrain(agent, train, steps=300, marks=[0, 20, 300], on_mark=on_mark)
+    assert out["steps"] == 300 and [c[0] for c in curve] == [0, 20, 300]
+    (_, _, before), (_, early_loss, _), (_, late_loss, after) = curve
+    assert after > before + 0.3 and after > 0.0, curve
+    assert late_loss < early_loss, curve
+
+
+@pytest.mark.training
+def test_the_command_writes_the_curve_the_figure_and_a_checkpoint(tmp_path):
+    out, fig, ckpt = tmp_path / "c.json", tmp_path / "c.png", tmp_path / "c.pt"
+    assert es.main(["--train-episodes", "16", "--eval-episodes", "6", "--sign-states", "8",
+                    "--train-score-episodes", "4", "--steps", "60", "--marks", "0", "30",
+                    "--cache", "none", "--json", str(out), "--figure", str(fig),
+                    "--checkpoint", str(ckpt)]) == 0
+    run = json.loads(out.read_text())["runs"][ENV]
+    assert [c["steps"] for c in run["curve"]] == [0, 30, 60]  # the last point is the budget's
+    for key in ("explained_step1+", "right_sign_n<=2", "model_gain_n<=4", "train_explained_step1+"):
+        assert np.isfinite(run["curve"][-1][key])
+    assert fig.stat().st_size > 10_000
+    state = torch.load(ckpt, weights_only=False)
+    assert state["steps"] == 60 and state["env"] == ENV and state["config"]["ensemble_size"] == 1
