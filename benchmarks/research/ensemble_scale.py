@@ -161,7 +161,8 @@ PANELS = (("explained_step1+", "explained at steps >= 1 (%)"),
 
 def plot(results: dict[str, Any], path: str | Path) -> None:
     """Two rows (against Adam updates, log axis; against training minutes), one panel per
-    figure; every run in ``results['runs']`` its own line and marker."""
+    figure; every run in ``results['runs']`` its own line and marker (the untrained model, step
+    0, is in the tables only: its explained fraction is far below zero)."""
     import matplotlib
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
@@ -175,7 +176,7 @@ def plot(results: dict[str, Any], path: str | Path) -> None:
         for row, xkey in enumerate(("steps", "train_seconds")):
             for ax, (key, title) in zip(axes[row], PANELS):
                 pts = [(c[xkey] if row == 0 else c[xkey] / 60, c[key]) for c in curve
-                       if key in c and (row == 1 or c["steps"] > 0)]
+                       if key in c and c["steps"] > 0]
                 if not pts:
                     continue
                 x, y = map(np.asarray, zip(*pts))
@@ -183,8 +184,7 @@ def plot(results: dict[str, Any], path: str | Path) -> None:
                 ax.plot(x, scale * y, ls=ls, marker=mk, ms=4, color=col, label=f"{label} (test)")
                 if key == "explained_step1+":
                     tr = [(c[xkey] if row == 0 else c[xkey] / 60, c["train_explained_step1+"])
-                          for c in curve if "train_explained_step1+" in c
-                          and (row == 1 or c["steps"] > 0)]
+                          for c in curve if "train_explained_step1+" in c and c["steps"] > 0]
                     if tr:
                         tx, ty = map(np.asarray, zip(*tr))
                         ax.plot(tx, 100 * ty, ls=ls, marker=mk, ms=3, color=col, alpha=0.4,
@@ -192,6 +192,10 @@ def plot(results: dict[str, Any], path: str | Path) -> None:
                 if key.startswith("model_gain"):
                     ax.axhline(run["true_gain"]["n<=2"], color=col, lw=0.8, ls=":",
                                label=f"{label} true gain")
+                if key.startswith("right_sign") and i == 0:  # chance +- 2 sigma of the states
+                    half = 100 / np.sqrt(run.get("sign_states", 200))  # 2 sqrt(p q / n), p = 1 / 2
+                    ax.axhspan(50 - half, 50 + half, color="grey", alpha=0.12, lw=0,
+                               label="chance +- 2 sigma")
     for row in range(2):
         for ax, (key, title) in zip(axes[row], PANELS):
             if key.startswith("right_sign"):
@@ -315,7 +319,7 @@ def main(argv: list[str] | None = None) -> int:
     print(f"{args.env}: {len(train_set)} training episodes ({len(train_set) * 20} transitions, "
           f"ready in {record_s:.0f} s), {len(test_set)} held-out; {label}, {n_params} parameters, "
           f"batch {batch}; true gains {true_gain}", flush=True)
-    run = {"config": label, "batch": batch, "parameters": n_params,
+    run = {"config": label, "batch": batch, "parameters": n_params, "sign_states": len(states),
            "train_episodes": len(train_set), "record_seconds": record_s,
            "true_gain": true_gain, "curve": []}
     results = {"env": args.env, "runs": {args.env: run}}
