@@ -152,6 +152,7 @@ class TrackedController:
         return {**self.estimator.stage_seconds, "command": self._command_seconds}
 
     def reset_timings(self) -> None:
+        """Zero :attr:`stage_seconds` (the estimator's and the control law's)."""
         self.estimator.stage_seconds = dict.fromkeys(self.estimator.stage_seconds, 0.0)
         self._command_seconds = 0.0
 

@@ -69,6 +69,8 @@ class LatentPolicyAgent:
         tracked: the controller's :class:`~.tracked_config.TrackedConfig` (its control law is the
             policy; None: the defaults of the env).
         tensorboard_log: folder for TensorBoard scalars (None: none).
+        controller: a loaded controller whose policy to train further (:meth:`load`), in place
+            of ``model`` and ``tracked``.
     """
 
     name = "po4ncpa-tracked"
