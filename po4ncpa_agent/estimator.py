@@ -67,8 +67,9 @@ class TrackedEstimator:
         if config.fit == "linearised":
             self._fit = LinearisedFit(model, config.iterations)
         elif config.fit == "diversity":
-            self._fit = DiversityFit(model, config.iterations,
-                                     DIVERSITY[model.coronagraph]["absolute_weight"])
+            plane = DIVERSITY[model.coronagraph]
+            self._fit = DiversityFit(model, config.iterations, plane["absolute_weight"],
+                                     plane["one_transform"])
         if config.refinement is not None and not isinstance(config.refinement, OnlineRefinement):
             raise ValueError(f"refinement must be an OnlineRefinement, got {type(config.refinement).__name__}")
         self.refiner = None if config.refinement is None else OnlineRefiner(model, config.refinement)
@@ -183,7 +184,11 @@ class TrackedEstimator:
             t2 = time.perf_counter()
             self.stage_seconds["fit"] += t2 - t1
             if len(fit) > 1:
-                seen = self._fit.render(fit[:, None] + offsets[None, k:])
+                if cfg.fit == "linearised" and k <= first:  # the fit's frames are rendered
+                    seen = torch.cat([self._fit.render(fit[:, None] + offsets[None, k:first]),
+                                      self._fit.observations], dim=1)
+                else:
+                    seen = self._fit.render(fit[:, None] + offsets[None, k:])
                 cost = ((seen - frames[k:].flatten(1)) ** 2).sum(dim=(1, 2))
                 fit = fit[int(cost.argmin())][None]
             self.state = fit[0]

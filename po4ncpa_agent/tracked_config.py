@@ -68,9 +68,12 @@ pay (0.221 against 0.257 % coronagraphic light with 50, 300 steps of seed 0), an
 need the twin check of the last state (with the prior's the loop lost its lock after ~800 steps)."""
 
 DIVERSITY = {
-    "none": {"passes": 2, "absolute_weight": 1.0, "candidates": True, "prior_weight": 0.003},
-    "perfect": {"passes": 1, "absolute_weight": 0.0, "candidates": False, "prior_weight": 0.003},
-    "vortex": {"passes": 2, "absolute_weight": 1.0, "candidates": False, "prior_weight": 0.03}}
+    "none": {"passes": 2, "absolute_weight": 1.0, "candidates": True, "prior_weight": 0.003,
+             "one_transform": False},
+    "perfect": {"passes": 1, "absolute_weight": 0.0, "candidates": False, "prior_weight": 0.003,
+                "one_transform": False},
+    "vortex": {"passes": 2, "absolute_weight": 1.0, "candidates": False, "prior_weight": 0.03,
+               "one_transform": True}}
 """The diversity fit per focal plane: its passes (relinearisations), the weight of the newest
 frame's image beside the differences, whether the sign candidates are fitted, the prior weight.
 Behind the perfect coronagraph the differences alone (0.150 % light against Gauss-Newton's

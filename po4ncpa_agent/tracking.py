@@ -75,13 +75,18 @@ class FocalDerivative:
             # dF/dz as real and imaginary parts (C, m*m, P), and the image Jacobian's factor
             d_focal = d_focal.flatten(2).permute(1, 2, 0)
             self.d_real, self.d_imag = d_focal.real.contiguous(), d_focal.imag.contiguous()
+            # the same as (C * m*m * 2, P), interleaved as torch.view_as_real lays out a field
+            self.d_pairs = torch.stack([self.d_real, self.d_imag], dim=-2).flatten(0, 2)
+            self.d_pairs_t = self.d_pairs.T.contiguous()
             self.scale = 2.0 / (float(self.ideal[1]) * self.channels)
 
     @torch.no_grad()
-    def fields(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        """Focal fields (..., C * m * m) and images (..., m * m) of modal states x (..., P)."""
+    def fields(self, x: torch.Tensor, phase: torch.Tensor | None = None
+               ) -> tuple[torch.Tensor, torch.Tensor]:
+        """Focal fields (..., C * m * m) and images (..., m * m) of modal states x (..., P), or
+        of the pupil phases ``phase`` (..., n * n) of ``x @ maps`` when given."""
         model, n = self.model, self.model.amplitude.shape[-1]
-        phase = (x @ self.maps).unflatten(-1, (n, n))
+        phase = (x @ self.maps if phase is None else phase).unflatten(-1, (n, n))
         field = torch.polar(model.amplitude.expand_as(phase), phase)
         focal = model._channels(field, self.ideal[0])  # (..., C, m, m)
         image = model._intensity(focal, self.ideal[1])
@@ -93,13 +98,40 @@ class FocalDerivative:
         :meth:`OpticsDynamics.render`."""
         return cube_root(self.fields(x)[1] - self.ideal[2].flatten())
 
-    def jacobian(self, focal: torch.Tensor, weight: torch.Tensor) -> torch.Tensor:
+    def jacobian(self, focal: torch.Tensor, weight: torch.Tensor,
+                 out: torch.Tensor | None = None) -> torch.Tensor:
         """The image's Jacobian ``2 Re(conj(F) dF/dz) / (peak C)`` (..., m*m, P) at focal fields
         ``focal`` (..., C, m*m), with ``dF/dz`` the unaberrated pupil's, each pixel's row times
-        its ``weight`` (..., m*m). A field's change ``F1 - F0`` in place of ``F`` gives the
-        Jacobian of the images' difference."""
-        jac = focal.real[..., None] * self.d_real + focal.imag[..., None] * self.d_imag
-        return jac.sum(-3) * (self.scale * weight[..., None])
+        its ``weight`` (..., m*m), written into ``out`` when given. A field's change ``F1 - F0``
+        in place of ``F`` gives the Jacobian of the images' difference."""
+        f = focal * (self.scale * weight)[..., None, :]
+        real, imag = f.real[..., None], f.imag[..., None]
+        # accumulated in place: no (C, m*m, P) temporaries
+        jac = torch.mul(real[..., 0, :, :], self.d_real[0], out=out)
+        jac.addcmul_(imag[..., 0, :, :], self.d_imag[0])
+        for c in range(1, self.channels):
+            jac.addcmul_(real[..., c, :, :], self.d_real[c])
+            jac.addcmul_(imag[..., c, :, :], self.d_imag[c])
+        return jac
+
+    def gradient(self, focal: torch.Tensor, weighted: torch.Tensor) -> torch.Tensor:
+        """``J^T weighted`` (..., P) for the Jacobian ``J`` of :meth:`jacobian` at focal fields
+        ``focal`` (..., C, m*m) with unit weights, without forming ``J``: two products with the
+        fixed derivative (``weighted`` (..., m*m): the residual times the squared weights)."""
+        return self.transpose(focal * weighted[..., None, :])
+
+    def transpose(self, g: torch.Tensor) -> torch.Tensor:
+        """``Re(conj(D) g)`` summed over the pixels, times the Jacobian's factor (..., P), of
+        complex ``g`` (..., C, m*m): the product behind :meth:`gradient`."""
+        return (torch.view_as_real(g).flatten(-3) @ self.d_pairs) * self.scale
+
+    def moved(self, focal: torch.Tensor, step: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """Focal fields (..., C, m*m) moved by state changes ``step`` (..., P; broadcast against
+        the fields' leading dimensions) through the fixed derivative (``F + D step``: no focal
+        transform), and their images (..., m*m)."""
+        shift = torch.view_as_complex((step @ self.d_pairs_t).unflatten(-1, (-1, 2)))
+        focal = focal + shift.unflatten(-1, focal.shape[-2:])
+        return focal, (focal.real ** 2 + focal.imag ** 2).mean(dim=-2) / self.ideal[1]
 
 
 class LinearisedFit(FocalDerivative):
@@ -111,6 +143,10 @@ class LinearisedFit(FocalDerivative):
             new fit after changing them.
         iterations: iterations per fit.
         damping: the steps' Levenberg damping, relative to the mean curvature.
+
+    Attributes:
+        observations: the model's observations (B, J, m*m) of the frames at the states the last
+            :meth:`fit` returned, as :meth:`render` gives them (kept for the twin check).
     """
 
     def __init__(self, model: OpticsDynamics, iterations: int, damping: float = 1.0):
@@ -125,8 +161,7 @@ class LinearisedFit(FocalDerivative):
         """The weighted curvature ``J^T W J`` (P, P) of ``frames`` frames, each taken as the one
         of focal fields ``focal`` (C, m*m) with weights ``weight`` (m*m,), the focal field's
         derivative fixed at the unaberrated pupil."""
-        jac = self.jacobian(focal, weight)
-        return (jac.T @ jac) * frames
+        return gram(self.jacobian(focal, weight)) * frames
 
     @torch.no_grad()
     def fit(self, frames: torch.Tensor, offsets: torch.Tensor, priors: torch.Tensor,
@@ -144,9 +179,11 @@ class LinearisedFit(FocalDerivative):
         w2 = weight ** 2
         shape = (self.channels, target.shape[1])
 
+        moves = offsets @ self.maps  # the frames' pupil phases beside the state's
+
         def evaluate(z):
             """Focal fields (B, J, C, m*m), residuals (B, J, m*m) and fit costs (B,) of z."""
-            focal, image = self.fields(z[:, None] + offsets)
+            focal, image = self.fields(z, (z @ self.maps)[:, None] + moves)
             residual = image - target
             return focal.unflatten(-1, shape), residual, (residual ** 2 * w2).sum(dim=(1, 2))
 
@@ -171,10 +208,7 @@ class LinearisedFit(FocalDerivative):
             def solve(v):
                 return torch.cholesky_solve(v[..., None], factor)[..., 0]
         for _ in range(self.iterations):
-            g = focal.conj() * (w2 * residual)[:, :, None]  # (B, J, C, m*m)
-            g = g.sum(1)
-            grad = (g.real.flatten(1) @ self.d_real.flatten(0, 1) + (-g.imag).flatten(1)
-                    @ self.d_imag.flatten(0, 1)) * self.scale
+            grad = self.transpose((focal * (w2 * residual)[:, :, None]).sum(1))
             grad = grad + pull * (z - priors) + model.ridge * scale * z
             trial = z + solve(-grad)
             t_focal, t_residual, t_fit = evaluate(trial)
@@ -184,6 +218,7 @@ class LinearisedFit(FocalDerivative):
             focal = torch.where(better[:, None, None, None], t_focal, focal)
             residual = torch.where(better[:, None, None], t_residual, residual)
             current = torch.where(better, new, current)
+        self.observations = cube_root(residual + target - self.ideal[2].flatten())
         return z
 
 
@@ -206,22 +241,29 @@ class DiversityFit(FocalDerivative):
     linear in the state (standard imaging; the vector vortex's leak of the obstructed pupil), and
     where photon noise makes differences noisier than the frames, the newest frame's own image
     joins the solve with ``absolute_weight`` (its Jacobian at the linearisation point).
-    ``passes`` solves are made, each relinearised at the last one's state.
+    ``passes`` solves are made, each relinearised at the last one's state. With ``one_transform``
+    (where the focal transform is dear: behind the vortex) a fit makes one transform, the newest
+    frame's field at the prior; the other frames' fields and the later passes' are moved from it
+    by the fixed derivative (``F + D d``), which is exact to first order in the move.
 
     Args:
         model: the modal optics model (no zonal stage), read once.
         passes: linear solves per fit, each relinearised at the previous one's state.
         absolute_weight: the weight of the newest frame's image beside the differences (0: the
             differences alone).
+        one_transform: one focal transform per fit, the other fields moved from it (else
+            every frame's field by the transform at every pass).
     """
 
-    def __init__(self, model: OpticsDynamics, passes: int, absolute_weight: float):
+    def __init__(self, model: OpticsDynamics, passes: int, absolute_weight: float,
+                 one_transform: bool = False):
         if passes < 1:
             raise ValueError(f"passes must be >= 1, got {passes}")
         if not absolute_weight >= 0:
             raise ValueError(f"absolute_weight must be >= 0, got {absolute_weight}")
         super().__init__(model)
         self.passes, self.absolute_weight = int(passes), float(absolute_weight)
+        self.one_transform = bool(one_transform)
 
     @torch.no_grad()
     def fit(self, frames: torch.Tensor, offsets: torch.Tensor, priors: torch.Tensor,
@@ -238,27 +280,38 @@ class DiversityFit(FocalDerivative):
         # differences of consecutive frames; photon-like weights (the variance of a difference
         # is the sum of its frames')
         positive = target.clamp_min(0)
-        weight = (positive[1:] + positive[:-1] + 2 * model.floor).rsqrt()
-        newest = (positive[-1] + model.floor).rsqrt() * self.absolute_weight ** 0.5
-        eye = torch.eye(priors.shape[1], dtype=priors.dtype)
+        w2 = (positive[1:] + positive[:-1] + 2 * model.floor).reciprocal()
+        newest = (positive[-1] + model.floor).reciprocal() * self.absolute_weight
+        n, p = priors.shape
+        eye = torch.eye(p, dtype=priors.dtype)
+        rows = (len(frames) - 1 + bool(self.absolute_weight)) * target.shape[1]
         z, pull = priors.clone(), None
-        for _ in range(self.passes):
-            focal, image = self.fields(z[:, None] + offsets)  # (B, J, C*m*m), (B, J, m*m)
-            focal = focal.unflatten(-1, shape)
-            jac = [self.jacobian(focal[:, 1:] - focal[:, :-1], weight).flatten(1, 2)]
-            residual = [(((target[1:] - target[:-1]) - (image[:, 1:] - image[:, :-1]))
-                         * weight).flatten(1)]
+        for k in range(self.passes):
+            if not self.one_transform:  # (B, J, C*m*m), (B, J, m*m)
+                focal, image = self.fields(z, (z @ self.maps)[:, None] + offsets @ self.maps)
+                focal = focal.unflatten(-1, shape)
+            elif k == 0:
+                focal, image = self.fields(z[:, None] + offsets[-1:])
+                focal, image = self.moved(focal.unflatten(-1, shape), offsets - offsets[-1])
+            else:
+                focal, image = self.moved(focal, step[:, None])
+            # the weighted Jacobian's rows (the differences', then the newest image's) beside
+            # the weighted residual: one Gram matrix holds the normal equations' both sides
+            system = torch.empty(n, rows, p + 1)
+            diff = system[:, : (len(frames) - 1) * target.shape[1]].unflatten(1, (len(frames) - 1, -1))
+            self.jacobian(focal[:, 1:] - focal[:, :-1], w2.sqrt(), out=diff[..., :p])
+            diff[..., p] = (target[1:] - target[:-1] - image[:, 1:] + image[:, :-1]) * w2.sqrt()
             if self.absolute_weight:
-                jac.append(self.jacobian(focal[:, -1], newest))
-                residual.append((target[-1] - image[:, -1]) * newest)
-            jac, residual = torch.cat(jac, dim=1), torch.cat(residual, dim=1)
-            lhs = gram(jac)
-            rhs = (jac.transpose(1, 2) @ residual[..., None])[..., 0]
+                last = system[:, diff.shape[1] * diff.shape[2]:]
+                self.jacobian(focal[:, -1], newest.sqrt(), out=last[..., :p])
+                last[..., p] = (target[-1] - image[:, -1]) * newest.sqrt()
+            normal = gram(system)
+            lhs, rhs = normal[:, :p, :p], normal[:, :p, p]
             scale = lhs.diagonal(dim1=1, dim2=2).mean(dim=1).clamp_min(1e-12)[:, None]
             pull = prior_weight * scale if pull is None else pull
             lhs = lhs + (pull + model.ridge * scale)[..., None] * eye
-            rhs = rhs - pull * (z - priors) - model.ridge * scale * z
-            z = z + torch.linalg.solve(lhs, rhs)
+            step = torch.linalg.solve(lhs, rhs - pull * (z - priors) - model.ridge * scale * z)
+            z = z + step
         return z
 
 

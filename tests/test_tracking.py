@@ -69,6 +69,32 @@ def test_the_jacobians_error_is_first_order_in_the_phase(env_id):
     assert 1.6 < errors[2] / errors[1] < 2.4, errors
 
 
+@pytest.mark.parametrize("env_id", ["NCPA-DynamicSI-v0", "NCPA-DynamicVVC-v0"])
+def test_moved_fields_are_exact_to_first_order_in_the_move(env_id):
+    """A focal field moved by the fixed derivative (``F + D d``, no transform) against the focal
+    transform of the moved state, at a state off zero: the error falls as the move squared at
+    zero phase, and stays a small fraction of the field's change at the state."""
+    model = OpticsDynamics.from_env(gym.make(env_id), extra_modes=10).eval()
+    fit = DiversityFit(model, passes=1, absolute_weight=1.0, one_transform=True)
+    g = torch.Generator().manual_seed(2)
+    direction = torch.randn(model.n_modal, generator=g)
+    direction = direction / direction.norm()
+
+    def error(x, size):
+        focal, _ = fit.fields(x[None])
+        focal = focal.unflatten(-1, (fit.channels, -1))
+        moved, _ = fit.moved(focal, size * direction[None])
+        exact, _ = fit.fields(x[None] + size * direction)
+        exact = exact.unflatten(-1, (fit.channels, -1))
+        return float((moved - exact).abs().max() / (exact - focal).abs().max())
+
+    zero = torch.zeros(model.n_modal)
+    small, twice = error(zero, 0.04), error(zero, 0.08)  # above float32 rounding
+    assert 1.6 < twice / small < 2.4, (small, twice)  # relative to a change linear in the move
+    state = 0.05 * torch.randn(model.n_modal, generator=g)
+    assert error(state, 0.02) < 0.15
+
+
 def test_the_fit_lowers_the_cost_towards_the_exact_fit(model):
     """From a prior off the truth, the fit's images match the frames better than the prior's, and
     the state lands nearer the exact Gauss-Newton fit than the prior is."""
@@ -158,26 +184,29 @@ def test_closes_the_loop_in_real_time_steps_on_dynamic_si():
     assert controller.stage_seconds["fit"] > 0 and controller.stage_seconds["twin check"] > 0
 
 
-@pytest.mark.parametrize("env_id, absolute_weight",
-                         [("NCPA-DynamicPC-v0", 0.0), ("NCPA-DynamicVVC-v0", 1.0),
-                          ("NCPA-DynamicSI-v0", 1.0)])
+@pytest.mark.parametrize("env_id, absolute_weight, one_transform",
+                         [("NCPA-DynamicPC-v0", 0.0, False), ("NCPA-DynamicVVC-v0", 1.0, False),
+                          ("NCPA-DynamicVVC-v0", 1.0, True), ("NCPA-DynamicSI-v0", 1.0, False)])
 def test_the_diversity_fit_finds_the_state_and_its_sign_from_the_frames_difference(
-        env_id, absolute_weight):
+        env_id, absolute_weight, one_transform):
     """Two frames of a known state, the older one at a known DM offset, fitted from the wrong
     sign candidate (behind the coronagraphs the negated state, whose single image is the state's
     to first order; on SI its twin): the relinearised solves land near the state, within a quarter
     of the candidate's distance, and their images are the frames. Started at the state the fit
-    stays within 15 % of it: the ridge shrinks what two frames barely see."""
+    stays within 15 % of it (25 % with one focal transform per fit): the ridge shrinks what two
+    frames barely see."""
     model = OpticsDynamics.from_env(gym.make(env_id), extra_modes=0).eval()
     z, frames, offsets, _ = _case(model, seed=1)
-    fit = DiversityFit(model, passes=8, absolute_weight=absolute_weight)
+    fit = DiversityFit(model, passes=8, absolute_weight=absolute_weight, one_transform=one_transform)
     start = -z if model.coronagraph != "none" else z @ model.twin_matrix().T
     found = fit.fit(frames, offsets, start[None], prior_weight=1e-4)[0]
     assert (found - z).norm() < (start - z).norm() / 4, float((found - z).norm() / z.norm())
     rendered = fit.render(found[None] + offsets).reshape(frames.shape)
     assert (rendered - frames).norm() < 0.1 * frames.norm()
     again = fit.fit(frames, offsets, z[None], prior_weight=1e-4)[0]
-    assert (again - z).norm() < 0.15 * z.norm()
+    # one transform: the older frame's field is moved by its DM offset (0.08 rad a mode here),
+    # exact to first order only
+    assert (again - z).norm() < (0.25 if one_transform else 0.15) * z.norm()
 
 
 def test_the_diversity_fits_bad_input_is_refused(model):
