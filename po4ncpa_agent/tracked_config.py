@@ -75,12 +75,16 @@ DIVERSITY = {
     "vortex": {"passes": 2, "absolute_weight": 1.0, "candidates": False, "prior_weight": 0.03,
                "one_transform": True}}
 """The diversity fit per focal plane: its passes (relinearisations), the weight of the newest
-frame's image beside the differences, whether the sign candidates are fitted, the prior weight.
-Behind the perfect coronagraph the differences alone (0.150 % light against Gauss-Newton's
-0.208 %, 300 steps of dynamic PC, seed 7); behind the vortex the newest image beside them, two
-passes and a prior weight of 0.03 (0.083 %; 0.003 lost the lock over 5000 steps of seed 100); on
-standard imaging the newest image with two passes and the twin candidate (the differences alone
-lost the lock)."""
+frame's image beside the differences, whether the sign candidates are fitted, the prior weight,
+and whether a fit makes one focal transform only (the other fields moved from it by the fixed
+derivative). Behind the perfect coronagraph the differences alone (0.150 % light against
+Gauss-Newton's 0.208 %, 300 steps of dynamic PC, seed 7); behind the vortex the newest image
+beside them, two passes and a prior weight of 0.03 (0.083 %; 0.003 lost the lock over 5000 steps
+of seed 100), with one transform per fit (0.0801 % against 0.0793 % with a transform of every
+frame at every pass, 1000 steps of seed 7, at 0.5 x the time); on standard imaging the newest
+image with two passes and the twin candidate (the differences alone lost the lock), every field
+transformed (the second pass's fields moved lost 0.8 point of Strehl at r0 = 20 m, 1000 steps of
+seed 7)."""
 
 PRIOR_WEIGHT = 0.003
 """The pull of the Gauss-Newton and linearised fits towards the prior, relative to the fit's mean

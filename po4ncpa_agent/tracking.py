@@ -244,7 +244,9 @@ class DiversityFit(FocalDerivative):
     ``passes`` solves are made, each relinearised at the last one's state. With ``one_transform``
     (where the focal transform is dear: behind the vortex) a fit makes one transform, the newest
     frame's field at the prior; the other frames' fields and the later passes' are moved from it
-    by the fixed derivative (``F + D d``), which is exact to first order in the move.
+    by the fixed derivative (``F + D d``), which is exact to first order in the move. The moved
+    fields' differences are then the DM's ``D (o_j - o_k)`` at every pass, and so is their part
+    of the curvature: it is built once per fit.
 
     Args:
         model: the modal optics model (no zonal stage), read once.
@@ -284,7 +286,6 @@ class DiversityFit(FocalDerivative):
         newest = (positive[-1] + model.floor).reciprocal() * self.absolute_weight
         n, p = priors.shape
         eye = torch.eye(p, dtype=priors.dtype)
-        rows = (len(frames) - 1 + bool(self.absolute_weight)) * target.shape[1]
         z, pull = priors.clone(), None
         for k in range(self.passes):
             if not self.one_transform:  # (B, J, C*m*m), (B, J, m*m)
@@ -295,18 +296,20 @@ class DiversityFit(FocalDerivative):
                 focal, image = self.moved(focal.unflatten(-1, shape), offsets - offsets[-1])
             else:
                 focal, image = self.moved(focal, step[:, None])
-            # the weighted Jacobian's rows (the differences', then the newest image's) beside
-            # the weighted residual: one Gram matrix holds the normal equations' both sides
-            system = torch.empty(n, rows, p + 1)
-            diff = system[:, : (len(frames) - 1) * target.shape[1]].unflatten(1, (len(frames) - 1, -1))
-            self.jacobian(focal[:, 1:] - focal[:, :-1], w2.sqrt(), out=diff[..., :p])
-            diff[..., p] = (target[1:] - target[:-1] - image[:, 1:] + image[:, :-1]) * w2.sqrt()
+            residual = (target[1:] - target[:-1] - image[:, 1:] + image[:, :-1]) * w2.sqrt()
+            if k == 0 or not self.one_transform:  # moved fields keep their differences
+                diff = self.jacobian(focal[:, 1:] - focal[:, :-1], w2.sqrt()).flatten(1, 2)
+                diff_normal = gram(diff)
+            lhs = diff_normal
+            rhs = (residual.flatten(1)[:, None] @ diff)[:, 0]
             if self.absolute_weight:
-                last = system[:, diff.shape[1] * diff.shape[2]:]
-                self.jacobian(focal[:, -1], newest.sqrt(), out=last[..., :p])
-                last[..., p] = (target[-1] - image[:, -1]) * newest.sqrt()
-            normal = gram(system)
-            lhs, rhs = normal[:, :p, :p], normal[:, :p, p]
+                # the newest image's weighted Jacobian beside its weighted residual: one Gram
+                # matrix holds both sides of its normal equations
+                system = torch.empty(n, target.shape[1], p + 1)
+                self.jacobian(focal[:, -1], newest.sqrt(), out=system[..., :p])
+                system[..., p] = (target[-1] - image[:, -1]) * newest.sqrt()
+                normal = gram(system)
+                lhs, rhs = lhs + normal[:, :p, :p], rhs + normal[:, :p, p]
             scale = lhs.diagonal(dim1=1, dim2=2).mean(dim=1).clamp_min(1e-12)[:, None]
             pull = prior_weight * scale if pull is None else pull
             lhs = lhs + (pull + model.ridge * scale)[..., None] * eye
