@@ -174,27 +174,30 @@ class TrackedController:
             self.reset()
             self._started = True
         estimator, supervisor = self.estimator, self.supervisor
-        supervisor.check_lock(images[0], prev, estimator, self._position)
-        estimator.observe(torch.from_numpy(images[0]), self._position)
-        tracked = None
-        if supervisor.tracking:
-            if estimator.state is None and supervisor.acquirer is not None:
-                estimator.start_from_zero()  # then tracked from it
-            tracked = estimator.update()
-        if estimator.state is None:
-            action = supervisor.command(observation, self._position)
-        else:
-            t0 = time.perf_counter()
-            command_state = estimator.command_state
-            t1 = time.perf_counter()
-            action = self.law(command_state, self._position)
-            estimator.stage_seconds["forecast"] += t1 - t0
-            self._command_seconds += time.perf_counter() - t1
-            sign = 1.0 if supervisor.step % 2 else -1.0
-            action = action + self.config.estimator.dither * sign * estimator.dithered
-        action = action.clamp(-1.0, 1.0)
-        self._position = (self._position + action).clamp(-1.0, 1.0)  # the env's DM clip
-        supervisor.step += 1
+        # inference mode (x0.8-0.9 of no_grad's time on dynamic SI); not with a refinement,
+        # whose coupling learns by gradients from the frames and states kept here
+        with torch.inference_mode(estimator.refiner is None):
+            supervisor.check_lock(images[0], prev, estimator, self._position)
+            estimator.observe(torch.from_numpy(images[0]), self._position)
+            tracked = None
+            if supervisor.tracking:
+                if estimator.state is None and supervisor.acquirer is not None:
+                    estimator.start_from_zero()  # then tracked from it
+                tracked = estimator.update()
+            if estimator.state is None:
+                action = supervisor.command(observation, self._position)
+            else:
+                t0 = time.perf_counter()
+                command_state = estimator.command_state
+                t1 = time.perf_counter()
+                action = self.law(command_state, self._position)
+                estimator.stage_seconds["forecast"] += t1 - t0
+                self._command_seconds += time.perf_counter() - t1
+                sign = 1.0 if supervisor.step % 2 else -1.0
+                action = action + self.config.estimator.dither * sign * estimator.dithered
+            action = action.clamp(-1.0, 1.0)
+            self._position = (self._position + action).clamp(-1.0, 1.0)  # the env's DM clip
+            supervisor.step += 1
         if tracked is not None and estimator.refiner is not None:
             estimator.refine(*tracked)  # after the command: it does not delay this frame's
         return action.numpy().astype(np.float32), state

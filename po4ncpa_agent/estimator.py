@@ -185,8 +185,10 @@ class TrackedEstimator:
             self.stage_seconds["fit"] += t2 - t1
             if len(fit) > 1:
                 if cfg.fit == "linearised" and k <= first:  # the fit's frames are rendered
-                    seen = torch.cat([self._fit.render(fit[:, None] + offsets[None, k:first]),
-                                      self._fit.observations], dim=1)
+                    seen = self._fit.observations
+                    if k < first:
+                        older = self._fit.render(fit[:, None] + offsets[None, k:first])
+                        seen = torch.cat([older, seen], dim=1)
                 else:
                     seen = self._fit.render(fit[:, None] + offsets[None, k:])
                 cost = ((seen - frames[k:].flatten(1)) ** 2).sum(dim=(1, 2))

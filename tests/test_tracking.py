@@ -114,7 +114,8 @@ def test_the_fit_lowers_the_cost_towards_the_exact_fit(model):
 
 def test_sign_candidates_share_the_curvature(model):
     """The twin's sign map takes the one-factor path, a general map the congruence of the first
-    candidate's curvature, with the same result; the twin candidate fits the frames worse."""
+    candidate's curvature, with the same result; the twin candidate fits the frames worse. The
+    fit keeps its states' observations of the frames (the twin check's)."""
     z, frames, offsets, prior = _case(model)
     fit = LinearisedFit(model, 3)
     twin = model.twin_matrix()
@@ -122,6 +123,7 @@ def test_sign_candidates_share_the_curvature(model):
     priors = torch.stack([prior, prior @ twin.T])
     both = fit.fit(frames, offsets, priors, 0.003, starts)
     seen = fit.render(both[:, None] + offsets)
+    assert torch.allclose(fit.observations, seen, atol=1e-5)  # what the twin check reuses
     cost = ((seen - frames.flatten(1)) ** 2).sum(dim=(1, 2))
     assert cost[0] < cost[1]
     general = starts.clone()
