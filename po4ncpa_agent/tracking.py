@@ -22,7 +22,7 @@ Gauss-Newton on the images themselves:
 
 - every trial's images, residual and cost are the model's own (the full non-linear image);
 - the image's Jacobian ``2 Re(conj(F) dF/dz) / peak`` takes the exact focal field ``F`` of the
-  iterate and the fixed ``dF/dz``: a gradient costs two products with fixed matrices;
+  iterate and the fixed ``dF/dz``: a gradient costs one product with the fixed derivative;
 - the curvature ``J^T W J`` is built once per frame, from the newest frame at the first
   candidate's prior (times the number of frames), and serves every iteration and every sign
   candidate (the twin of a state has the same image, so its curvature is the twin map's
@@ -114,15 +114,11 @@ class FocalDerivative:
             jac.addcmul_(imag[..., c, :, :], self.d_imag[c])
         return jac
 
-    def gradient(self, focal: torch.Tensor, weighted: torch.Tensor) -> torch.Tensor:
-        """``J^T weighted`` (..., P) for the Jacobian ``J`` of :meth:`jacobian` at focal fields
-        ``focal`` (..., C, m*m) with unit weights, without forming ``J``: two products with the
-        fixed derivative (``weighted`` (..., m*m): the residual times the squared weights)."""
-        return self.transpose(focal * weighted[..., None, :])
-
     def transpose(self, g: torch.Tensor) -> torch.Tensor:
         """``Re(conj(D) g)`` summed over the pixels, times the Jacobian's factor (..., P), of
-        complex ``g`` (..., C, m*m): the product behind :meth:`gradient`."""
+        complex ``g`` (..., C, m*m): ``J^T r`` for the Jacobian of :meth:`jacobian` at fields
+        ``F`` with unit weights when ``g = F r``, without forming ``J`` (one product with the
+        fixed derivative)."""
         return (torch.view_as_real(g).flatten(-3) @ self.d_pairs) * self.scale
 
     def moved(self, focal: torch.Tensor, step: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
