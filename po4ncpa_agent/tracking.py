@@ -81,12 +81,15 @@ class FocalDerivative:
             self.scale = 2.0 / (float(self.ideal[1]) * self.channels)
 
     @torch.no_grad()
-    def fields(self, x: torch.Tensor, phase: torch.Tensor | None = None
-               ) -> tuple[torch.Tensor, torch.Tensor]:
-        """Focal fields (..., C * m * m) and images (..., m * m) of modal states x (..., P), or
-        of the pupil phases ``phase`` (..., n * n) of ``x @ maps`` when given."""
+    def fields(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """Focal fields (..., C * m * m) and images (..., m * m) of modal states x (..., P)."""
+        return self.fields_of_phase(x @ self.maps)
+
+    @torch.no_grad()
+    def fields_of_phase(self, phase: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """:meth:`fields` of the pupil phases (..., n * n) ``x @ maps`` of modal states."""
         model, n = self.model, self.model.amplitude.shape[-1]
-        phase = (x @ self.maps if phase is None else phase).unflatten(-1, (n, n))
+        phase = phase.unflatten(-1, (n, n))
         field = torch.polar(model.amplitude.expand_as(phase), phase)
         focal = model._channels(field, self.ideal[0])  # (..., C, m, m)
         image = model._intensity(focal, self.ideal[1])
@@ -179,7 +182,7 @@ class LinearisedFit(FocalDerivative):
 
         def evaluate(z):
             """Focal fields (B, J, C, m*m), residuals (B, J, m*m) and fit costs (B,) of z."""
-            focal, image = self.fields(z, (z @ self.maps)[:, None] + moves)
+            focal, image = self.fields_of_phase((z @ self.maps)[:, None] + moves)
             residual = image - target
             return focal.unflatten(-1, shape), residual, (residual ** 2 * w2).sum(dim=(1, 2))
 
@@ -285,7 +288,7 @@ class DiversityFit(FocalDerivative):
         z, pull = priors.clone(), None
         for k in range(self.passes):
             if not self.one_transform:  # (B, J, C*m*m), (B, J, m*m)
-                focal, image = self.fields(z, (z @ self.maps)[:, None] + offsets @ self.maps)
+                focal, image = self.fields_of_phase((z @ self.maps)[:, None] + offsets @ self.maps)
                 focal = focal.unflatten(-1, shape)
             elif k == 0:
                 focal, image = self.fields(z[:, None] + offsets[-1:])
