@@ -20,7 +20,7 @@ import torch
 from .frozen_flow import FrozenFlowForecast
 from .optics_model import OpticsDynamics
 from .refinement import OnlineRefinement, OnlineRefiner
-from .tracked_config import DIVERSITY, EstimatorConfig
+from .tracked_config import DIVERSITY, LINEARISED_CURVATURE_EVERY, EstimatorConfig
 from .tracking import DiversityFit, LinearisedFit
 
 __all__ = ["ESTIMATOR_STAGES", "TrackedEstimator"]
@@ -65,7 +65,7 @@ class TrackedEstimator:
                             if config.forecast else None)
         self._fit = None
         if config.fit == "linearised":
-            self._fit = LinearisedFit(model, config.iterations)
+            self._fit = LinearisedFit(model, config.iterations, curvature_every=LINEARISED_CURVATURE_EVERY)
         elif config.fit == "diversity":
             plane = DIVERSITY[model.coronagraph]
             self._fit = DiversityFit(model, config.iterations, plane["absolute_weight"],
@@ -85,6 +85,8 @@ class TrackedEstimator:
         self.state: torch.Tensor | None = None
         """The tracked latent state of the newest frame (None before the first fit)."""
         self._hold_sign = False
+        if isinstance(self._fit, LinearisedFit):
+            self._fit.reset()
 
     def observe(self, image: torch.Tensor, position: torch.Tensor) -> None:
         """Keep the newest frame and the DM position (action units) it was taken at."""

@@ -26,9 +26,9 @@ from dataclasses import dataclass, field
 from typing import Any
 
 __all__ = ["ACQUIRE_STEPS", "ACQUISITIONS", "ControlConfig", "DEFAULTS", "DIVERSITY", "ESTIMATORS",
-           "EstimatorConfig", "FOCAL_PLANES", "FORECAST_DEFAULTS", "LINEARISED_ITERATIONS",
-           "PRIOR_WEIGHT", "RELOCK_FROM", "STATIC_DIVERSITY_DITHER", "SupervisorConfig", "TWIN_OF",
-           "TrackedConfig", "default_estimator"]
+           "EstimatorConfig", "FOCAL_PLANES", "FORECAST_DEFAULTS", "LINEARISED_CURVATURE_EVERY",
+           "LINEARISED_ITERATIONS", "PRIOR_WEIGHT", "RELOCK_FROM", "STATIC_DIVERSITY_DITHER",
+           "SupervisorConfig", "TWIN_OF", "TrackedConfig", "default_estimator"]
 
 FOCAL_PLANES = ("none", "perfect", "vortex")
 """The focal planes of the optics model: standard imaging, the perfect coronagraph, the vector vortex."""
@@ -92,6 +92,14 @@ curvature (the diversity fit's is ``DIVERSITY``'s)."""
 
 LINEARISED_ITERATIONS = 3
 """Iterations of the linearised fit."""
+
+LINEARISED_CURVATURE_EVERY = 8
+"""Fits between two rebuilds of the linearised fit's curvature (the newest frame's ``J^T W J``),
+kept in between with its Cholesky factor: its heavy damping makes it a metric for steps that the
+exact cost accepts or refuses, so a curvature some frames old changes little: on dynamic SI, 300
+steps of seed 7, 99.539 % mean Strehl at 8 (99.539 % at 4, 99.537 % rebuilt every frame) at x0.75
+the time of `predict`; 5000 steps of the held-out seeds 100 / 101, 99.46 / 99.48 % (rebuilt
+every frame: 99.46 / 99.49 %)."""
 
 STATIC_DIVERSITY_DITHER = 0.0
 """The dither of the diversity fit on a static env: the screen does not move, the probes and the

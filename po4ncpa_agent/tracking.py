@@ -23,9 +23,9 @@ Gauss-Newton on the images themselves:
 - every trial's images, residual and cost are the model's own (the full non-linear image);
 - the image's Jacobian ``2 Re(conj(F) dF/dz) / peak`` takes the exact focal field ``F`` of the
   iterate and the fixed ``dF/dz``: a gradient costs one product with the fixed derivative;
-- the curvature ``J^T W J`` is built once per frame, from the newest frame at the first
-  candidate's prior (times the number of frames), and serves every iteration and every sign
-  candidate (the twin of a state has the same image, so its curvature is the twin map's
+- the curvature ``J^T W J`` is built from the newest frame at the first candidate's prior
+  (times the number of frames), and serves every iteration, every sign candidate and the next
+  ``curvature_every - 1`` fits (the twin of a state has the same image, so its curvature is the twin map's
   congruence of the first one's: for the Zernike twin of a symmetric pupil, a sign map, one
   Cholesky factor serves all);
 - a heavy Levenberg damping (``damping`` times the mean curvature) keeps the steps short;
@@ -135,26 +135,37 @@ class FocalDerivative:
 
 class LinearisedFit(FocalDerivative):
     """Damped Gauss-Newton fit of an optics model's modal state to a few frames, with the focal
-    field's derivative fixed at the unaberrated pupil and one curvature per frame.
+    field's derivative fixed at the unaberrated pupil and one curvature for several frames.
 
     Args:
         model: the modal optics model (no zonal stage); its parameters are read once, so build a
             new fit after changing them.
         iterations: iterations per fit.
         damping: the steps' Levenberg damping, relative to the mean curvature.
+        curvature_every: fits between two rebuilds of the curvature (1: every fit), kept in
+            between with its Cholesky factor (:meth:`reset` forgets it).
 
     Attributes:
         observations: the model's observations (B, J, m*m) of the frames at the states the last
             :meth:`fit` returned, as :meth:`render` gives them (kept for the twin check).
     """
 
-    def __init__(self, model: OpticsDynamics, iterations: int, damping: float = 1.0):
+    def __init__(self, model: OpticsDynamics, iterations: int, damping: float = 1.0,
+                 curvature_every: int = 1):
         if iterations < 1:
             raise ValueError(f"iterations must be >= 1, got {iterations}")
         if not damping >= 0:
             raise ValueError(f"damping must be >= 0, got {damping}")
+        if curvature_every < 1:
+            raise ValueError(f"curvature_every must be >= 1, got {curvature_every}")
         super().__init__(model)
         self.iterations, self.damping = int(iterations), float(damping)
+        self.curvature_every = int(curvature_every)
+        self.reset()
+
+    def reset(self) -> None:
+        """Forget the kept curvature (a new episode)."""
+        self._kept, self._fits = None, 0
 
     def _curvature(self, focal: torch.Tensor, weight: torch.Tensor, frames: int) -> torch.Tensor:
         """The weighted curvature ``J^T W J`` (P, P) of ``frames`` frames, each taken as the one
@@ -190,14 +201,20 @@ class LinearisedFit(FocalDerivative):
         focal, residual, current = evaluate(z)
         # the image's Jacobian 2 Re(conj(F) dF/dz) / (peak C) of the newest frame at the first
         # prior, weighted; the curvature of all the frames is its own times their number
-        jtj = self._curvature(focal[0, -1], weight[-1], len(frames))
+        if self._fits % self.curvature_every == 0 or self._kept is None or self._kept[1] != prior_weight:
+            # kept with the Cholesky factor of the sign-map case, built when first needed
+            self._kept = [self._curvature(focal[0, -1], weight[-1], len(frames)), prior_weight, None]
+        self._fits += 1
+        jtj = self._kept[0]
         scale = jtj.diagonal().mean().clamp_min(1e-12)
         pull = prior_weight * scale
         eye = torch.eye(z.shape[1], dtype=z.dtype)
         shift = ((self.damping + model.ridge) * scale + pull) * eye
         signs = starts.diagonal(dim1=1, dim2=2)
         if (starts - torch.diag_embed(signs)).abs().max() < 1e-6:  # sign maps: S (H + mu) S
-            factor = torch.linalg.cholesky(jtj + shift)
+            if self._kept[2] is None:
+                self._kept[2] = torch.linalg.cholesky(jtj + shift)
+            factor = self._kept[2]
 
             def solve(v):
                 return signs * torch.cholesky_solve((signs * v)[..., None], factor)[..., 0]

@@ -132,10 +132,38 @@ def test_sign_candidates_share_the_curvature(model):
     assert torch.allclose(other[0], both[0], atol=1e-4)
 
 
+def test_the_curvature_is_kept_for_its_fits_and_forgotten_at_reset(model):
+    """With ``curvature_every`` K the curvature of the first fit serves the next K - 1: a later
+    frame's fit from it still lowers the cost as a rebuilt one does, the K-th fit rebuilds it,
+    and a reset forgets it."""
+    z, frames, offsets, prior = _case(model)
+    eye = torch.eye(model.n_modal)[None]
+    kept, fresh = LinearisedFit(model, 3, curvature_every=3), LinearisedFit(model, 3)
+    kept.fit(frames, offsets, prior[None], 0.003, eye)
+    first = kept._kept[0]
+    z2, frames2, offsets2, prior2 = _case(model, seed=5)
+    state = kept.fit(frames2, offsets2, prior2[None], 0.003, eye)[0]
+    assert kept._kept[0] is first
+    rebuilt = fresh.fit(frames2, offsets2, prior2[None], 0.003, eye)[0]
+
+    def cost(x):
+        return float(((model.render(x[None] + offsets2) - frames2) ** 2).sum())
+
+    assert cost(state) < 0.5 * cost(prior2) and cost(state) < 1.5 * cost(rebuilt)
+    kept.fit(frames2, offsets2, prior2[None], 0.003, eye)
+    assert kept._kept[0] is first
+    kept.fit(frames2, offsets2, prior2[None], 0.003, eye)
+    assert kept._kept[0] is not first
+    kept.reset()
+    assert kept._kept is None
+
+
 def test_bad_input_is_refused():
     model = OpticsDynamics.from_env(gym.make("NCPA-DynamicSI-v0"), extra_modes=0)
     with pytest.raises(ValueError, match="iterations"):
         LinearisedFit(model, 0)
+    with pytest.raises(ValueError, match="curvature_every"):
+        LinearisedFit(model, 3, curvature_every=0)
     with pytest.raises(ValueError, match="damping"):
         LinearisedFit(model, 3, damping=-1.0)
     env = gym.make("NCPA-DynamicSI-v0")
