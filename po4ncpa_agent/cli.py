@@ -10,6 +10,7 @@ Examples::
     po4ncpa train-latent --env NCPA-DynamicSI-v0 --time-limit 60 --checkpoint runs/latent.pt
     po4ncpa imitate --env NCPA-StaticSI-v0 --time-limit 60 --checkpoint runs/si_dagger.pt
     po4ncpa convert old_latent.pt latent.pt --env-kwargs '{}'   # a latent-policy checkpoint of the old format
+    po4ncpa truncate latent.pt latent_50.pt --extra-modes 50     # the same controller on 50 extra modes
 
 ``--episodes`` is the TOTAL number of training episodes (warm-up included); with ``--resume`` the
 run continues from the checkpoint's episode count up to it.
@@ -257,6 +258,13 @@ def build_parser() -> argparse.ArgumentParser:
     cv.add_argument("--env-kwargs", type=_env_kwargs, default=None,
                     help="first format only: JSON object, the kwargs of the env it was trained on, "
                          "which that format did not record ('{}' for the registered defaults)")
+
+    tr = sub.add_parser("truncate", help="a tracked-controller checkpoint on fewer of its model's extra "
+                                         "modes (a faster fit; the policy reads the dropped modes as zero)")
+    tr.add_argument("checkpoint", help="the tracked-controller checkpoint (po4ncpa-tracked)")
+    tr.add_argument("new", help="where to write the truncated checkpoint")
+    tr.add_argument("--extra-modes", type=int, required=True,
+                    help="the extra modes to keep: the first N of the model's")
 
     pl = sub.add_parser("plot", help="learning curve (PNG) from a checkpoint's training history")
     pl.add_argument("--checkpoint", required=True)
@@ -572,6 +580,26 @@ def cmd_convert(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_truncate(args: argparse.Namespace) -> int:
+    from .controller import TrackedController, read_checkpoint
+
+    if not Path(args.checkpoint).is_file():
+        raise SystemExit(f"po4ncpa truncate: {args.checkpoint}: no such file")
+    if Path(args.new).resolve() == Path(args.checkpoint).resolve():
+        raise SystemExit("po4ncpa truncate: NEW must differ from CHECKPOINT (the old file is kept)")
+    try:
+        data = read_checkpoint(args.checkpoint)
+        controller = TrackedController.from_checkpoint(data).with_extra_modes(args.extra_modes)
+    except ValueError as exc:
+        raise SystemExit(f"po4ncpa truncate: {exc}")
+    training = data["training"]
+    if training is not None:
+        training = {**training, "truncated": {"from": str(args.checkpoint), "extra_modes": args.extra_modes}}
+    controller.save(args.new, training=training)
+    print(f"wrote {args.new} ({args.extra_modes} extra modes)")
+    return 0
+
+
 def cmd_info(args: argparse.Namespace) -> int:
     from .controller import LEGACY_FORMATS, LegacyCheckpointError, load_plain
 
@@ -655,6 +683,8 @@ def main(argv: Sequence[str] | None = None) -> int:
             return cmd_plot(args)
         if args.command == "convert":
             return cmd_convert(args)
+        if args.command == "truncate":
+            return cmd_truncate(args)
         return cmd_info(args)
     except KeyboardInterrupt:
         print("interrupted", file=sys.stderr)

@@ -202,6 +202,37 @@ class TrackedController:
             estimator.refine(*tracked)  # after the command: it does not delay this frame's
         return action.numpy().astype(np.float32), state
 
+    def with_extra_modes(self, extra_modes: int) -> "TrackedController":
+        """This controller on the first ``extra_modes`` of its model's extra modes (beyond the
+        paper): the later extra maps dropped from the model, and a latent-state policy's weights
+        of them, so that the policy reads those modes as zero and the fit no longer estimates
+        them. A fit of fewer modes is faster (its Gram matrices go as the modes squared); what
+        it costs in correction is to be measured (``docs/reproduction.md`` gives the r0 sweep's).
+        The env, the calibration and the rest of the config are kept."""
+        model = self.model
+        if not 0 <= extra_modes <= model.n_extra:
+            raise ValueError(f"extra_modes must be in [0, {model.n_extra}] (the model's), got {extra_modes}")
+        state = model.state_dict()
+        state["extra_maps"] = state["extra_maps"][:extra_modes].clone()
+        smaller = OpticsDynamics.from_state_dict(state, **model.meta)
+        smaller.load_state_dict(state)
+        actor = None
+        if self.actor is not None:
+            old, k = self.actor, model.n_commands
+            actor = LatentActor(smaller.n_modal, k, old.hidden, old.inputs)
+            weights = old.state_dict()
+            if old.inputs == "all":  # the inputs: the state's modes, then the DM position
+                keep = list(range(smaller.n_modal)) + list(range(model.n_modal, model.n_modal + k))
+                for name in ("linear.weight", "mlp.0.weight"):
+                    weights[name] = weights[name][:, keep]
+            actor.load_state_dict(weights)
+            actor.eval()
+        estimator = dataclasses.replace(self.config.estimator, extra_modes=extra_modes)
+        out = TrackedController(smaller, dataclasses.replace(self.config, estimator=estimator),
+                                actor=actor, calibration=self.calibration)
+        out.env_id, out.env_kwargs, out.image_shape = self.env_id, dict(self.env_kwargs), self.image_shape
+        return out
+
     # ------------------------------------------------------------------------------ files
     def save(self, path: str | Path, training: dict | None = None) -> None:
         """The controller as one checkpoint (``FORMAT`` version ``VERSION``): its resolved config,

@@ -438,3 +438,41 @@ def test_the_acquisitions_bad_input_is_refused():
         optics_feedback_acquired(gym.make("NCPA-DynamicPC-v0"))
     with pytest.raises(ValueError, match="take_over needs dm and last_change of shape"):
         FastAndFurious(BenchCalibration.from_env(env)).take_over(np.zeros(3), np.zeros(3))
+
+
+def test_fewer_extra_modes_keep_the_policy_on_the_modes_kept(tmp_path):
+    """``with_extra_modes``: the model renders a state of the kept modes as before, the policy
+    commands as before for a state whose dropped modes are zero, the truncated controller acts
+    in closed loop, and ``po4ncpa truncate`` writes it; a count beyond the model's is refused."""
+    from po4ncpa_agent.cli import main as po4ncpa_main
+    from po4ncpa_agent.control_law import LatentActor
+
+    env = gym.make("NCPA-DynamicSI-v0", max_episode_steps=30)
+    model = OpticsDynamics.from_env(env, extra_modes=20)
+    actor = LatentActor(model.n_modal, model.n_commands, hidden=8)
+    with torch.no_grad():
+        for p in actor.parameters():
+            p.normal_(0, 0.1, generator=torch.Generator().manual_seed(p.numel()))
+    full = TrackedController.from_env(env, TrackedConfig.from_options(extra_modes=20), model=model, actor=actor)
+    small = full.with_extra_modes(8)
+    assert (small.model.n_modal, small.config.estimator.extra_modes) == (model.n_commands + 8, 8)
+    g = torch.Generator().manual_seed(3)
+    z = 0.05 * torch.randn(small.model.n_modal, generator=g)
+    padded = torch.cat([z, torch.zeros(12)])
+    position = 0.1 * torch.randn(model.n_commands, generator=g)
+    with torch.no_grad():
+        torch.testing.assert_close(small.model.render(z[None]), full.model.render(padded[None]))
+        torch.testing.assert_close(small.actor(z, position), full.actor(padded, position))
+    obs, _ = env.reset(seed=0)
+    for _ in range(12):
+        action, _ = small.predict(obs)
+        obs, *_ = env.step(action)
+    assert small.estimator.state is not None and small.estimator.state.shape == (model.n_commands + 8,)
+    with pytest.raises(ValueError, match=r"extra_modes must be in \[0, 20\]"):
+        full.with_extra_modes(21)
+    full.save(tmp_path / "full.pt")
+    assert po4ncpa_main(["truncate", str(tmp_path / "full.pt"), str(tmp_path / "small.pt"), "--extra-modes", "8"]) == 0
+    loaded = TrackedController.load(tmp_path / "small.pt")
+    assert loaded.config == small.config
+    with pytest.raises(SystemExit, match="extra_modes must be in"):
+        po4ncpa_main(["truncate", str(tmp_path / "full.pt"), str(tmp_path / "bad.pt"), "--extra-modes", "30"])
