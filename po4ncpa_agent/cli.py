@@ -592,10 +592,7 @@ def cmd_truncate(args: argparse.Namespace) -> int:
         controller = TrackedController.from_checkpoint(data).with_extra_modes(args.extra_modes)
     except ValueError as exc:
         raise SystemExit(f"po4ncpa truncate: {exc}")
-    training = data["training"]
-    if training is not None:
-        training = {**training, "truncated": {"from": str(args.checkpoint), "extra_modes": args.extra_modes}}
-    controller.save(args.new, training=training)
+    controller.save(args.new, training=data["training"])
     print(f"wrote {args.new} ({args.extra_modes} extra modes)")
     return 0
 

@@ -87,9 +87,10 @@ def _recorded() -> dict[str, dict[str, np.ndarray]]:
 @pytest.mark.parametrize("name", sorted(_recorded()))
 def test_converted_latent_checkpoints_act_as_before(name):
     """Frames and commands recorded in closed loop (seed 7) with the checkpoint before its
-    conversions (schema 2, then the tracked-controller format: an acquisition's frames and the
-    actor's after them), with the tracked fit and dither of that time (``RECORDED_SETTINGS``):
-    the composed controller of the converted file gives the same commands with them, bit for bit."""
+    conversions (schema 2, then the tracked-controller format), with the tracked fit and dither
+    of that time (``RECORDED_SETTINGS``): the composed controller of the converted file gives the
+    same commands with them, bit for bit. (The r0 sweep's files are no longer the converted ones:
+    they were truncated to 50 extra modes, ``po4ncpa truncate``, and their recording dropped.)"""
     rec = _recorded()[name]
     shipped = TrackedController.load(MANIFEST_PATH.parent / f"{name}.pt")
     config = shipped.config
