@@ -76,6 +76,7 @@ _OVERRIDES: dict[str, tuple[str, Any]] = {
     "--dyn-gate-channels": ("dyn_gate_channels", int),
     "--dyn-gate-hidden": ("dyn_gate_hidden", int),
     "--action-scale": ("action_scale", float),
+    "--policy-twin-odd": ("policy_twin_odd", _bool),
     "--rollout": ("rollout", str),
     "--threads": ("num_threads", int),
     "--eval-every": ("eval_every", int),

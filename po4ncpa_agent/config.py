@@ -211,6 +211,17 @@ class PO4NCPAConfig:
     started at zero. The odd modes' signal is linear in the intensity to first order; through
     the cube root a small CNN learns it ~10x less precisely (po4ncpa_agent.imitation)."""
 
+    policy_twin_odd: bool = False
+    """Beyond the paper: make the policy's command odd under the sign twin of the optics. With a
+    centro-symmetric pupil the aberration -phi gives the frames of phi rotated by 180 degrees,
+    so the twin of a state (o_t, o_{t-1}, a_{t-1}) is (rot o_t, rot o_{t-1}, -a_{t-1}) and its
+    best command is minus this one's; the policy commands ``(f(s) - f(twin s)) / 2``, which
+    has no constant part. Behind the perfect coronagraph every frame is sign-blind to first
+    order, the constant part's gradient is zero in expectation but dominates every sampled
+    one, and the DM integrates it into a drift: the paper's update then raises the light
+    (research notes). Needs the optical axis on the central pixel (odd image size) and a
+    centro-symmetric pupil (circular SI and PC, not the ELT pupil); twice the policy's cost."""
+
     activation: str = "relu"
     """Hidden activation of both networks ("relu", "elu", "silu", "leaky_relu", "tanh")."""
 

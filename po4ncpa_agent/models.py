@@ -372,8 +372,10 @@ class Policy(nn.Module):
 
     def __init__(self, image_size: int, action_dim: int, channels: Sequence[int] = (8, 16),
                  hidden: Sequence[int] = (256,), activation: str = "silu",
-                 action_scale: float = 1.0, patch: int = 3, intensity_head: bool = False):
+                 action_scale: float = 1.0, patch: int = 3, intensity_head: bool = False,
+                 twin_odd: bool = False):
         super().__init__()
+        self.twin_odd = bool(twin_odd)
         self.image_size, self.action_dim = int(image_size), int(action_dim)
         self.action_scale = float(action_scale)
         self._act = _activation(activation)
@@ -424,7 +426,18 @@ class Policy(nn.Module):
         return torch.where(flip, -self.probe, self.probe)
 
     def command(self, images: torch.Tensor, prev_action: torch.Tensor) -> torch.Tensor:
-        """The network's command, without the probe."""
+        """The network's command, without the probe. With ``twin_odd`` (beyond the paper,
+        ``PO4NCPAConfig.policy_twin_odd``) it is made odd under the optics' sign twin:
+        ``(f(o, o', a) - f(rot o, rot o', -a)) / 2``, ``rot`` the 180-degree rotation of the
+        frames (one pass over both halves of the batch)."""
+        if not self.twin_odd:
+            return self._network(images, prev_action)
+        both = self._network(torch.cat([images, images.flip(-2, -1)]),
+                             torch.cat([prev_action, -prev_action]))
+        own, twin = both.chunk(2)
+        return 0.5 * (own - twin)
+
+    def _network(self, images: torch.Tensor, prev_action: torch.Tensor) -> torch.Tensor:
         h = images
         for i, conv in enumerate(self.convs):
             if i == 0 and self._gemm_patch:

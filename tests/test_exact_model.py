@@ -46,6 +46,45 @@ def test_policy_learns_through_the_exact_optics():
     assert 0.0 < strehl <= 1.0 and reward < 0.0
 
 
+@pytest.mark.training
+def test_the_twin_odd_policy_learns_behind_the_perfect_coronagraph_where_the_paper_one_does_not():
+    """Behind PC the paper's update chases the noise of the command's constant part (its loss
+    does not fall); the policy made odd under the sign twin learns. Measured, 150 steps at the
+    paper's batch of 64: 3.21 -> 3.22 against 3.22 -> 2.87 (seed 0), 3.14 -> 3.19 against
+    3.14 -> 2.79 (seed 1)."""
+    env = gym.make("NCPA-StaticPC-v0")
+
+    def loss_ratio(twin_odd: bool) -> float:
+        trainer = ExactModelTrainer(env, PO4NCPAConfig(lr_policy=1e-3, policy_twin_odd=twin_odd),
+                                    bank_size=500)
+        losses = [trainer.update() for _ in range(150)]
+        assert np.isfinite(losses).all()
+        return np.mean(losses[-30:]) / np.mean(losses[:30])
+
+    assert loss_ratio(twin_odd=False) > 0.97  # measured 1.00 / 1.02
+    assert loss_ratio(twin_odd=True) < 0.95  # measured 0.89 / 0.89
+
+
+def test_the_twin_odd_policy_is_odd_under_the_sign_twin():
+    env = gym.make("NCPA-StaticPC-v0")
+    optics = ExactOptics(env)
+    trainer = ExactModelTrainer(env, PO4NCPAConfig(batch_size=4, policy_twin_odd=True), bank_size=8)
+    screen, dm = optics.screens([5, 6]), torch.randn(2, 55) * 30
+    prev = torch.randn(2, 55) * 0.1
+    o, _ = optics.observe(screen, dm)
+    o_twin, _ = optics.observe(-screen, -dm)  # the aberration -phi: the frame rotated by 180 deg
+    torch.testing.assert_close(o_twin, o.flip(-2, -1), atol=1e-6, rtol=0)
+    with torch.no_grad():  # a trained-looking policy: the output layer no longer near zero
+        trainer.policy.out.weight.normal_(0, 0.1)
+        trainer.policy.out.bias.normal_(0, 0.1)
+        command = trainer.policy(torch.stack([o, o], 1), prev)
+        twin = trainer.policy(torch.stack([o_twin, o_twin], 1), -prev)
+    torch.testing.assert_close(twin, -command, atol=1e-6, rtol=0)
+    assert command.abs().max() > 1e-2
+    paper = ExactModelTrainer(env, PO4NCPAConfig(batch_size=4), bank_size=8).policy
+    assert not paper.twin_odd and not PO4NCPAConfig().policy_twin_odd  # the paper's: off
+
+
 def test_the_probe_option_sets_a_known_alternating_probe_on_every_mode():
     env = gym.make("NCPA-StaticPC-v0")
     trainer = ExactModelTrainer(env, PO4NCPAConfig(batch_size=4), bank_size=8, probe=0.02)

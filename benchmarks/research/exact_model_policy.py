@@ -102,7 +102,7 @@ class ExactModelTrainer:
         self.episode_steps = env.spec.max_episode_steps or 20
         k, size = self.optics.z_max.numel(), self.optics.ideal_image.shape[0]
         self.policy = Policy(size, k, cfg.policy_channels, cfg.policy_hidden, cfg.activation,
-                             cfg.action_scale, cfg.patch)
+                             cfg.action_scale, cfg.patch, twin_odd=cfg.policy_twin_odd)
         if probe:  # beyond the paper: a known alternating probe in the roll-outs and episodes
             with torch.no_grad():
                 self.policy.probe.copy_(torch.from_numpy(probe_vector(
