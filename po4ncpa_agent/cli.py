@@ -566,13 +566,18 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
     return subprocess.run([sys.executable, "-m", "benchmarks.cli", *command]).returncode
 
 
+def _check_rewrite(command: str, source: str, new: str, source_name: str) -> None:
+    """Refuse a rewrite of a checkpoint whose input is missing or whose output is the input."""
+    if not Path(source).is_file():
+        raise SystemExit(f"po4ncpa {command}: {source}: no such file")
+    if Path(new).resolve() == Path(source).resolve():
+        raise SystemExit(f"po4ncpa {command}: NEW must differ from {source_name} (the old file is kept)")
+
+
 def cmd_convert(args: argparse.Namespace) -> int:
     from .checkpoint_conversion import convert_checkpoint
 
-    if not Path(args.old).is_file():
-        raise SystemExit(f"po4ncpa convert: {args.old}: no such file")
-    if Path(args.new).resolve() == Path(args.old).resolve():
-        raise SystemExit("po4ncpa convert: NEW must differ from OLD (the old file is kept)")
+    _check_rewrite("convert", args.old, args.new, "OLD")
     try:
         out = convert_checkpoint(args.old, args.new, args.env_kwargs)
     except ValueError as exc:
@@ -584,10 +589,7 @@ def cmd_convert(args: argparse.Namespace) -> int:
 def cmd_truncate(args: argparse.Namespace) -> int:
     from .controller import TrackedController, read_checkpoint
 
-    if not Path(args.checkpoint).is_file():
-        raise SystemExit(f"po4ncpa truncate: {args.checkpoint}: no such file")
-    if Path(args.new).resolve() == Path(args.checkpoint).resolve():
-        raise SystemExit("po4ncpa truncate: NEW must differ from CHECKPOINT (the old file is kept)")
+    _check_rewrite("truncate", args.checkpoint, args.new, "CHECKPOINT")
     try:
         data = read_checkpoint(args.checkpoint)
         controller = TrackedController.from_checkpoint(data).with_extra_modes(args.extra_modes)

@@ -476,3 +476,7 @@ def test_fewer_extra_modes_keep_the_policy_on_the_modes_kept(tmp_path):
     assert loaded.config == small.config
     with pytest.raises(SystemExit, match="extra_modes must be in"):
         po4ncpa_main(["truncate", str(tmp_path / "full.pt"), str(tmp_path / "bad.pt"), "--extra-modes", "30"])
+    with pytest.raises(SystemExit, match="NEW must differ from CHECKPOINT"):
+        po4ncpa_main(["truncate", str(tmp_path / "full.pt"), str(tmp_path / "full.pt"), "--extra-modes", "8"])
+    with pytest.raises(SystemExit, match="no such file"):
+        po4ncpa_main(["truncate", str(tmp_path / "none.pt"), str(tmp_path / "x.pt"), "--extra-modes", "8"])
