@@ -8,7 +8,8 @@ candidate the focal plane needs, the candidate whose images fit the last ``twin_
 best kept (the twin check). On standard imaging the candidates are the state and its twin (the
 even modes negated); behind a coronagraph, where at small phase the image is second order in
 every mode, also their negatives; the diversity fit needs none behind the coronagraphs (the DM's
-known change between frames sets the sign).
+known change between frames sets the sign), and on standard imaging fits the twin on one tracked
+frame in ``DIVERSITY["none"]["twin_every"]``, the state alone on the others.
 """
 
 from __future__ import annotations
@@ -63,13 +64,14 @@ class TrackedEstimator:
         self._keep = max(config.frames_per_fit, config.twin_frames, keep)
         self._transition = (FrozenFlowForecast.for_model(model).transition(config.wind)
                             if config.forecast else None)
-        self._fit = None
+        self._fit, self._twin_every = None, 1
         if config.fit == "linearised":
             self._fit = LinearisedFit(model, config.iterations, curvature_every=LINEARISED_CURVATURE_EVERY)
         elif config.fit == "diversity":
             plane = DIVERSITY[model.coronagraph]
             self._fit = DiversityFit(model, config.iterations, plane["absolute_weight"],
-                                     plane["one_transform"])
+                                     plane["one_transform"], plane["chord"])
+            self._twin_every = plane["twin_every"]
         if config.refinement is not None and not isinstance(config.refinement, OnlineRefinement):
             raise ValueError(f"refinement must be an OnlineRefinement, got {type(config.refinement).__name__}")
         self.refiner = None if config.refinement is None else OnlineRefiner(model, config.refinement)
@@ -85,6 +87,7 @@ class TrackedEstimator:
         self.state: torch.Tensor | None = None
         """The tracked latent state of the newest frame (None before the first fit)."""
         self._hold_sign = False
+        self._fits = 0  # tracked fits this episode: the sign candidates come every _twin_every
         if isinstance(self._fit, LinearisedFit):
             self._fit.reset()
 
@@ -166,7 +169,8 @@ class TrackedEstimator:
         age = torch.arange(len(frames) - 1, -1, -1, dtype=rel.dtype)[:, None]
         offsets = self.dm(rel) - age * drift
         first = len(frames) - min(cfg.frames_per_fit, len(frames))
-        one = not cfg.twin_frames or self._hold_sign
+        one = not cfg.twin_frames or self._hold_sign or self._fits % self._twin_every != 0
+        self._fits += 1
         starts = self._starts[:1] if one else self._starts
         self._hold_sign = False
         if cfg.twin_of == "prior":

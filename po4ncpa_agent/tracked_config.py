@@ -69,22 +69,30 @@ need the twin check of the last state (with the prior's the loop lost its lock a
 
 DIVERSITY = {
     "none": {"passes": 2, "absolute_weight": 1.0, "candidates": True, "prior_weight": 0.003,
-             "one_transform": False},
+             "one_transform": False, "chord": True, "twin_every": 3},
     "perfect": {"passes": 1, "absolute_weight": 0.0, "candidates": False, "prior_weight": 0.003,
-                "one_transform": False},
+                "one_transform": False, "chord": False, "twin_every": 1},
     "vortex": {"passes": 2, "absolute_weight": 1.0, "candidates": False, "prior_weight": 0.03,
-               "one_transform": True}}
+               "one_transform": True, "chord": False, "twin_every": 1}}
 """The diversity fit per focal plane: its passes (relinearisations), the weight of the newest
 frame's image beside the differences, whether the sign candidates are fitted, the prior weight,
-and whether a fit makes one focal transform only (the other fields moved from it by the fixed
-derivative). Behind the perfect coronagraph the differences alone (0.150 % light against
+whether a fit makes one focal transform only (the other fields moved from it by the fixed
+derivative), whether its later passes keep the first one's curvature (``chord``) and how often
+the sign candidates are fitted (``twin_every`` tracked fits). Behind the perfect coronagraph the differences alone (0.150 % light against
 Gauss-Newton's 0.208 %, 300 steps of dynamic PC, seed 7); behind the vortex the newest image
 beside them, two passes and a prior weight of 0.03 (0.083 %; 0.003 lost the lock over 5000 steps
 of seed 100), with one transform per fit (0.0801 % against 0.0793 % with a transform of every
 frame at every pass, 1000 steps of seed 7, at 0.5 x the time); on standard imaging the newest
 image with two passes and the twin candidate (the differences alone lost the lock), every field
 transformed (the second pass's fields moved lost 0.8 point of Strehl at r0 = 20 m, 1000 steps of
-seed 7)."""
+seed 7). ``chord``: the first pass's curvature serves the second (standard imaging: 94.57 / 93.19 %
+against 94.67 / 92.61 % at r0 = 20 m, 97.15 / 96.74 against 97.08 / 96.57 % at 30 m, 1000 steps of
+seeds 7 / 8; behind the vortex the state diverged within 110 frames of seed 7; a curvature kept
+over 2 or 8 fits lost the lock at 20 m, 84.8 / 71.5 % on seed 7). ``twin_every``: the sign
+candidates on one tracked fit in that many, the state alone on the others (a flipped sign lasts
+at most that many frames); with the chord, on seeds 7 / 8: 94.38 / 93.38 % at 20 m, 97.11 / 96.77 %
+at 30 m, 99.55 / 99.44 % at 95 m with 3 (every fit: 94.57 / 93.19, 97.15 / 96.74, 99.54 / 99.44 %;
+with 2: 94.36 / 91.68, 96.95 / 96.79, 99.55 / 99.44 %)."""
 
 PRIOR_WEIGHT = 0.003
 """The pull of the Gauss-Newton and linearised fits towards the prior, relative to the fit's mean

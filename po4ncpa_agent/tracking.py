@@ -15,7 +15,9 @@ candidate behind the coronagraphs, since the known change sets the sign that one
 open. Where a reference field makes the image itself linear (standard imaging, the vortex's leak)
 the newest frame's image joins the solve. Measured over 300 steps of seed 7 with the shipped
 policies (``DIVERSITY`` in :mod:`.tracked_config` has the settings): 0.159 % coronagraphic light on
-dynamic PC against Gauss-Newton's 0.208 %, at 5.4 against 848 ms per frame.
+dynamic PC against Gauss-Newton's 0.208 %, at 5.4 against 848 ms per frame. On standard imaging
+its second pass keeps the first one's curvature (``chord``), and the twin candidate is fitted on
+one frame in three (``TrackedEstimator``): the r0 sweep's ``predict`` at x0.43 the time.
 
 :class:`LinearisedFit` (the default on standard imaging with the forecast) is damped
 Gauss-Newton on the images themselves:
@@ -264,6 +266,9 @@ class DiversityFit(FocalDerivative):
     fields' differences are then the DM's ``D (o_j - o_k)`` at every pass, and so is their part
     of the curvature: it is built once per fit.
 
+    With ``chord`` the first pass's curvature (built per sign candidate, kept with its Cholesky
+    factor) serves the later passes as well: they relinearise the residuals only.
+
     Args:
         model: the modal optics model (no zonal stage), read once.
         passes: linear solves per fit, each relinearised at the previous one's state.
@@ -271,17 +276,18 @@ class DiversityFit(FocalDerivative):
             differences alone).
         one_transform: one focal transform per fit, the other fields moved from it (else
             every frame's field by the transform at every pass).
+        chord: the first pass's curvature for every pass (else each pass builds its own).
     """
 
     def __init__(self, model: OpticsDynamics, passes: int, absolute_weight: float,
-                 one_transform: bool = False):
+                 one_transform: bool = False, chord: bool = False):
         if passes < 1:
             raise ValueError(f"passes must be >= 1, got {passes}")
         if not absolute_weight >= 0:
             raise ValueError(f"absolute_weight must be >= 0, got {absolute_weight}")
         super().__init__(model)
         self.passes, self.absolute_weight = int(passes), float(absolute_weight)
-        self.one_transform = bool(one_transform)
+        self.one_transform, self.chord = bool(one_transform), bool(chord)
 
     @torch.no_grad()
     def fit(self, frames: torch.Tensor, offsets: torch.Tensor, priors: torch.Tensor,
@@ -300,9 +306,8 @@ class DiversityFit(FocalDerivative):
         positive = target.clamp_min(0)
         w2 = (positive[1:] + positive[:-1] + 2 * model.floor).reciprocal()
         newest = (positive[-1] + model.floor).reciprocal() * self.absolute_weight
-        n, p = priors.shape
-        eye = torch.eye(p, dtype=priors.dtype)
-        z, pull = priors.clone(), None
+        eye = torch.eye(priors.shape[1], dtype=priors.dtype)
+        z, diff_normal = priors.clone(), None
         for k in range(self.passes):
             if not self.one_transform:  # (B, J, C*m*m), (B, J, m*m)
                 focal, image = self.fields_of_phase((z @ self.maps)[:, None] + offsets @ self.maps)
@@ -312,24 +317,24 @@ class DiversityFit(FocalDerivative):
                 focal, image = self.moved(focal.unflatten(-1, shape), offsets - offsets[-1])
             else:
                 focal, image = self.moved(focal, step[:, None])
-            residual = (target[1:] - target[:-1] - image[:, 1:] + image[:, :-1]) * w2.sqrt()
-            if k == 0 or not self.one_transform:  # moved fields keep their differences
-                diff = self.jacobian(focal[:, 1:] - focal[:, :-1], w2.sqrt()).flatten(1, 2)
-                diff_normal = gram(diff)
-            lhs = diff_normal
-            rhs = (residual.flatten(1)[:, None] @ diff)[:, 0]
+            change = focal[:, 1:] - focal[:, :-1]
+            if k == 0 or not self.chord:
+                # moved fields keep their differences: their part of the curvature is built once
+                if diff_normal is None or not self.one_transform:
+                    diff_normal = gram(self.jacobian(change, w2.sqrt()).flatten(1, 2))
+                lhs = diff_normal
+                if self.absolute_weight:
+                    lhs = lhs + gram(self.jacobian(focal[:, -1], newest.sqrt()))
+                scale = lhs.diagonal(dim1=1, dim2=2).mean(dim=1).clamp_min(1e-12)[:, None]
+                pull = prior_weight * scale if k == 0 else pull
+                factor = torch.linalg.cholesky(lhs + (pull + model.ridge * scale)[..., None] * eye)
+            # J^T W r of both parts through the fixed derivative: one product
+            residual = (target[1:] - target[:-1] - image[:, 1:] + image[:, :-1]) * w2
+            g = (change * residual[:, :, None]).sum(dim=1)
             if self.absolute_weight:
-                # the newest image's weighted Jacobian beside its weighted residual: one Gram
-                # matrix holds both sides of its normal equations
-                system = torch.empty(n, target.shape[1], p + 1)
-                self.jacobian(focal[:, -1], newest.sqrt(), out=system[..., :p])
-                system[..., p] = (target[-1] - image[:, -1]) * newest.sqrt()
-                normal = gram(system)
-                lhs, rhs = lhs + normal[:, :p, :p], rhs + normal[:, :p, p]
-            scale = lhs.diagonal(dim1=1, dim2=2).mean(dim=1).clamp_min(1e-12)[:, None]
-            pull = prior_weight * scale if pull is None else pull
-            lhs = lhs + (pull + model.ridge * scale)[..., None] * eye
-            step = torch.linalg.solve(lhs, rhs - pull * (z - priors) - model.ridge * scale * z)
+                g = g + focal[:, -1] * ((target[-1] - image[:, -1]) * newest)[:, None]
+            rhs = self.transpose(g) - pull * (z - priors) - model.ridge * scale * z
+            step = torch.cholesky_solve(rhs[..., None], factor)[..., 0]
             z = z + step
         return z
 

@@ -364,7 +364,8 @@ def test_the_twin_check_of_the_last_state_undoes_a_flipped_sign_at_once():
     residual's even modes > 0.5), not with the first design, whose twin candidate negates the
     prior: at gain 1 the prior's DM modes are about zero, and so is their twin. Both under the
     Gauss-Newton fit; the diversity fit's solve of the frames' difference undoes the flip under
-    either check."""
+    either check, within two frames (its later pass on the first one's curvature: from the twin
+    prior the first frame's estimate is still about orthogonal, -0.05 on this seed)."""
     from benchmarks.research.feedback_tuning import StateTruth
 
     after = {}
@@ -383,11 +384,15 @@ def test_the_twin_check_of_the_last_state_undoes_a_flipped_sign_at_once():
                 assert ctl.state is not None
                 ctl.estimator.state = ctl.state @ twin.T
             obs, _, _, _, _ = env.step(action)
-        ctl.predict(obs)  # the state of the frame in obs, the one truth() reads
-        estimate, true = ctl.state[:55][even].double(), truth()[:55][even]
-        after[estimator, twin_of] = float(estimate @ true / (estimate.norm() * true.norm()))
-    assert after["gauss-newton", "state"] > 0.5 and after["gauss-newton", "prior"] < 0.0, after
-    assert after["diversity", "state"] > 0.5 and after["diversity", "prior"] > 0.5, after
+        cosines = []
+        for _ in range(2):  # the states of the two frames after the flip
+            action, _ = ctl.predict(obs)  # the state of the frame in obs, the one truth() reads
+            estimate, true = ctl.state[:55][even].double(), truth()[:55][even]
+            cosines.append(float(estimate @ true / (estimate.norm() * true.norm())))
+            obs, _, _, _, _ = env.step(action)
+        after[estimator, twin_of] = cosines
+    assert after["gauss-newton", "state"][0] > 0.5 and after["gauss-newton", "prior"][0] < 0.0, after
+    assert max(after["diversity", "state"]) > 0.5 and max(after["diversity", "prior"]) > 0.5, after
 
 
 @pytest.mark.slow

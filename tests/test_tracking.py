@@ -239,6 +239,43 @@ def test_the_diversity_fit_finds_the_state_and_its_sign_from_the_frames_differen
     assert (again - z).norm() < (0.25 if one_transform else 0.15) * z.norm()
 
 
+def test_the_chords_passes_land_where_the_relinearised_curvatures_do(model):
+    """``chord``: the first pass is the exact one's; the later passes, on its curvature with the
+    residuals relinearised, land within 2 % of the prior's distance of where passes that rebuild
+    the curvature land (near the state: the tracking's case)."""
+    for seed in range(3):
+        z, frames, offsets, prior = _case(model, seed)
+        exact, chord = (DiversityFit(model, passes, 1.0, chord=c).fit(frames, offsets, prior[None], 0.003)[0]
+                        for passes, c in ((1, False), (1, True)))
+        torch.testing.assert_close(chord, exact, rtol=0, atol=1e-5)
+        exact, chord = (DiversityFit(model, 2, 1.0, chord=c).fit(frames, offsets, prior[None], 0.003)[0]
+                        for c in (False, True))
+        assert (exact - z).norm() < 0.7 * (prior - z).norm()
+        assert (chord - exact).norm() < 0.02 * (prior - z).norm()
+
+
+@pytest.mark.slow
+def test_the_sign_candidates_come_every_twin_every_fits():
+    """With the acquisition on SI the diversity fit tracks: the state and its twin are fitted on
+    one tracked fit in ``DIVERSITY["none"]["twin_every"]``, the state alone on the others."""
+    env = gym.make("NCPA-DynamicSI-v0", remove_tip_tilt=False, max_episode_steps=40)
+    controller = optics_feedback_acquired(env, extra_modes=0)
+    estimator = controller.estimator
+    fit, candidates = estimator._fit.fit, []
+
+    def counted(frames, offsets, priors, prior_weight):
+        candidates.append(len(priors))
+        return fit(frames, offsets, priors, prior_weight)
+
+    estimator._fit.fit = counted
+    obs, _ = env.reset(seed=0)
+    for _ in range(40):
+        obs, *_ = env.step(controller.predict(obs)[0])
+    every = DIVERSITY["none"]["twin_every"]
+    assert every > 1 and len(candidates) > 3 * every  # tracked from a zero state after the acquisition
+    assert candidates == [2 if i % every == 0 else 1 for i in range(len(candidates))], candidates
+
+
 def test_the_diversity_fits_bad_input_is_refused(model):
     with pytest.raises(ValueError, match="passes"):
         DiversityFit(model, passes=0, absolute_weight=1.0)
