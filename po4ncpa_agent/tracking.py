@@ -306,8 +306,9 @@ class DiversityFit(FocalDerivative):
         positive = target.clamp_min(0)
         w2 = (positive[1:] + positive[:-1] + 2 * model.floor).reciprocal()
         newest = (positive[-1] + model.floor).reciprocal() * self.absolute_weight
-        eye = torch.eye(priors.shape[1], dtype=priors.dtype)
-        z, diff_normal = priors.clone(), None
+        n, p = priors.shape
+        eye = torch.eye(p, dtype=priors.dtype)
+        z, diff = priors.clone(), None
         for k in range(self.passes):
             if not self.one_transform:  # (B, J, C*m*m), (B, J, m*m)
                 focal, image = self.fields_of_phase((z @ self.maps)[:, None] + offsets @ self.maps)
@@ -318,23 +319,31 @@ class DiversityFit(FocalDerivative):
             else:
                 focal, image = self.moved(focal, step[:, None])
             change = focal[:, 1:] - focal[:, :-1]
+            residual = target[1:] - target[:-1] - image[:, 1:] + image[:, :-1]
             if k == 0 or not self.chord:
-                # moved fields keep their differences: their part of the curvature is built once
-                if diff_normal is None or not self.one_transform:
-                    diff_normal = gram(self.jacobian(change, w2.sqrt()).flatten(1, 2))
+                if diff is None or not self.one_transform:  # moved fields keep their differences
+                    diff = self.jacobian(change, w2.sqrt()).flatten(1, 2)
+                    diff_normal = gram(diff)
                 lhs = diff_normal
+                rhs = ((residual * w2.sqrt()).flatten(1)[:, None] @ diff)[:, 0]
                 if self.absolute_weight:
-                    lhs = lhs + gram(self.jacobian(focal[:, -1], newest.sqrt()))
+                    # the newest image's weighted Jacobian beside its weighted residual: one Gram
+                    # matrix holds both sides of its normal equations
+                    system = torch.empty(n, target.shape[1], p + 1)
+                    self.jacobian(focal[:, -1], newest.sqrt(), out=system[..., :p])
+                    system[..., p] = (target[-1] - image[:, -1]) * newest.sqrt()
+                    normal = gram(system)
+                    lhs, rhs = lhs + normal[:, :p, :p], rhs + normal[:, :p, p]
                 scale = lhs.diagonal(dim1=1, dim2=2).mean(dim=1).clamp_min(1e-12)[:, None]
                 pull = prior_weight * scale if k == 0 else pull
-                factor = torch.linalg.cholesky(lhs + (pull + model.ridge * scale)[..., None] * eye)
-            # J^T W r of both parts through the fixed derivative: one product
-            residual = (target[1:] - target[:-1] - image[:, 1:] + image[:, :-1]) * w2
-            g = (change * residual[:, :, None]).sum(dim=1)
-            if self.absolute_weight:
-                g = g + focal[:, -1] * ((target[-1] - image[:, -1]) * newest)[:, None]
-            rhs = self.transpose(g) - pull * (z - priors) - model.ridge * scale * z
-            step = torch.cholesky_solve(rhs[..., None], factor)[..., 0]
+                factor = torch.linalg.lu_factor(lhs + (pull + model.ridge * scale)[..., None] * eye)
+            else:  # the first pass's curvature; J^T W r through the fixed derivative, one product
+                g = (change * (residual * w2)[:, :, None]).sum(dim=1)
+                if self.absolute_weight:
+                    g = g + focal[:, -1] * ((target[-1] - image[:, -1]) * newest)[:, None]
+                rhs = self.transpose(g)
+            rhs = rhs - pull * (z - priors) - model.ridge * scale * z
+            step = torch.linalg.lu_solve(*factor, rhs[..., None])[..., 0]
             z = z + step
         return z
 

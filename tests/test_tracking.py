@@ -240,14 +240,14 @@ def test_the_diversity_fit_finds_the_state_and_its_sign_from_the_frames_differen
 
 
 def test_the_chords_passes_land_where_the_relinearised_curvatures_do(model):
-    """``chord``: the first pass is the exact one's; the later passes, on its curvature with the
+    """``chord``: the first pass is the exact one's, bit for bit; the later passes, on its curvature with the
     residuals relinearised, land within 2 % of the prior's distance of where passes that rebuild
     the curvature land (near the state: the tracking's case)."""
     for seed in range(3):
         z, frames, offsets, prior = _case(model, seed)
         exact, chord = (DiversityFit(model, passes, 1.0, chord=c).fit(frames, offsets, prior[None], 0.003)[0]
                         for passes, c in ((1, False), (1, True)))
-        torch.testing.assert_close(chord, exact, rtol=0, atol=1e-5)
+        assert torch.equal(chord, exact)
         exact, chord = (DiversityFit(model, 2, 1.0, chord=c).fit(frames, offsets, prior[None], 0.003)[0]
                         for c in (False, True))
         assert (exact - z).norm() < 0.7 * (prior - z).norm()
