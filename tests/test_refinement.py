@@ -14,7 +14,7 @@ from benchmarks.registry import make_agent
 from po4ncpa_agent.controller import TrackedController, optics_feedback
 from po4ncpa_agent.tracked_config import TrackedConfig
 from po4ncpa_agent.optics_model import episode_offsets
-from po4ncpa_agent.refinement import OnlineRefinement
+from po4ncpa_agent.refinement import OnlineRefinement, OnlineRefiner
 
 torch.set_num_threads(1)
 
@@ -41,7 +41,8 @@ def test_bad_settings_are_refused_with_one_line():
                          ({"lr": 0.0}, "lr must be in (0, 1)"),
                          ({"lr": float("nan")}, "lr must be in (0, 1)"),
                          ({"batch": 50, "capacity": 40}, "must not exceed its capacity"),
-                         ({"frames": True}, "frames must be an integer >= 1")):
+                         ({"frames": True}, "frames must be an integer >= 1"),
+                         ({"warmup": -1}, "warmup must be an integer >= 0")):
         with pytest.raises(ValueError, match=text.replace("(", r"\(").replace(")", r"\)")) as exc:
             OnlineRefinement(**kwargs)
         assert "\n" not in str(exc.value)
@@ -56,7 +57,7 @@ def test_a_refinement_never_due_commands_as_none_and_keeps_frames_across_episode
     env = gym.make("NCPA-StaticSI-v0", dm_shift=(0.02, 0.0))
     plain = optics_feedback(env, extra_modes=0)
     kept = optics_feedback(env, extra_modes=0,
-                            refinement=OnlineRefinement(every=1000, capacity=100, frames=2))
+                            refinement=OnlineRefinement(warmup=0, every=1000, capacity=100, frames=2))
     a = play(plain, env, [3, 4], 8)
     b = play(kept, env, [3, 4], 8)
     for (_, first), (_, second) in zip(a, b):
@@ -79,7 +80,8 @@ def test_the_spec_builds_the_refined_controller():
 def test_a_due_refinement_learns_the_coupling_and_leaves_the_model():
     env = gym.make("NCPA-StaticSI-v0", dm_gain_error=0.2)
     controller = optics_feedback(env, extra_modes=0,
-                                  refinement=OnlineRefinement(every=2, steps=3, batch=4, frames=2))
+                                  refinement=OnlineRefinement(warmup=0, every=2, steps=3, batch=4,
+                                                              frames=2))
     model = {k: v.clone() for k, v in controller.model.state_dict().items()}
     assert controller.estimator.refiner.coupling is None
     play(controller, env, [0], 9)  # fitted frames at steps 6, 7, 8: one refinement after 7
@@ -93,6 +95,58 @@ def test_a_due_refinement_learns_the_coupling_and_leaves_the_model():
     assert torch.allclose(controller.law(z, None) @ coupling, -z, atol=1e-4)
     for key, value in controller.model.state_dict().items():
         assert torch.equal(value, model[key]), key
+
+
+def shifted_frames(model, shift, n=32, seed=0):
+    """States, frames and DM offsets of ``n`` synthetic frames of a DM registered at a shift of
+    ``shift`` (affine_grid units: twice the fraction of the pupil) along x: the frame of state z
+    at offset d is the model's image of ``z + d @ G_true``."""
+    truth = OnlineRefiner(model, OnlineRefinement())
+    with torch.no_grad():
+        truth.affine[0, 2] = shift
+        coupling = truth._coupling()
+    gen = torch.Generator().manual_seed(seed)
+    k = model.n_commands
+    states = model.pad(0.05 * torch.randn(n, k, generator=gen), model.n_modal)
+    offsets = 0.05 * torch.randn(n, k, generator=gen)
+    with torch.no_grad():
+        frames = model.render(states + offsets @ coupling)
+    return states, frames, offsets
+
+
+def test_the_warmup_refines_after_each_of_the_first_tracked_frames_then_every_few():
+    env = gym.make("NCPA-StaticSI-v0")
+    model = optics_feedback(env, extra_modes=0).model
+    refiner = OnlineRefiner(model, OnlineRefinement(warmup=3, every=4, batch=2, steps=1, frames=1))
+    states, frames, offsets = shifted_frames(model, -0.04, n=9)
+    due = []
+    for z, f, d in zip(states, frames, offsets):
+        due.append(refiner.add(z, f[None], d[None]))
+        if due[-1]:
+            refiner.refine()
+    # the first frame alone is below the batch; then frames 2 and 3 (warm-up), then every 4th
+    assert due == [False, True, True, False, False, False, True, False, False], due
+    assert refiner.refinements == 3
+
+
+def test_the_learnt_registration_moves_towards_a_known_dm_shift():
+    """Frames of a DM shifted by 2 % of the pupil (0.04 in the registration's units): six
+    refinements move the registration's x translation most of the way there, the rest of the
+    affine map much less, and the fit's loss falls."""
+    env = gym.make("NCPA-StaticSI-v0")
+    model = optics_feedback(env, extra_modes=0).model
+    refiner = OnlineRefiner(model, OnlineRefinement(warmup=0, every=1, batch=16, frames=1))
+    for z, f, d in zip(*shifted_frames(model, -0.04)):
+        refiner.add(z, f[None], d[None])
+    losses = [refiner.refine() for _ in range(6)]
+    affine = refiner.affine.detach()
+    assert -0.05 < float(affine[0, 2]) < -0.025, affine  # from 0, towards -0.04
+    rest = (affine - torch.eye(2, 3)).abs()
+    rest[0, 2] = 0
+    assert float(rest.max()) < 0.3 * abs(float(affine[0, 2])), affine
+    # Adam moves every gain by up to its rate a step (120 steps: 0.06); they stay small
+    assert float(refiner.gains.detach().abs().mean()) < 0.04
+    assert losses[-1] < 0.5 * losses[0], losses
 
 
 def test_refinement_with_the_forecast_or_a_policy_is_refused():
