@@ -12,11 +12,12 @@ the pupil: shift, rotation, magnification, shear, 6 numbers, bilinear interpolat
 the moved DM's footprint; and a gain per mode). Nominally ``G = [I, 0]`` (``OpticsDynamics.pad``).
 
 The controller keeps its recent frames, each with its tracked state and the DM's offset since
-that state's frame, and every ``every`` tracked frames takes ``steps`` Adam steps on the
-registration on their observation error (the frame rendered at the state moved by the offset
-through ``G``, the states held fixed); the tracked fits and the commands then use ``G``: the
-fits move the state by the DM's offsets through it, and the command is the DM change that cancels
-the state best in pupil phase (least squares with the basis maps' Gram matrix).
+that state's frame, and takes ``steps`` Adam steps on the registration on their observation error
+(the frame rendered at the state moved by the offset through ``G``, the states held fixed) after
+each of its first ``warmup`` tracked frames, then every ``every`` tracked frames; the tracked fits
+and the commands then use ``G``: the fits move the state by the DM's offsets through it, and the
+command is the DM change that cancels the state best in pupil phase (least squares with the basis
+maps' Gram matrix).
 
 What did not work (a 5 % DM shift, episodes of seeds 0-15; 98.49 % Strehl without refinement):
 refining the command maps themselves with the states held fixed, as the training's
@@ -45,7 +46,9 @@ class OnlineRefinement:
     """Settings of the online refinement (beyond the paper).
 
     Args:
-        every: tracked frames between two refinements.
+        warmup: the first tracked frames (of the controller's life, not of an episode) after
+            each of which it refines; 0: none.
+        every: tracked frames between two refinements after the warm-up.
         steps: Adam steps per refinement.
         lr: Adam's learning rate on the registration (the affine map's coefficients, in
             units of the pupil's half width, and the modes' relative gains).
@@ -60,9 +63,13 @@ class OnlineRefinement:
     mean final Strehl): with a 5 % DM shift, 98.49 % without refinement, 98.36 % at lr 2e-3 and
     10 steps (the shift learnt, 0.038 of the pupil, then the loop lost two episodes late in the
     run as the registration wandered), 98.55 % at lr 5e-4 and 20 steps (0.033 of the pupil
-    learnt); with a 2 % shift, 99.17 % without and 99.26 % at lr 2e-3 (0.019 learnt).
+    learnt); with a 2 % shift, 99.17 % without and 99.26 % at lr 2e-3 (0.019 learnt). The
+    warm-up (refining after each of the first 28 tracked frames, two episodes) was chosen on the
+    same seeds at a 2 % shift: 99.29 % with it, 99.25 % without (99.17 % unrefined, 99.49 % with
+    no error); ``docs/research_notes.md`` has the designs measured no better.
     """
 
+    warmup: int = 28
     every: int = 20
     steps: int = 20
     lr: float = 5e-4
@@ -76,6 +83,8 @@ class OnlineRefinement:
             value = getattr(self, name)
             if isinstance(value, bool) or not isinstance(value, int) or value < 1:
                 raise ValueError(f"OnlineRefinement.{name} must be an integer >= 1, got {value!r}")
+        if isinstance(self.warmup, bool) or not isinstance(self.warmup, int) or self.warmup < 0:
+            raise ValueError(f"OnlineRefinement.warmup must be an integer >= 0, got {self.warmup!r}")
         if not (isinstance(self.lr, (int, float)) and 0 < self.lr < 1):
             raise ValueError(f"OnlineRefinement.lr must be in (0, 1), got {self.lr!r}")
         if self.batch > self.capacity:
@@ -106,6 +115,7 @@ class OnlineRefiner:
         self._frames: list[torch.Tensor] = []
         self._offsets: list[torch.Tensor] = []
         self._since = 0  # tracked frames since the last refinement
+        self._seen = 0  # tracked frames in all
         self.coupling: torch.Tensor | None = None
         self.command_matrix: torch.Tensor | None = None
         self.refinements = 0
@@ -130,7 +140,9 @@ class OnlineRefiner:
 
     def add(self, state: torch.Tensor, frames: torch.Tensor, offsets: torch.Tensor) -> bool:
         """Keep the newest ``settings.frames`` of ``frames`` (J, m, m), each with its DM offset
-        ``offsets`` (J, K) from ``state`` (P,), the fit's; True when a refinement is due."""
+        ``offsets`` (J, K) from ``state`` (P,), the fit's; True when a refinement is due (after
+        each of the first ``settings.warmup`` tracked frames, then every ``settings.every``, once
+        ``settings.batch`` frames are kept)."""
         n = min(self.settings.frames, len(frames))
         for frame, offset in zip(frames[-n:], offsets[-n:]):
             self._states.append(state.detach().clone())
@@ -140,7 +152,9 @@ class OnlineRefiner:
         if excess > 0:
             del self._states[:excess], self._frames[:excess], self._offsets[:excess]
         self._since += 1
-        return self._since >= self.settings.every and len(self._frames) >= self.settings.batch
+        self._seen += 1
+        every = 1 if self._seen <= self.settings.warmup else self.settings.every
+        return self._since >= every and len(self._frames) >= self.settings.batch
 
     def refine(self) -> float:
         """``settings.steps`` Adam steps on the registration, then :attr:`coupling` and
