@@ -17,7 +17,7 @@ the newest frame's image joins the solve. Measured over 300 steps of seed 7 with
 policies (``DIVERSITY`` in :mod:`.tracked_config` has the settings): 0.159 % coronagraphic light on
 dynamic PC against Gauss-Newton's 0.208 %, at 5.4 against 848 ms per frame. On standard imaging
 its second pass keeps the first one's curvature (``chord``), and the twin candidate is fitted on
-one frame in three (``TrackedEstimator``): the r0 sweep's ``predict`` at x0.43 the time.
+one frame in three (``TrackedEstimator``): the r0 sweep's ``predict`` at x0.44-0.67 the time.
 
 :class:`LinearisedFit` (the default on standard imaging with the forecast) is damped
 Gauss-Newton on the images themselves:
