@@ -266,7 +266,7 @@ class DiversityFit(FocalDerivative):
     fields' differences are then the DM's ``D (o_j - o_k)`` at every pass, and so is their part
     of the curvature: it is built once per fit.
 
-    With ``chord`` the first pass's curvature (built per sign candidate, kept with its Cholesky
+    With ``chord`` the first pass's curvature (built per sign candidate, kept with its LU
     factor) serves the later passes as well: they relinearise the residuals only.
 
     Args:
