@@ -6,7 +6,7 @@
     python benchmarks/agent_speed.py --preset cpu-30min --set dyn_gate_channels=4
     python benchmarks/agent_speed.py --preset optics      # the optics-structured model
     python benchmarks/agent_speed.py --controllers        # the tracked-state controllers
-    python benchmarks/agent_speed.py --controllers --compare-estimators --match forecast_dynamic_si
+    python benchmarks/agent_speed.py --controllers --compare-estimators --match DynamicSI
 
 Prints one table:
 

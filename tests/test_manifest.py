@@ -38,7 +38,7 @@ def test_the_manifest_names_two_controllers_per_experiment():
     assert "no_paper_agent" in MANIFEST.experiments["static-pc"]
     for r0 in (95, 30, 20):
         assert {m.kind for m in MANIFEST.find(experiment="r0-sweep", r0=r0)} == {"po4ncpa", "po4ncpa-tracked"}
-    assert MANIFEST.get("dynamic-si-best").spec.endswith("po4ncpa_latent_forecast_dynamic_si.pt")
+    assert MANIFEST.get("dynamic-si-best").spec.endswith("po4ncpa_tracked_dynamic_si.pt")
     assert all(m.budget_minutes <= 120 for m in MANIFEST.models)
 
 
@@ -67,8 +67,7 @@ def test_every_entry_loads_matches_builds_its_env_and_acts(name):
     env.close()
 
 
-RECORDED_SETTINGS = {"po4ncpa_latent_forecast_dynamic_si": {"fit": "linearised"},
-                     "po4ncpa_latent_static_pc": {"fit": "gauss-newton", "dither": 0.08}}
+RECORDED_SETTINGS = {"po4ncpa_latent_static_pc": {"fit": "gauss-newton", "dither": 0.08}}
 """The estimator settings the recordings were made with, where the checkpoint's now differ: the
 tracked fit was Gauss-Newton unless named here (the diversity fit, the default behind the
 coronagraphs and with an acquisition, came after them), and the static-PC checkpoint's dither

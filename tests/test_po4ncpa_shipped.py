@@ -12,6 +12,7 @@ import torch
 import ncpa_gym  # noqa: F401  (registers the envs)
 from benchmarks.agents import DATA_DIR, default_agents, shipped_checkpoint, shipped_r0_checkpoint
 from po4ncpa_agent import PO4NCPA
+from po4ncpa_agent.controller import TrackedController
 
 torch.set_num_threads(1)
 SHIPPED = {"NCPA-DynamicSI-v0": "po4ncpa_dynamic_si.pt",
@@ -69,8 +70,7 @@ def test_shipped_r0_sweep_checkpoint(r0):
 #: the latent-state policies shipped beside them (beyond the paper, ``po4ncpa train-latent``)
 SHIPPED_LATENT = {"NCPA-StaticPC-v0": "po4ncpa_latent_static_pc.pt"}
 #: and those trained with the frozen-flow forecast (``po4ncpa train-latent --forecast``)
-SHIPPED_LATENT_FORECAST = {"NCPA-DynamicSI-v0": "po4ncpa_latent_forecast_dynamic_si.pt",
-                           "NCPA-DynamicPC-v0": "po4ncpa_latent_forecast_dynamic_pc.pt",
+SHIPPED_LATENT_FORECAST = {"NCPA-DynamicPC-v0": "po4ncpa_latent_forecast_dynamic_pc.pt",
                            "NCPA-DynamicVVC-v0": "po4ncpa_latent_forecast_dynamic_vvc.pt"}
 
 
@@ -111,6 +111,31 @@ def test_shipped_latent_checkpoint(env_id, forecast):
         action, _ = agent.predict(obs)
         assert env.action_space.contains(action)
         obs, *_ = env.step(action)
+
+
+def test_shipped_dynamic_si_integrator():
+    """Dynamic SI's best controller is the integrator on the forecast state with the F&F
+    acquisition, the diversity fit and the settings it was measured with (docs/reproduction.md,
+    section 3); nothing trained; picked by default, and it hands the start to F&F."""
+    from po4ncpa_agent.frozen_flow import env_wind
+    from po4ncpa_agent.tracked_config import ACQUIRE_STEPS
+
+    path = DATA_DIR / "po4ncpa_tracked_dynamic_si.pt"
+    assert any(spec == f"po4ncpa-tracked:{path.relative_to(DATA_DIR.parents[1])}"
+               for spec in default_agents("NCPA-DynamicSI-v0"))
+    controller = TrackedController.load(path)
+    est, sup = controller.config.estimator, controller.config.supervisor
+    assert controller.actor is None and controller.env_id == "NCPA-DynamicSI-v0"
+    assert (est.fit, est.prior_weight, est.dither, est.extra_modes) == ("diversity", 0.03, 0.04, 50)
+    assert est.forecast and est.wind == env_wind(gym.make("NCPA-DynamicSI-v0"))
+    assert sup.acquisition == "fast-and-furious" and sup.probe_steps == ACQUIRE_STEPS
+    env = gym.make("NCPA-DynamicSI-v0")
+    obs, _ = env.reset(seed=0)
+    for _ in range(ACQUIRE_STEPS + 3):
+        action, _ = controller.predict(obs)
+        assert env.action_space.contains(action)
+        obs, *_ = env.step(action)
+    assert controller.state is not None  # tracking after the acquisition
 
 
 #: the latent-state policies with the F&F acquisition shipped for the r0 sweep (beyond the paper)
