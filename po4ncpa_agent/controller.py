@@ -30,6 +30,7 @@ from __future__ import annotations
 
 import dataclasses
 import time
+import warnings
 from pathlib import Path
 from typing import Any, Mapping
 
@@ -169,6 +170,9 @@ class TrackedController:
         if images.ndim != 3 or prev.shape != (self.action_dim,):
             raise ValueError(f"{self.name} controls one env: images (2, m, m) and prev_action "
                              f"({self.action_dim},) expected, got {images.shape} and {prev.shape}")
+        if not (np.isfinite(images).all() and np.isfinite(prev).all()):
+            raise ValueError(f"{self.name}: the observation holds NaN or inf (a bad frame or "
+                             "command); nothing of it was used")
         fresh = not np.any(prev) and np.array_equal(images[0], images[1])
         if not self._started or fresh or (episode_start is not None and np.any(episode_start)):
             self.reset()
@@ -184,6 +188,9 @@ class TrackedController:
                 if estimator.state is None and supervisor.acquirer is not None:
                     estimator.start_from_zero()  # then tracked from it
                 tracked = estimator.update()
+                if not bool(torch.isfinite(estimator.state).all()):
+                    self._restart_after_non_finite(prev)
+                    tracked = None
             if estimator.state is None:
                 action = supervisor.command(observation, self._position)
             else:
@@ -201,6 +208,15 @@ class TrackedController:
         if tracked is not None and estimator.refiner is not None:
             estimator.refine(*tracked)  # after the command: it does not delay this frame's
         return action.numpy().astype(np.float32), state
+
+    def _restart_after_non_finite(self, prev: np.ndarray) -> None:
+        """The fit diverged (a state of NaN or inf): the tracking starts again, with a warning."""
+        supervisor = self.supervisor
+        warnings.warn(f"{self.name}: the tracked fit gave a non-finite state at step "
+                      f"{supervisor.step} of the episode; the tracking starts again (probes or "
+                      "the acquisition, then a first fit)", RuntimeWarning, stacklevel=2)
+        supervisor.restart(self.estimator, self._position, prev)
+        supervisor.restarts += 1
 
     def with_extra_modes(self, extra_modes: int) -> "TrackedController":
         """This controller on the first ``extra_modes`` of its model's extra modes (beyond the

@@ -72,6 +72,7 @@ class Supervisor:
         self.flatten = False  # relock_from="flat": the command being chosen flattens the DM
         self._twin_relock_step = -np.inf
         self.twin_relocks = 0
+        self.restarts = 0  # this episode's restarts after a non-finite state
         if self.acquirer is not None:
             self.acquirer.reset()
 
@@ -99,17 +100,26 @@ class Supervisor:
                 self._twin_relock_step = self.step
                 self.twin_relocks += 1
                 return
-            estimator.drop()
             if cfg.relock_from == "flat":  # this step's command flattens the DM, then F&F
+                estimator.drop()
                 self._best_reference = min(self._best_reference, self._reference)
                 self.flatten = True
                 self.track_from = self.step + 1 + cfg.probe_steps
                 self._quality = []
             else:
-                self.track_from = self.step + cfg.probe_steps
-                self._quality = self._quality[-1:]
-                z_max = self.acquirer.calibration.z_max
-                self.acquirer.take_over(position.numpy() * z_max, prev * z_max)
+                self.restart(estimator, position, prev)
+
+    def restart(self, estimator: TrackedEstimator, position: torch.Tensor, prev: np.ndarray) -> None:
+        """Start the tracking again from where the DM is: the state dropped, then
+        ``probe_steps`` frames of probes (or of the acquisition, taking over from the DM as it
+        is) and a first fit. A lost lock does this (``relock_from="dm"``), and so does a fit that
+        turns the state non-finite (:attr:`restarts` counts those)."""
+        estimator.drop()
+        self.track_from = self.step + self.config.probe_steps
+        self._quality = self._quality[-1:]
+        if self.acquirer is not None:
+            z_max = self.acquirer.calibration.z_max
+            self.acquirer.take_over(position.numpy() * z_max, prev * z_max)
 
     def command(self, observation: Any, position: torch.Tensor) -> torch.Tensor:
         """This step's command while the estimator has no state: the DM flattened (after a lost

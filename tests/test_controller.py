@@ -97,6 +97,40 @@ def test_bad_input_is_refused(controller):
         TrackedController(torch.nn.Linear(2, 2))
     with pytest.raises(ValueError, match="config must be a TrackedConfig"):
         TrackedController(controller.model, {"gain": 0.5})
+    bad = {k: v.copy() for k, v in obs.items()}
+    bad["images"][0, 3, 4] = np.nan  # a bad frame: refused before anything of it is kept
+    with pytest.raises(ValueError, match="holds NaN or inf"):
+        controller.predict(bad)
+
+
+def test_a_non_finite_fit_restarts_the_tracking_with_a_warning():
+    """A fit that diverges to NaN (a bench's bad stretch) drops the state: the next
+    ``probe_steps`` commands are probes again, then a first fit, and the loop goes on."""
+    env = gym.make("NCPA-StaticSI-v0")
+    agent = optics_feedback(env, fit="diversity", twin_frames=0, iterations=1)
+    probes = agent.config.supervisor.probe_steps
+    fit, calls = agent.estimator._fit.fit, []
+
+    def diverging(*args):  # the real fit, whose third tracked result turns NaN
+        calls.append(1)
+        out = fit(*args)
+        return out * np.nan if len(calls) == 3 else out
+
+    agent.estimator._fit.fit = diverging
+    obs, _ = env.reset(seed=0)
+    states = []
+    with pytest.warns(RuntimeWarning, match="non-finite state at step 8"):
+        for _ in range(20):
+            action, _ = agent.predict(obs)
+            assert np.isfinite(action).all()
+            obs, _, _, _, info = env.step(action)
+            states.append(agent.state)
+    assert agent.supervisor.restarts == 1
+    # the first fit at step `probes`, the third at step 8 restarted: no state while probing
+    # again, then tracked from step 8 + probes on
+    assert [s is None for s in states[8:8 + probes]] == [True] * probes
+    assert all(s is not None and torch.isfinite(s).all() for s in states[8 + probes:])
+    assert info["strehl"] > 0.98
 
 
 @pytest.mark.parametrize("options, message", [
