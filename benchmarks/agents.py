@@ -81,8 +81,9 @@ def r0_sweep_agents(r0: float) -> dict[str, str]:
 def default_agents(env_id: str, po4ncpa: Optional[str] = None, shipped: bool = True) -> list[str]:
     """The references, the classical controller of the env's focal plane (``fast-and-furious`` on
     SI, ``efc`` on PC and VVC), then, with ``shipped``, the controllers the manifest ships for
-    ``env_id`` (the paper's agent, ``po4ncpa:PATH``, and the best PO4NCPA controller, beyond the
-    paper where it is ``po4ncpa-tracked:PATH``). ``po4ncpa`` (a checkpoint) takes the place of the
+    ``env_id`` (the paper's agent, ``po4ncpa:PATH``, the best PO4NCPA controller, beyond the
+    paper where it is ``po4ncpa-tracked:PATH``, and where one is shipped the imitation-trained
+    image policy). ``po4ncpa`` (a checkpoint) takes the place of the
     paper's agent, with or without ``shipped``; an experiment that changes the env's physics,
     such as the r0 sweep's kept tip/tilt, passes ``shipped=False``, as these were trained on
     the defaults."""

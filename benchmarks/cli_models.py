@@ -28,7 +28,8 @@ def cmd_models(args) -> int:
                           "models": [m.to_dict() for m in manifest.models]}, indent=1))
         return 0
     print(f"Shipped PO4NCPA controllers ({manifest.path}): role paper = the paper's agent kind (the "
-          "PO4NCPA image policy), best = the best PO4NCPA controller; the agent spec is kind:file.\n")
+          "PO4NCPA image policy), best = the best PO4NCPA controller, imitation = the paper's image-policy "
+          "network trained by imitation of a teacher (beyond the paper); the agent spec is kind:file.\n")
     print("| name | kind | role | experiment | env | held-out result | budget | file |")
     print("|---|---|---|---|---|---|---|---|")
     for m in manifest.models:

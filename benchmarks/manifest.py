@@ -1,7 +1,9 @@
 """The manifest of the shipped PO4NCPA controllers, ``benchmarks/data/models.toml``.
 
 One :class:`ShippedModel` per checkpoint: its kind (the agent-spec prefix), roles (``paper``: the
-paper's agent kind, the PO4NCPA image policy; ``best``: the best PO4NCPA controller), experiment
+paper's agent kind, the PO4NCPA image policy; ``best``: the best PO4NCPA controller;
+``imitation``, where one is shipped: the paper's image-policy network trained by imitation of a
+teacher, beyond the paper), experiment
 (and r0 for the r0 sweep), file and sha256, env id and kwargs, how it was trained (command,
 budget, commit) and the held-out evaluations it got. ``ncpa-bench compare`` / ``paper`` take
 their default PO4NCPA agents from it, ``ncpa-bench models`` lists it.
@@ -13,7 +15,7 @@ their default PO4NCPA agents from it, ``ncpa-bench models`` lists it.
     best.spec                                       # 'po4ncpa-tracked:benchmarks/data/....pt'
 
 A malformed manifest (a missing or unknown key, an unknown kind / role / experiment, a file that
-is not there, an experiment without its two roles) raises :class:`ManifestError` with one line.
+is not there, an experiment without its two roles, a role twice) raises :class:`ManifestError` with one line.
 """
 
 from __future__ import annotations
@@ -40,7 +42,9 @@ MANIFEST_PATH = DATA_DIR / "models.toml"
 SCHEMA = 1
 #: agent-spec prefixes of the shipped checkpoints
 KINDS = ("po4ncpa", "po4ncpa-tracked")
-ROLES = ("paper", "best")
+ROLES = ("paper", "best", "imitation")
+#: roles an experiment may go without
+OPTIONAL_ROLES = ("imitation",)
 #: the experiments of ``ncpa-bench paper``
 EXPERIMENTS = tuple(PAPER_EXPERIMENTS)
 
@@ -259,8 +263,9 @@ def _evaluation(table: Any, where: str) -> Evaluation:
 
 
 def _check_roles(manifest: Manifest) -> None:
-    """Each experiment (each r0 of the sweep) has one ``paper`` and one ``best`` entry; an
-    experiment without the paper's agent says why (``no_paper_agent``)."""
+    """Each experiment (each r0 of the sweep) has one ``paper`` and one ``best`` entry, and at
+    most one ``imitation`` entry; an experiment without the paper's agent says why
+    (``no_paper_agent``)."""
     groups: dict[tuple[str, Optional[float]], list[ShippedModel]] = {}
     for m in manifest.models:
         groups.setdefault((m.experiment, m.r0), []).append(m)
@@ -272,8 +277,11 @@ def _check_roles(manifest: Manifest) -> None:
         for role in ROLES:
             count = sum(role in m.roles for m in models)
             excused = role == "paper" and "no_paper_agent" in manifest.experiments[experiment]
+            if role in OPTIONAL_ROLES and count <= 1:
+                continue
             if count != (0 if excused else 1):
                 raise ManifestError(f"{manifest.path}: {what} has {count} {role!r} entr"
                                     f"{'y' if count == 1 else 'ies'}"
                                     + (" but [experiments] says it has no paper's agent" if excused else
+                                       ", expected at most one" if role in OPTIONAL_ROLES else
                                        ", expected one"))

@@ -195,7 +195,7 @@ BAD = {
     "unknown kind": ((_BEST_SI, 'name = "dynamic-si-best"\nkind = "ppo"'),
                      "'dynamic-si-best': unknown kind 'ppo'"),
     "unknown role": (('roles = ["paper"]\nexperiment = "dynamic-pc"', 'roles = ["baseline"]\nexperiment = "dynamic-pc"'),
-                     "'dynamic-pc-paper': roles must be distinct values of paper, best"),
+                     "'dynamic-pc-paper': roles must be distinct values of paper, best, imitation"),
     "unknown experiment": (('experiment = "metis-vvc"\nfile = "po4ncpa_dynamic_vvc.pt"',
                             'experiment = "metis"\nfile = "po4ncpa_dynamic_vvc.pt"'),
                            "'metis-vvc-paper': unknown experiment 'metis'"),
