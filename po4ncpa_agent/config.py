@@ -499,6 +499,15 @@ class ImitationConfig:
     """Adam learning rate at the start; a cosine decay to ``lr_final`` over the rounds."""
     lr_final: float = 1e-5
     """Adam learning rate at the end."""
+    loop_gain: float = 1.0
+    """Beyond the paper (1: none): the student's command, an estimate of the residual, is
+    executed times this integrator gain, in recording and in the trained policy (saved with it):
+    ``dm_{t+1} = dm_t + g * pi(o_t, o_{t-1}, a_{t-1})``; the labels stay the teacher's whole
+    residual. In (0, 1]."""
+    teacher_defer_steps: int = 0
+    """Beyond the paper (0: none): for this many first steps of each episode the teacher leaves
+    the probe's modes uncorrected (what one frame from a flat DM cannot tell), in its acting
+    command and its label, so that its trajectories visit the states a student makes there."""
     seed: int = 0
     """Seed of the probe's signs, the recorded episodes (reset seeds from
     ``10_000_000 * (seed + 1)``, clear of the evaluation seeds), the teacher/student draws and
@@ -519,6 +528,13 @@ class ImitationConfig:
                 raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}")
         if not 0 < self.lr_final <= self.lr:
             raise ValueError(f"need 0 < lr_final <= lr, got lr {self.lr}, lr_final {self.lr_final}")
+        if not 0.0 < self.loop_gain <= 1.0:
+            raise ValueError(f"loop_gain must be in (0, 1], got {self.loop_gain}")
+        if not 0 <= self.teacher_defer_steps < self.episode_steps:
+            raise ValueError(f"teacher_defer_steps must be in [0, episode_steps), got "
+                             f"{self.teacher_defer_steps}")
+        if self.teacher_defer_steps and not self.probe_amplitude:
+            raise ValueError("teacher_defer_steps needs a probe (probe_amplitude > 0): it defers the probe's modes")
 
     def to_dict(self) -> dict[str, Any]:
         return dataclasses.asdict(self)

@@ -108,6 +108,8 @@ def _dagger(agent, vec, cfg: ImitationConfig, time_limit, progress, log, tqdm):
                          cfg.seed)
     with torch.no_grad():
         policy.probe.copy_(torch.from_numpy(probe))
+        policy.gain.fill_(cfg.loop_gain)
+    kept = (probe == 0).astype(np.float32)  # the modes a deferring teacher corrects
     # the loss weighs each mode by its stroke, so that it is the phase error in nm^2 (relative)
     weight = torch.as_tensor((z_max / z_max.mean()) ** 2, dtype=torch.float32)
     data = _Labelled(cfg.capacity, agent.image_shape, agent.action_dim)
@@ -126,11 +128,13 @@ def _dagger(agent, vec, cfg: ImitationConfig, time_limit, progress, log, tqdm):
             seed += cfg.num_envs
             for t in range(cfg.episode_steps):
                 label = teacher_command(vec, info, cfg.teacher, z_max)
+                if t < cfg.teacher_defer_steps:
+                    label = label * kept
                 data.add(obs["images"], obs["prev_action"], label)
                 images = torch.from_numpy(obs["images"])
                 prev = torch.from_numpy(obs["prev_action"])
                 with torch.inference_mode():
-                    student = policy.command(images, prev).numpy()
+                    student = policy.gain.item() * policy.command(images, prev).numpy()
                     probe_now = policy.probe_term(prev).numpy()
                 acting = np.where(rng.random((cfg.num_envs, 1)) < beta, label, student)
                 action = np.clip(acting + probe_now, -1.0, 1.0)

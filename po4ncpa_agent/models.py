@@ -408,13 +408,19 @@ class Policy(nn.Module):
         # beyond the paper, zero (the paper's policy) unless set: a known probe command added to
         # the network's, its sign alternating with the previous command's (see ``forward``)
         self.register_buffer("probe", torch.zeros(self.action_dim))
+        # beyond the paper, one (the paper's policy) unless set (ImitationConfig.loop_gain): the
+        # loop gain g of an integrator on the network's command, the residual it estimates
+        self.register_buffer("gain", torch.ones(()))
 
     def forward(self, images: torch.Tensor, prev_action: torch.Tensor) -> torch.Tensor:
-        """The command: the network's, plus ``+probe`` if the previous command's projection on
-        the probe is <= 0 and ``-probe`` if it is > 0. The probe's sign thus alternates from
-        frame to frame (from ``+probe`` at a flat start), a known diversity between consecutive
-        frames (pair-wise probing), computed from the observation alone."""
+        """The command: the network's times the loop gain (one unless set), plus ``+probe`` if
+        the previous command's projection on the probe is <= 0 and ``-probe`` if it is > 0. The
+        probe's sign thus alternates from frame to frame (from ``+probe`` at a flat start), a
+        known diversity between consecutive frames (pair-wise probing), computed from the
+        observation alone."""
         action = self.command(images, prev_action)
+        if self.gain != 1:
+            action = self.gain * action
         if self.probe.any():
             action = action + self.probe_term(prev_action)
         return action

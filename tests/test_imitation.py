@@ -167,3 +167,87 @@ def test_the_intensity_head_starts_at_zero_and_is_off_for_the_paper():
         headed.intensity.bias.fill_(0.01)
     torch.testing.assert_close(headed(images, prev) - paper(images, prev),
                                torch.full((4, N), 0.01))
+
+
+def test_the_loop_gain_scales_the_executed_command_not_the_probe():
+    torch.manual_seed(0)
+    policy = Policy(33, N)
+    with torch.no_grad():
+        policy.out.bias.copy_(torch.linspace(-0.8, 0.8, N))  # a command far from zero
+    probe = torch.from_numpy(probe_vector(np.arange(2, 2 + N), 0.05, "even", 3))
+    policy.probe.copy_(probe)
+    images, prev = _obs()
+    whole = policy(images, prev)
+    policy.gain.fill_(0.4)
+    torch.testing.assert_close(policy(images, prev) - policy.probe_term(prev),
+                               0.4 * (whole - policy.probe_term(prev)))
+    assert policy.command(images, prev).abs().max() > 0.1
+
+
+def test_the_loop_gain_travels_with_the_checkpoint_and_old_ones_load_with_one(tmp_path):
+    agent = PO4NCPA(image_shape=(33, 33), action_dim=N, config=PRESETS["paper"], verbose=0)
+    assert float(agent.policy.gain) == 1.0
+    agent.policy.gain.fill_(0.5)
+    path = agent.save(tmp_path / "a.pt", include_replay=False, include_optimizers=False)
+    assert float(PO4NCPA.load(path, verbose=0).policy.gain) == 0.5
+    data = torch.load(path, weights_only=True)
+    del data["policy"]["gain"]  # what an older checkpoint holds
+    torch.save(data, path)
+    assert float(PO4NCPA.load(path, verbose=0).policy.gain) == 1.0
+
+
+@pytest.mark.parametrize("change, message", [
+    ({"loop_gain": 0.0}, "loop_gain must be in"),
+    ({"loop_gain": 1.5}, "loop_gain must be in"),
+    ({"teacher_defer_steps": -1}, "teacher_defer_steps must be in"),
+    ({"teacher_defer_steps": 20}, "teacher_defer_steps must be in"),
+    ({"teacher_defer_steps": 1, "probe_amplitude": 0.0}, "teacher_defer_steps needs a probe"),
+])
+def test_bad_gain_and_defer_configs_are_refused(change, message):
+    with pytest.raises(ValueError, match=message):
+        ImitationConfig(**change)
+
+
+def test_the_cli_refuses_a_bad_loop_gain_in_one_line():
+    with pytest.raises(SystemExit) as exc:
+        po4ncpa_main(["imitate", "--env", "NCPA-StaticSI-v0", "--checkpoint", "x.pt",
+                      "--loop-gain", "2"])
+    assert str(exc.value) == "po4ncpa imitate: loop_gain must be in (0, 1], got 2.0"
+
+
+@pytest.mark.slow
+def test_dagger_executes_the_gain_and_defers_the_probe_modes(monkeypatch):
+    """Two rounds (the teacher, then the student alone) with no learning to speak of: the
+    student's executed command is the gain times its network's plus the probe, and the deferring
+    teacher's labels at t = 0 are zero on the probe's modes, whole at t = 1."""
+    import po4ncpa_agent.imitation as imitation
+
+    added = []
+
+    class Recording(imitation._Labelled):
+        def add(self, images, prev, label):
+            added.append((images.copy(), prev.copy(), label.copy()))
+            super().add(images, prev, label)
+
+    monkeypatch.setattr(imitation, "_Labelled", Recording)
+    torch.manual_seed(0)
+    agent = PO4NCPA("NCPA-StaticSI-v0", PRESETS["paper"], verbose=0)
+    with torch.no_grad():
+        agent.policy.out.bias.copy_(torch.linspace(-0.8, 0.8, N))  # a student that commands something
+    cfg = ImitationConfig(rounds=2, num_envs=4, episodes_per_round=4, episode_steps=3,
+                          updates_per_round=1, batch_size=4, lr=1e-12, lr_final=1e-12,
+                          beta_decay=0.0, loop_gain=0.3, teacher_defer_steps=1)
+    train_imitation(agent, cfg, progress=False)
+    policy, steps = agent.policy, cfg.episode_steps
+    assert float(policy.gain) == pytest.approx(0.3)
+    probe_modes = policy.probe.numpy() != 0
+    teacher_t0, teacher_t1 = added[0][2], added[1][2]
+    assert np.all(teacher_t0[:, probe_modes] == 0) and np.abs(teacher_t1[:, probe_modes]).max() > 0
+    assert np.abs(teacher_t0[:, ~probe_modes]).max() > 0
+    images, prev, _ = added[steps]  # the student's round, t = 0
+    with torch.inference_mode():
+        net = policy.command(torch.from_numpy(images), torch.from_numpy(prev)).numpy()
+        probe_now = policy.probe_term(torch.from_numpy(prev)).numpy()
+    np.testing.assert_allclose(added[steps + 1][1], np.clip(0.3 * net + probe_now, -1, 1),
+                               atol=1e-5)
+    assert np.abs(0.3 * net).max() > 0.05
