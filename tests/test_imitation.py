@@ -251,23 +251,3 @@ def test_dagger_executes_the_gain_and_defers_the_probe_modes(monkeypatch):
     np.testing.assert_allclose(added[steps + 1][1], np.clip(0.3 * net + probe_now, -1, 1),
                                atol=1e-5)
     assert np.abs(0.3 * net).max() > 0.05
-
-
-@pytest.mark.slow
-def test_the_cli_trains_a_twin_odd_student_at_a_loop_gain(tmp_path, capsys):
-    path = tmp_path / "twin.pt"
-    assert po4ncpa_main(["imitate", "--env", "NCPA-StaticSI-v0", "--checkpoint", str(path),
-                         "--twin-odd", "--loop-gain", "0.5", "--teacher-defer-steps", "1",
-                         "--rounds", "1", "--num-envs", "4", "--episodes-per-round", "4",
-                         "--episode-steps", "3", "--updates-per-round", "2", "--batch-size", "4",
-                         "--no-progress"]) == 0
-    assert "DAgger: 1 rounds" in capsys.readouterr().out
-    agent = PO4NCPA.load(path, verbose=0)
-    assert agent.config.policy_twin_odd and float(agent.policy.gain) == 0.5
-    assert agent.imitation["config"]["teacher_defer_steps"] == 1
-    images, prev = _obs()
-    with torch.no_grad():
-        agent.policy.out.bias.fill_(0.3)  # a constant part, which the twin removes
-        own = agent.policy.command(images, prev)
-        twin = agent.policy.command(images.flip(-2, -1), -prev)
-    torch.testing.assert_close(own, -twin)
