@@ -49,7 +49,10 @@ def test_every_entry_loads_matches_builds_its_env_and_acts(name):
     data = torch.load(model.path, map_location="cpu", weights_only=True)  # plain data and tensors
     if model.kind == "po4ncpa":
         assert data["format"] == "po4ncpa-checkpoint" and data["version"] == 1
-        assert data["counters"]["num_episodes"] == model.train_episodes
+        # Algorithm 1's episodes, or those DAgger recorded (rounds x episodes per round)
+        dagger = data.get("imitation") or {"rounds": [], "config": {"episodes_per_round": 0}}
+        recorded = len(dagger["rounds"]) * dagger["config"]["episodes_per_round"]
+        assert data["counters"]["num_episodes"] + recorded == model.train_episodes
         agent = PO4NCPA.load(model.path, verbose=0)
     else:
         assert data["format"] == FORMAT and data["version"] == VERSION
@@ -205,6 +208,9 @@ BAD = {
                     "'dynamic-pc-best': unknown key(s) budget_hours"),
     "two best": (('roles = ["paper"]\nexperiment = "dynamic-si"', 'roles = ["best"]\nexperiment = "dynamic-si"'),
                  "dynamic-si has 0 'paper' entries, expected one"),
+    "two imitation": (('name = "static-si"\nkind = "po4ncpa"\nroles = ["paper"]',
+                       'name = "static-si"\nkind = "po4ncpa"\nroles = ["paper", "imitation"]'),
+                      "static-si has 2 'imitation' entries, expected at most one"),
     "values per seed": (('values = { strehl = [0.9854, 0.9855] }', 'values = { strehl = [0.9854] }'),
                         "values.strehl must be 2 number(s), one per seed"),
     "not TOML": (('schema = 1', 'schema = = 1'), "not valid TOML"),
@@ -242,9 +248,9 @@ def test_ncpa_bench_models(tmp_path, capsys):
     assert main(["models", "--verify"]) == 0
     out = capsys.readouterr().out
     rows = [line for line in out.splitlines() if line.startswith("| ") and not line.startswith("| name")]
-    assert len(rows) == len(MANIFEST.models) == 15
+    assert len(rows) == len(MANIFEST.models) == 16
     assert rows[0].startswith("| static-si | po4ncpa | paper | static-si | NCPA-StaticSI-v0 | 99.18 %")
-    assert "all 15 files match" in out
+    assert "all 16 files match" in out
     assert main(["models", "--json"]) == 0
     listed = json.loads(capsys.readouterr().out)
     assert [m["name"] for m in listed["models"]] == [m.name for m in MANIFEST.models]
