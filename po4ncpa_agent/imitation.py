@@ -134,7 +134,7 @@ def _dagger(agent, vec, cfg: ImitationConfig, time_limit, progress, log, tqdm):
                 images = torch.from_numpy(obs["images"])
                 prev = torch.from_numpy(obs["prev_action"])
                 with torch.inference_mode():
-                    student = policy.gain.item() * policy.command(images, prev).numpy()
+                    student = policy.executed(images, prev).numpy()
                     probe_now = policy.probe_term(prev).numpy()
                 acting = np.where(rng.random((cfg.num_envs, 1)) < beta, label, student)
                 action = np.clip(acting + probe_now, -1.0, 1.0)

@@ -418,12 +418,15 @@ class Policy(nn.Module):
         probe's sign thus alternates from frame to frame (from ``+probe`` at a flat start), a
         known diversity between consecutive frames (pair-wise probing), computed from the
         observation alone."""
-        action = self.command(images, prev_action)
-        if self.gain != 1:
-            action = self.gain * action
+        action = self.executed(images, prev_action)
         if self.probe.any():
             action = action + self.probe_term(prev_action)
         return action
+
+    def executed(self, images: torch.Tensor, prev_action: torch.Tensor) -> torch.Tensor:
+        """The network's command times the loop gain (exact where the gain is one, the paper's):
+        what the DM executes, before the probe."""
+        return self.gain * self.command(images, prev_action)
 
     def probe_term(self, prev_action: torch.Tensor) -> torch.Tensor:
         """(B, N) the probe this frame adds: ``-probe`` after a previous command with a positive
