@@ -808,6 +808,7 @@ class PO4NCPA:
         # checkpoints from before the probe existed hold none: theirs is zero, the paper's policy
         policy_state.setdefault("probe", torch.zeros(agent.action_dim))
         policy_state.setdefault("gain", torch.ones(()))  # nor a loop gain: theirs is one
+        policy_state.setdefault("probe_light", torch.zeros(()))  # nor a scaled probe
         agent.policy.load_state_dict(policy_state)
         if data["dynamics"] is not None:
             state = fp32(data["dynamics"])

@@ -464,6 +464,7 @@ def _parse_field_docs(cls: type | None = None) -> dict[str, str]:
 
 IMITATION_TEACHERS = ("fitting", "fitting-delay")
 PROBE_MODES = ("even", "all")
+PROBE_SCALINGS = ("constant", "light")
 
 
 @dataclass(frozen=True)
@@ -478,6 +479,12 @@ class ImitationConfig:
     probe_modes: str = "even"
     """``"even"`` (the even radial orders: on SI the odd ones have no sign ambiguity) or
     ``"all"`` (behind a coronagraph every mode's sign is ambiguous)."""
+    probe_scaling: str = "constant"
+    """``"constant"`` (``+-probe_amplitude`` on every frame) or ``"light"`` (behind a
+    coronagraph only): the amplitude times ``min(1, sqrt(L / L_open))``, ``L = sum(o_t^3)`` the
+    newest frame's light and ``L_open`` the median light of the first recorded frames (the open
+    loop), so that the probe's light follows the residual's as the loop closes (saved with the
+    policy: ``Policy.probe_light``)."""
     num_envs: int = 64
     """Sub-envs of the native vector env that record the states."""
     episode_steps: int = 20
@@ -518,6 +525,9 @@ class ImitationConfig:
             raise ValueError(f"teacher must be one of {IMITATION_TEACHERS}, got {self.teacher!r}")
         if self.probe_modes not in PROBE_MODES:
             raise ValueError(f"probe_modes must be one of {PROBE_MODES}, got {self.probe_modes!r}")
+        if self.probe_scaling not in PROBE_SCALINGS:
+            raise ValueError(f"probe_scaling must be one of {PROBE_SCALINGS}, "
+                             f"got {self.probe_scaling!r}")
         if not 0.0 <= self.probe_amplitude <= 0.5:
             raise ValueError(f"probe_amplitude must be in [0, 0.5], got {self.probe_amplitude}")
         if not 0.0 <= self.beta_decay <= 1.0:

@@ -106,9 +106,19 @@ def _dagger(agent, vec, cfg: ImitationConfig, time_limit, progress, log, tqdm):
     policy = agent.policy
     probe = probe_vector(np.asarray(u.core.mode_indices), cfg.probe_amplitude, cfg.probe_modes,
                          cfg.seed)
+    light = "coronagraphic_light" if "coronagraphic_light" in u.core.metrics else "strehl"
+    start, rows, seed = time.perf_counter(), [], 10_000_000 * (cfg.seed + 1)
+    probe_light = 0.0
+    if cfg.probe_scaling == "light":
+        if light != "coronagraphic_light":
+            raise ValueError("probe_scaling='light' needs a coronagraphic env: on standard "
+                             "imaging the frame's light sum(o^3) is about zero at any aberration")
+        first, _ = vec.reset(seed=[seed + i for i in range(cfg.num_envs)])  # round 0's first
+        probe_light = float(np.median((first["images"][:, 0].astype(np.float64) ** 3).sum((1, 2))))
     with torch.no_grad():
         policy.probe.copy_(torch.from_numpy(probe))
         policy.gain.fill_(cfg.loop_gain)
+        policy.probe_light.fill_(probe_light)
     kept = (probe == 0).astype(np.float32)  # the modes a deferring teacher corrects
     # the loss weighs each mode by its stroke, so that it is the phase error in nm^2 (relative)
     weight = torch.as_tensor((z_max / z_max.mean()) ** 2, dtype=torch.float32)
@@ -116,8 +126,6 @@ def _dagger(agent, vec, cfg: ImitationConfig, time_limit, progress, log, tqdm):
     rng = np.random.default_rng(cfg.seed)
     optimizer = torch.optim.Adam(policy.parameters(), lr=cfg.lr)
     total_updates = cfg.rounds * cfg.updates_per_round
-    light = "coronagraphic_light" if "coronagraphic_light" in u.core.metrics else "strehl"
-    start, rows, seed = time.perf_counter(), [], 10_000_000 * (cfg.seed + 1)
     bar = tqdm(total=cfg.rounds, desc="DAgger", unit="round", disable=None if progress else True)
     for rnd in range(cfg.rounds):
         beta = cfg.beta_decay ** rnd
@@ -135,7 +143,7 @@ def _dagger(agent, vec, cfg: ImitationConfig, time_limit, progress, log, tqdm):
                 prev = torch.from_numpy(obs["prev_action"])
                 with torch.inference_mode():
                     student = policy.executed(images, prev).numpy()
-                    probe_now = policy.probe_term(prev).numpy()
+                    probe_now = policy.probe_term(images, prev).numpy()
                 acting = np.where(rng.random((cfg.num_envs, 1)) < beta, label, student)
                 action = np.clip(acting + probe_now, -1.0, 1.0)
                 obs, _, _, _, info = vec.step(action.astype(np.float32))

@@ -411,6 +411,10 @@ class Policy(nn.Module):
         # beyond the paper, one (the paper's policy) unless set (ImitationConfig.loop_gain): the
         # loop gain g of an integrator on the network's command, the residual it estimates
         self.register_buffer("gain", torch.ones(()))
+        # beyond the paper, zero (a constant probe) unless set (ImitationConfig.probe_scaling):
+        # the frame light sum(o_t^3) at and above which the probe is whole; below it the probe
+        # is scaled by sqrt(light / probe_light), the probe's light following the frame's
+        self.register_buffer("probe_light", torch.zeros(()))
 
     def forward(self, images: torch.Tensor, prev_action: torch.Tensor) -> torch.Tensor:
         """The command: the network's times the loop gain (one unless set), plus ``+probe`` if
@@ -420,7 +424,7 @@ class Policy(nn.Module):
         observation alone."""
         action = self.executed(images, prev_action)
         if self.probe.any():
-            action = action + self.probe_term(prev_action)
+            action = action + self.probe_term(images, prev_action)
         return action
 
     def executed(self, images: torch.Tensor, prev_action: torch.Tensor) -> torch.Tensor:
@@ -428,11 +432,17 @@ class Policy(nn.Module):
         what the DM executes, before the probe."""
         return self.gain * self.command(images, prev_action)
 
-    def probe_term(self, prev_action: torch.Tensor) -> torch.Tensor:
+    def probe_term(self, images: torch.Tensor, prev_action: torch.Tensor) -> torch.Tensor:
         """(B, N) the probe this frame adds: ``-probe`` after a previous command with a positive
-        projection on it, ``+probe`` otherwise."""
+        projection on it, ``+probe`` otherwise; with ``probe_light`` set, times
+        ``min(1, sqrt(L / probe_light))``, ``L = sum(o_t^3)`` the newest frame's light (behind a
+        coronagraph, proportional to the coronagraphic light)."""
+        probe = self.probe
+        if self.probe_light > 0:
+            light = images[:, 0].pow(3).flatten(1).sum(-1, keepdim=True).clamp_min(0.0)
+            probe = probe * (light / self.probe_light).sqrt().clamp(max=1.0)
         flip = (prev_action * self.probe).sum(-1, keepdim=True) > 0
-        return torch.where(flip, -self.probe, self.probe)
+        return torch.where(flip, -probe, probe)
 
     def command(self, images: torch.Tensor, prev_action: torch.Tensor) -> torch.Tensor:
         """The network's command, without the probe. With ``twin_odd`` (beyond the paper,

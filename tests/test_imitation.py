@@ -179,8 +179,8 @@ def test_the_loop_gain_scales_the_executed_command_not_the_probe():
     images, prev = _obs()
     whole = policy(images, prev)
     policy.gain.fill_(0.4)
-    torch.testing.assert_close(policy(images, prev) - policy.probe_term(prev),
-                               0.4 * (whole - policy.probe_term(prev)))
+    torch.testing.assert_close(policy(images, prev) - policy.probe_term(images, prev),
+                               0.4 * (whole - policy.probe_term(images, prev)))
     assert policy.command(images, prev).abs().max() > 0.1
 
 
@@ -247,7 +247,70 @@ def test_dagger_executes_the_gain_and_defers_the_probe_modes(monkeypatch):
     images, prev, _ = added[steps]  # the student's round, t = 0
     with torch.inference_mode():
         net = policy.command(torch.from_numpy(images), torch.from_numpy(prev)).numpy()
-        probe_now = policy.probe_term(torch.from_numpy(prev)).numpy()
+        probe_now = policy.probe_term(torch.from_numpy(images), torch.from_numpy(prev)).numpy()
     np.testing.assert_allclose(added[steps + 1][1], np.clip(0.3 * net + probe_now, -1, 1),
                                atol=1e-5)
     assert np.abs(0.3 * net).max() > 0.05
+
+
+def test_the_light_scaled_probe_follows_the_frame_light():
+    """With ``probe_light`` set the probe is whole at and above that frame light and scaled by
+    sqrt(light / probe_light) below it; its sign alternates as the constant probe's does."""
+    policy = Policy(33, N)
+    probe = torch.from_numpy(probe_vector(np.arange(2, 2 + N), 0.15, "all", 3))
+    policy.probe.copy_(probe)
+    images = _obs(3)[0].abs() * torch.tensor([0.5, 1.0, 2.0])[:, None, None, None]
+    light = images[:, 0].pow(3).flatten(1).sum(-1)
+    flat = torch.zeros(3, N)
+    torch.testing.assert_close(policy.probe_term(images, flat), probe.expand(3, N))  # constant
+    policy.probe_light.fill_(float(light[1]))
+    scale = (light / light[1]).sqrt().clamp(max=1.0)
+    torch.testing.assert_close(policy.probe_term(images, flat), scale[:, None] * probe)
+    assert 0 < float(scale.min()) < 1 and float(scale[1]) == 1.0
+    after_plus = probe.expand(3, N).clone()
+    torch.testing.assert_close(policy.probe_term(images, after_plus), -scale[:, None] * probe)
+    dark = images.clone()
+    dark[:, 0] *= 0.5  # an eighth of the light: a probe of sqrt(1/8) of the one before
+    torch.testing.assert_close(policy.probe_term(dark, flat)[0],
+                               min(1.0, float(light[0] / 8 / light[1]) ** 0.5) * probe)
+
+
+def test_the_probe_light_travels_with_the_checkpoint_and_old_ones_load_constant(tmp_path):
+    agent = PO4NCPA(image_shape=(33, 33), action_dim=N, config=PRESETS["paper"], verbose=0)
+    agent.policy.probe_light.fill_(0.3)
+    path = agent.save(tmp_path / "a.pt", include_replay=False, include_optimizers=False)
+    assert float(PO4NCPA.load(path, verbose=0).policy.probe_light) == pytest.approx(0.3)
+    data = torch.load(path, weights_only=True)
+    del data["policy"]["probe_light"]  # what an older checkpoint holds
+    torch.save(data, path)
+    assert float(PO4NCPA.load(path, verbose=0).policy.probe_light) == 0.0
+
+
+def test_an_unknown_probe_scaling_is_refused():
+    with pytest.raises(ValueError, match="probe_scaling must be one of"):
+        ImitationConfig(probe_scaling="decay")
+
+
+@pytest.mark.slow
+def test_the_light_scaled_probe_is_refused_on_standard_imaging():
+    agent = PO4NCPA("NCPA-StaticSI-v0", PRESETS["paper"], verbose=0)
+    with pytest.raises(ValueError, match="needs a coronagraphic env"):
+        train_imitation(agent, ImitationConfig(rounds=1, num_envs=2, episodes_per_round=2,
+                                               probe_scaling="light"), progress=False)
+    assert float(agent.policy.probe_light) == 0.0
+
+
+@pytest.mark.slow
+def test_the_light_scaled_probe_is_set_from_the_open_loop_frames():
+    """Behind the perfect coronagraph the reference light is the median light of round 0's first
+    frames (a flat DM), and the recorded run's probe scales with it."""
+    agent = PO4NCPA("NCPA-StaticPC-v0", PRESETS["paper"], verbose=0)
+    cfg = ImitationConfig(rounds=1, num_envs=4, episodes_per_round=4, episode_steps=2,
+                          updates_per_round=1, batch_size=4, probe_modes="all",
+                          probe_amplitude=0.15, probe_scaling="light")
+    train_imitation(agent, cfg, progress=False)
+    vec = ncpa_gym.make_vec("NCPA-StaticPC-v0", num_envs=4)
+    obs, _ = vec.reset(seed=[10_000_000 + i for i in range(4)])
+    vec.close()
+    first = (obs["images"][:, 0].astype(np.float64) ** 3).sum((1, 2))
+    assert float(agent.policy.probe_light) == pytest.approx(float(np.median(first)), rel=1e-6)
