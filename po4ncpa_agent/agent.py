@@ -116,7 +116,8 @@ class PO4NCPA:
                                              cfg.dyn_gate_hidden).to(self.device)
         self.policy = Policy(size, self.action_dim, cfg.policy_channels, cfg.policy_hidden,
                              cfg.activation, cfg.action_scale, cfg.patch,
-                             cfg.policy_intensity_head, cfg.policy_twin_odd).to(self.device)
+                             cfg.policy_intensity_head, cfg.policy_twin_odd,
+                             cfg.policy_demodulated_head).to(self.device)
         self.dynamics_optimizer = (None if self.dynamics is None else torch.optim.Adam(
             self.dynamics.parameters(), lr=cfg.lr_dynamics, weight_decay=cfg.weight_decay))
         self.policy_optimizer = torch.optim.Adam(self.policy.parameters(), lr=cfg.lr_policy,

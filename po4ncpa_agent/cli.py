@@ -242,6 +242,8 @@ def build_parser() -> argparse.ArgumentParser:
     im.add_argument("--threads", type=int, default=1, help="torch threads (default 1)")
     im.add_argument("--intensity-head", action="store_true",
                     help=PO4NCPAConfig.field_docs().get("policy_intensity_head"))
+    im.add_argument("--demodulated-head", action="store_true",
+                    help=PO4NCPAConfig.field_docs().get("policy_demodulated_head"))
     im.add_argument("--no-progress", action="store_true", help="no progress bar")
     for f in dataclasses.fields(ImitationConfig):
         typ = {"int": int, "float": float, "str": str}.get(f.type)
@@ -504,8 +506,10 @@ def cmd_imitate(args: argparse.Namespace) -> int:
 
     torch.set_num_threads(args.threads)
     try:
-        agent = PO4NCPA(args.env, PRESETS[args.preset].replace(
-            policy_intensity_head=args.intensity_head or PRESETS[args.preset].policy_intensity_head),
+        preset = PRESETS[args.preset]
+        agent = PO4NCPA(args.env, preset.replace(
+            policy_intensity_head=args.intensity_head or preset.policy_intensity_head,
+            policy_demodulated_head=args.demodulated_head or preset.policy_demodulated_head),
             env_kwargs=args.env_kwargs, verbose=0)
     except gym.error.Error as exc:
         raise SystemExit(f"po4ncpa imitate: cannot make env {args.env!r}: {exc}")

@@ -211,6 +211,14 @@ class PO4NCPAConfig:
     started at zero. The odd modes' signal is linear in the intensity to first order; through
     the cube root a small CNN learns it ~10x less precisely (po4ncpa_agent.imitation)."""
 
+    policy_demodulated_head: bool = False
+    """Beyond the paper: add to the policy's command a linear map of the probe-demodulated frame
+    difference ``s (o_t^3 - o_{t-1}^3) / k``, ``s`` the sign of the last probe in ``a_{t-1}``
+    and ``k`` its light scale (``Policy.probe_light``; 1 for a constant probe), started at zero
+    and zero without a probe. Behind a coronagraph the pair-wise difference is linear in the
+    focal-plane field, the field linear in the phase: a linear estimator of the residual from
+    it is what pair-wise probing computes (po4ncpa_agent.imitation)."""
+
     policy_twin_odd: bool = False
     """Beyond the paper: make the policy's command odd under the sign twin of the optics. With a
     centro-symmetric pupil the aberration -phi gives the frames of phi rotated by 180 degrees,

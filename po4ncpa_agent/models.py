@@ -373,7 +373,7 @@ class Policy(nn.Module):
     def __init__(self, image_size: int, action_dim: int, channels: Sequence[int] = (8, 16),
                  hidden: Sequence[int] = (256,), activation: str = "silu",
                  action_scale: float = 1.0, patch: int = 3, intensity_head: bool = False,
-                 twin_odd: bool = False):
+                 twin_odd: bool = False, demodulated_head: bool = False):
         super().__init__()
         self.twin_odd = bool(twin_odd)
         self.image_size, self.action_dim = int(image_size), int(action_dim)
@@ -405,6 +405,13 @@ class Policy(nn.Module):
             self.intensity = nn.Linear(2 * self.image_size ** 2 + self.action_dim, self.action_dim)
             nn.init.zeros_(self.intensity.weight)
             nn.init.zeros_(self.intensity.bias)
+        # beyond the paper (PO4NCPAConfig.policy_demodulated_head): a linear map of the
+        # probe-demodulated frame difference, zero at the start
+        self.demodulated = None
+        if demodulated_head:
+            self.demodulated = nn.Linear(self.image_size ** 2, self.action_dim)
+            nn.init.zeros_(self.demodulated.weight)
+            nn.init.zeros_(self.demodulated.bias)
         # beyond the paper, zero (the paper's policy) unless set: a known probe command added to
         # the network's, its sign alternating with the previous command's (see ``forward``)
         self.register_buffer("probe", torch.zeros(self.action_dim))
@@ -437,12 +444,25 @@ class Policy(nn.Module):
         projection on it, ``+probe`` otherwise; with ``probe_light`` set, times
         ``min(1, sqrt(L / probe_light))``, ``L = sum(o_t^3)`` the newest frame's light (behind a
         coronagraph, proportional to the coronagraphic light)."""
-        probe = self.probe
-        if self.probe_light > 0:
-            light = images[:, 0].pow(3).flatten(1).sum(-1, keepdim=True).clamp_min(0.0)
-            probe = probe * (light / self.probe_light).sqrt().clamp(max=1.0)
         flip = (prev_action * self.probe).sum(-1, keepdim=True) > 0
-        return torch.where(flip, -probe, probe)
+        scaled = self.probe * self.probe_scale(images[:, 0])
+        return torch.where(flip, -scaled, scaled)
+
+    def probe_scale(self, frame: torch.Tensor) -> torch.Tensor:
+        """(B, 1) the probe's light scale after this (B, H, W) frame: one for a constant probe."""
+        if not self.probe_light > 0:
+            return torch.ones(frame.shape[0], 1, dtype=frame.dtype, device=frame.device)
+        light = frame.pow(3).flatten(1).sum(-1, keepdim=True).clamp_min(0.0)
+        return (light / self.probe_light).sqrt().clamp(max=1.0)
+
+    def demodulated_difference(self, images: torch.Tensor, prev_action: torch.Tensor) -> torch.Tensor:
+        """(B, H*W) ``s (o_t^3 - o_{t-1}^3) / k``: ``s`` the sign of the last probe in
+        ``a_{t-1}`` (0 without a probe), ``k`` its light scale (from ``o_{t-1}``, the frame it
+        was set after)."""
+        sign = torch.sign((prev_action * self.probe).sum(-1, keepdim=True))
+        scale = self.probe_scale(images[:, 1]).clamp_min(1e-3)
+        difference = (images[:, 0].pow(3) - images[:, 1].pow(3)).flatten(1)
+        return sign * difference / scale
 
     def command(self, images: torch.Tensor, prev_action: torch.Tensor) -> torch.Tensor:
         """The network's command, without the probe. With ``twin_odd`` (beyond the paper,
@@ -469,6 +489,8 @@ class Policy(nn.Module):
         action = self.action_scale * torch.tanh(self.out(h))
         if self.intensity is not None:
             action = action + self.intensity(torch.cat([images.pow(3).flatten(1), prev_action], -1))
+        if self.demodulated is not None:
+            action = action + self.demodulated(self.demodulated_difference(images, prev_action))
         return action
 
 
