@@ -523,6 +523,14 @@ class ImitationConfig:
     """Beyond the paper (0: none): for this many first steps of each episode the teacher leaves
     the probe's modes uncorrected (what one frame from a flat DM cannot tell), in its acting
     command and its label, so that its trajectories visit the states a student makes there."""
+    heads_ridge: float = 0.0
+    """Beyond the paper (0: the linear heads train with the network by Adam): after each round
+    the policy's linear heads (``--intensity-head``, ``--demodulated-head``) are fitted by ridge
+    regression on everything labelled so far, their inputs standardised and this penalty times
+    each input's variance, the target the label less the CNN's command; Adam then trains the CNN
+    alone on what they leave. Adam moves a weight by about its rate per step, and behind a
+    coronagraph the frames' intensities are ~1e-4, so the heads' weights need ~1e6 steps to
+    reach their scale by Adam; least squares reaches it at once."""
     seed: int = 0
     """Seed of the probe's signs, the recorded episodes (reset seeds from
     ``10_000_000 * (seed + 1)``, clear of the evaluation seeds), the teacher/student draws and
@@ -544,6 +552,8 @@ class ImitationConfig:
                      "updates_per_round", "batch_size"):
             if getattr(self, name) < 1:
                 raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}")
+        if self.heads_ridge < 0:
+            raise ValueError(f"heads_ridge must be >= 0, got {self.heads_ridge}")
         if not 0 < self.lr_final <= self.lr:
             raise ValueError(f"need 0 < lr_final <= lr, got lr {self.lr}, lr_final {self.lr_final}")
         if not 0.0 < self.loop_gain <= 1.0:

@@ -69,6 +69,42 @@ class _Labelled:
                 torch.from_numpy(self.label[idx]))
 
 
+def fit_heads(policy, data: "_Labelled", ridge: float, chunk: int = 4096) -> None:
+    """Ridge regression of ``policy``'s linear heads on the labelled states: the target is the
+    label less the CNN's command, the heads' inputs are standardised (mean and standard deviation
+    over the states) and penalised by ``ridge`` times their variance. The solution is written
+    into the heads' weights and biases (the standardisation folded in)."""
+    heads = policy.heads()
+    moments = None
+    with torch.no_grad():
+        for lo in range(0, data.size, chunk):
+            images = torch.from_numpy(data.images[lo:lo + chunk])
+            prev = torch.from_numpy(data.prev[lo:lo + chunk])
+            x = torch.cat(policy.head_inputs(images, prev), -1).double()
+            y = (torch.from_numpy(data.label[lo:lo + chunk]) - policy.cnn(images, prev)).double()
+            part = (x.sum(0), y.sum(0), x.T @ x, x.T @ y)
+            moments = part if moments is None else tuple(a + b for a, b in zip(moments, part))
+        n = data.size
+        sx, sy, xx, xy = moments
+        mx, my = sx / n, sy / n
+        cov = xx / n - torch.outer(mx, mx)
+        cross = xy / n - torch.outer(mx, my)
+        sd = cov.diagonal().clamp_min(0.0).sqrt()
+        sd = torch.where(sd > 0, sd, torch.ones_like(sd))  # a constant input: its weight stays 0
+        eye = torch.eye(len(sd), dtype=cov.dtype)
+        scaled = torch.linalg.solve(cov / torch.outer(sd, sd) + (ridge + 1e-12) * eye,
+                                    cross / sd[:, None])
+        weight = scaled / sd[:, None]
+        bias = my - mx @ weight
+        lo = 0
+        for h in heads:
+            width = h.in_features
+            h.weight.copy_(weight[lo:lo + width].T.to(h.weight.dtype))
+            h.bias.zero_()
+            lo += width
+        heads[0].bias.copy_(bias.to(heads[0].bias.dtype))
+
+
 def teacher_command(vec, info: dict[str, Any], teacher: str, z_max: np.ndarray) -> np.ndarray:
     """(B, N) the teacher's command in action units, clipped to the action space."""
     target = vec.peek_next_ncpa_coeffs() if teacher == "fitting" else info["ncpa_coeffs"]
@@ -92,6 +128,10 @@ def train_imitation(agent, config: ImitationConfig, time_limit: float | None = N
         raise ValueError("train_imitation needs an agent bound to a registered env "
                          "(PO4NCPA(env_id, ...))")
     cfg = config
+    if cfg.heads_ridge > 0 and not agent.policy.heads():
+        raise ValueError("heads_ridge needs a linear head (--intensity-head or --demodulated-head)")
+    if cfg.heads_ridge > 0 and agent.policy.twin_odd:
+        raise ValueError("heads_ridge fits the heads of a plain policy, not a twin-odd one")
     vec = ncpa_gym.make_vec(agent.env_id, num_envs=cfg.num_envs,
                             max_episode_steps=cfg.episode_steps, **agent.env_kwargs)
     try:
@@ -124,7 +164,12 @@ def _dagger(agent, vec, cfg: ImitationConfig, time_limit, progress, log, tqdm):
     weight = torch.as_tensor((z_max / z_max.mean()) ** 2, dtype=torch.float32)
     data = _Labelled(cfg.capacity, agent.image_shape, agent.action_dim)
     rng = np.random.default_rng(cfg.seed)
-    optimizer = torch.optim.Adam(policy.parameters(), lr=cfg.lr)
+    if cfg.heads_ridge > 0:
+        head_params = {id(p) for h in policy.heads() for p in h.parameters()}
+        trained = [p for p in policy.parameters() if id(p) not in head_params]  # the CNN alone
+    else:
+        trained = list(policy.parameters())
+    optimizer = torch.optim.Adam(trained, lr=cfg.lr)
     total_updates = cfg.rounds * cfg.updates_per_round
     bar = tqdm(total=cfg.rounds, desc="DAgger", unit="round", disable=None if progress else True)
     for rnd in range(cfg.rounds):
@@ -149,6 +194,8 @@ def _dagger(agent, vec, cfg: ImitationConfig, time_limit, progress, log, tqdm):
                 obs, _, _, _, info = vec.step(action.astype(np.float32))
                 if t >= cfg.episode_steps - 5:
                     scores.append(info[light].mean())
+        if cfg.heads_ridge > 0:
+            fit_heads(policy, data, cfg.heads_ridge)
         policy.train()
         losses = []
         for i in range(cfg.updates_per_round):

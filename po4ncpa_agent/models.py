@@ -477,6 +477,13 @@ class Policy(nn.Module):
         return 0.5 * (own - twin)
 
     def _network(self, images: torch.Tensor, prev_action: torch.Tensor) -> torch.Tensor:
+        action = self.cnn(images, prev_action)
+        if self.heads():
+            action = action + self.linear_heads(images, prev_action)
+        return action
+
+    def cnn(self, images: torch.Tensor, prev_action: torch.Tensor) -> torch.Tensor:
+        """The paper's network: the convolutions, then the FC layers with ``a_{t-1}``."""
         h = images
         for i, conv in enumerate(self.convs):
             if i == 0 and self._gemm_patch:
@@ -486,12 +493,24 @@ class Policy(nn.Module):
         h = torch.cat([h.flatten(1), prev_action], dim=-1)
         for fc in self.fcs:
             h = self._act(fc(h))
-        action = self.action_scale * torch.tanh(self.out(h))
+        return self.action_scale * torch.tanh(self.out(h))
+
+    def heads(self) -> list[nn.Linear]:
+        """The linear heads beyond the paper that this policy has (intensity, demodulated)."""
+        return [h for h in (self.intensity, self.demodulated) if h is not None]
+
+    def head_inputs(self, images: torch.Tensor, prev_action: torch.Tensor) -> list[torch.Tensor]:
+        """The inputs of :meth:`heads`, in their order."""
+        inputs = []
         if self.intensity is not None:
-            action = action + self.intensity(torch.cat([images.pow(3).flatten(1), prev_action], -1))
+            inputs.append(torch.cat([images.pow(3).flatten(1), prev_action], -1))
         if self.demodulated is not None:
-            action = action + self.demodulated(self.demodulated_difference(images, prev_action))
-        return action
+            inputs.append(self.demodulated_difference(images, prev_action))
+        return inputs
+
+    def linear_heads(self, images: torch.Tensor, prev_action: torch.Tensor) -> torch.Tensor:
+        """The sum of the linear heads' commands."""
+        return sum(h(x) for h, x in zip(self.heads(), self.head_inputs(images, prev_action)))
 
 
 @contextlib.contextmanager

@@ -314,3 +314,59 @@ def test_the_light_scaled_probe_is_set_from_the_open_loop_frames():
     vec.close()
     first = (obs["images"][:, 0].astype(np.float64) ** 3).sum((1, 2))
     assert float(agent.policy.probe_light) == pytest.approx(float(np.median(first)), rel=1e-6)
+
+
+def test_fit_heads_solves_the_least_squares_problem_of_the_linear_heads():
+    """Labels that are the CNN's command plus a linear map of the heads' inputs (at the scale of
+    the frames behind a coronagraph) are fitted to the last digits by one ridge solve, where the
+    heads start at zero."""
+    from po4ncpa_agent.imitation import _Labelled, fit_heads
+
+    torch.manual_seed(0)
+    size, n_act = 9, 5
+    policy = Policy(size, n_act, intensity_head=True, demodulated_head=True)
+    policy.probe.copy_(torch.from_numpy(probe_vector(np.arange(2, 2 + n_act), 0.15, "all", 1)))
+    data = _Labelled(600, (size, size), n_act)
+    g = torch.Generator().manual_seed(1)
+    images = 0.03 * torch.rand(600, 2, size, size, generator=g)  # intensities ~1e-5
+    prev = torch.rand(600, n_act, generator=g) * 2 - 1
+    true = torch.nn.Linear(2 * size * size + n_act + size * size, n_act)
+    with torch.no_grad():
+        x = torch.cat(policy.head_inputs(images, prev), -1)
+        x_scale = x.std(0).clamp_min(1e-12)
+        label = policy.cnn(images, prev) + true(x / x_scale)
+    data.add(images.numpy(), prev.numpy(), label.numpy())
+    with torch.no_grad():
+        before = (policy.command(images, prev) - label).square().mean()
+        fit_heads(policy, data, ridge=1e-10)
+        after = (policy.command(images, prev) - label).square().mean()
+    assert float(after) < 1e-6 * float(before)
+
+
+def test_heads_ridge_needs_a_plain_policy_with_a_head():
+    with pytest.raises(ValueError, match="heads_ridge must be >= 0"):
+        ImitationConfig(heads_ridge=-1.0)
+    agent = PO4NCPA(image_shape=(33, 33), action_dim=N, config=PRESETS["paper"], verbose=0)
+    agent.env, agent.env_id = object(), "NCPA-StaticPC-v0"  # bound, but never stepped
+    with pytest.raises(ValueError, match="heads_ridge needs a linear head"):
+        train_imitation(agent, ImitationConfig(heads_ridge=1e-4))
+    twin = PO4NCPA(image_shape=(33, 33), action_dim=N,
+                   config=PRESETS["paper"].replace(policy_intensity_head=True, policy_twin_odd=True),
+                   verbose=0)
+    twin.env, twin.env_id = object(), "NCPA-StaticPC-v0"
+    with pytest.raises(ValueError, match="not a twin-odd one"):
+        train_imitation(twin, ImitationConfig(heads_ridge=1e-4))
+
+
+def test_the_demodulated_head_starts_at_zero_and_reads_the_probe_sign():
+    torch.manual_seed(0)
+    policy = Policy(33, N, demodulated_head=True)
+    images, prev = _obs()
+    torch.testing.assert_close(policy.demodulated_difference(images, prev), torch.zeros(4, 33 * 33))
+    probe = torch.from_numpy(probe_vector(np.arange(2, 2 + N), 0.15, "all", 3))
+    policy.probe.copy_(probe)
+    difference = (images[:, 0].pow(3) - images[:, 1].pow(3)).flatten(1)
+    after_plus, after_minus = probe.expand(4, N), -probe.expand(4, N)
+    torch.testing.assert_close(policy.demodulated_difference(images, after_plus), difference)
+    torch.testing.assert_close(policy.demodulated_difference(images, after_minus), -difference)
+    torch.testing.assert_close(policy(images, prev), policy.cnn(images, prev) + policy.probe_term(images, prev))
