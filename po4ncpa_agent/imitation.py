@@ -69,11 +69,14 @@ class _Labelled:
                 torch.from_numpy(self.label[idx]))
 
 
-def fit_heads(policy, data: "_Labelled", ridge: float, chunk: int = 4096) -> None:
+def fit_heads(policy, data: "_Labelled", ridge: float, light_floor: float | None,
+              chunk: int = 4096) -> None:
     """Ridge regression of ``policy``'s linear heads on the labelled states: the target is the
-    label less the CNN's command, the heads' inputs are standardised (mean and standard deviation
-    over the states) and penalised by ``ridge`` times their variance. The solution is written
-    into the heads' weights and biases (the standardisation folded in)."""
+    label less the CNN's command, the heads' inputs are standardised (weighted mean and standard
+    deviation over the states) and penalised by ``ridge`` times their variance. With
+    ``light_floor`` (behind a coronagraph) each state is weighed by ``1 / max(L, light_floor)``,
+    ``L = sum(o_t^3)`` its frame's light; without it, all alike. The solution is written into
+    the heads' weights and biases (the standardisation folded in)."""
     heads = policy.heads()
     moments = None
     with torch.no_grad():
@@ -82,10 +85,17 @@ def fit_heads(policy, data: "_Labelled", ridge: float, chunk: int = 4096) -> Non
             prev = torch.from_numpy(data.prev[lo:lo + chunk])
             x = torch.cat(policy.head_inputs(images, prev), -1).double()
             y = (torch.from_numpy(data.label[lo:lo + chunk]) - policy.cnn(images, prev)).double()
-            part = (x.sum(0), y.sum(0), x.T @ x, x.T @ y)
+            # each state weighed by its frame's inverse light: the residual's estimate is linear
+            # in the frames at any light level where the aberration is small, and the few large
+            # ones (a student's run-away) would otherwise set the fit
+            if light_floor is None:
+                w = torch.ones(len(x), dtype=x.dtype)
+            else:
+                w = 1.0 / images[:, 0].double().pow(3).flatten(1).sum(-1).clamp_min(light_floor)
+            part = (w.sum(), (w[:, None] * x).sum(0), (w[:, None] * y).sum(0),
+                    x.T @ (w[:, None] * x), x.T @ (w[:, None] * y))
             moments = part if moments is None else tuple(a + b for a, b in zip(moments, part))
-        n = data.size
-        sx, sy, xx, xy = moments
+        n, sx, sy, xx, xy = moments
         mx, my = sx / n, sy / n
         cov = xx / n - torch.outer(mx, mx)
         cross = xy / n - torch.outer(mx, my)
@@ -148,13 +158,14 @@ def _dagger(agent, vec, cfg: ImitationConfig, time_limit, progress, log, tqdm):
                          cfg.seed)
     light = "coronagraphic_light" if "coronagraphic_light" in u.core.metrics else "strehl"
     start, rows, seed = time.perf_counter(), [], 10_000_000 * (cfg.seed + 1)
-    probe_light = 0.0
-    if cfg.probe_scaling == "light":
-        if light != "coronagraphic_light":
-            raise ValueError("probe_scaling='light' needs a coronagraphic env: on standard "
-                             "imaging the frame's light sum(o^3) is about zero at any aberration")
-        first, _ = vec.reset(seed=[seed + i for i in range(cfg.num_envs)])  # round 0's first
-        probe_light = float(np.median((first["images"][:, 0].astype(np.float64) ** 3).sum((1, 2))))
+    if cfg.probe_scaling == "light" and light != "coronagraphic_light":
+        raise ValueError("probe_scaling='light' needs a coronagraphic env: on standard "
+                         "imaging the frame's light sum(o^3) is about zero at any aberration")
+    open_light = None  # behind a coronagraph: the median light of round 0's first frames
+    if light == "coronagraphic_light":
+        first, _ = vec.reset(seed=[seed + i for i in range(cfg.num_envs)])
+        open_light = float(np.median((first["images"][:, 0].astype(np.float64) ** 3).sum((1, 2))))
+    probe_light = open_light if cfg.probe_scaling == "light" else 0.0
     with torch.no_grad():
         policy.probe.copy_(torch.from_numpy(probe))
         policy.gain.fill_(cfg.loop_gain)
@@ -195,7 +206,8 @@ def _dagger(agent, vec, cfg: ImitationConfig, time_limit, progress, log, tqdm):
                 if t >= cfg.episode_steps - 5:
                     scores.append(info[light].mean())
         if cfg.heads_ridge > 0:
-            fit_heads(policy, data, cfg.heads_ridge)
+            fit_heads(policy, data, cfg.heads_ridge,
+                      None if open_light is None else 1e-3 * open_light)
         policy.train()
         losses = []
         for i in range(cfg.updates_per_round):

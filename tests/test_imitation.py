@@ -338,7 +338,7 @@ def test_fit_heads_solves_the_least_squares_problem_of_the_linear_heads():
     data.add(images.numpy(), prev.numpy(), label.numpy())
     with torch.no_grad():
         before = (policy.command(images, prev) - label).square().mean()
-        fit_heads(policy, data, ridge=1e-10)
+        fit_heads(policy, data, ridge=1e-10, light_floor=None)
         after = (policy.command(images, prev) - label).square().mean()
     assert float(after) < 1e-6 * float(before)
 
