@@ -370,3 +370,26 @@ def test_the_demodulated_head_starts_at_zero_and_reads_the_probe_sign():
     torch.testing.assert_close(policy.demodulated_difference(images, after_plus), difference)
     torch.testing.assert_close(policy.demodulated_difference(images, after_minus), -difference)
     torch.testing.assert_close(policy(images, prev), policy.cnn(images, prev) + policy.probe_term(images, prev))
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("file, env_id, n_steps, metric, bound", [
+    ("po4ncpa_imitation_static_si.pt", "NCPA-StaticSI-v0", None, "strehl", 0.992),
+    ("po4ncpa_imitation_static_pc.pt", "NCPA-StaticPC-v0", None, "coronagraphic_light", 0.0020),
+    ("po4ncpa_imitation_dynamic_si.pt", "NCPA-DynamicSI-v0", 400, "strehl", 0.990),
+])
+def test_the_shipped_imitation_policies_hold_the_loop_on_held_out_screens(file, env_id, n_steps,
+                                                                          metric, bound):
+    """A few held-out episodes of each shipped imitation policy (500 episodes / 5000 steps give
+    99.40 %, 0.142 %, 99.30 %; the open loop 96.8 %, 2.9 %, about 97 %)."""
+    from benchmarks.agents import DATA_DIR
+    from ncpa_gym.evaluation import evaluate, make_eval_env
+
+    agent = PO4NCPA.load(DATA_DIR / file, verbose=0)
+    env = make_eval_env(env_id, n_steps=n_steps)
+    static = n_steps is None
+    result = evaluate(agent, env, n_episodes=16 if static else 1, n_steps=n_steps,
+                      seed=1_000_000 if static else 100, progress=False)
+    env.close()
+    value = getattr(result, f"{metric}_mean")
+    assert value > bound if metric == "strehl" else value < bound

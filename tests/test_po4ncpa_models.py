@@ -134,6 +134,7 @@ def test_config_defaults_are_the_paper_values_and_typos_raise():
     # the additions for short budgets are off in the paper's configuration
     assert (cfg.disagreement_penalty, cfg.action_penalty, cfg.policy_start_recent) == (0, 0, None)
     assert (cfg.dyn_multiplicative, cfg.dyn_gate_channels) == (False, 0)
+    assert not (cfg.policy_intensity_head or cfg.policy_demodulated_head or cfg.policy_twin_odd)
     assert PRESETS["paper"] == cfg and PRESETS["cpu-30min"] != cfg
     docs = PO4NCPAConfig.field_docs()
     assert set(docs) == set(cfg.to_dict()), "every field has a docstring"
