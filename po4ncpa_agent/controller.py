@@ -177,6 +177,9 @@ class TrackedController:
         if not self._started or fresh or (episode_start is not None and np.any(episode_start)):
             self.reset()
             self._started = True
+            refiner = self.estimator.refiner
+            if refiner is not None and refiner.reregistration_due:
+                self._reregister()
         estimator, supervisor = self.estimator, self.supervisor
         # inference mode (x0.8-0.9 of no_grad's time on dynamic SI); not with a refinement,
         # whose coupling learns by gradients from the frames and states kept here
@@ -208,6 +211,39 @@ class TrackedController:
         if tracked is not None and estimator.refiner is not None:
             estimator.refine(*tracked)  # after the command: it does not delay this frame's
         return action.numpy().astype(np.float32), state
+
+    def _reregister(self) -> None:
+        """Beyond the paper (``OnlineRefinement.reregister``): the model rebuilt on the learnt
+        registration (:func:`~.refinement.reregistered_model`: the design's DM modes evaluated on
+        the registered footprint, the latent basis extended by their part outside the nominal
+        one), with the exact coupling and the least-squares command fixed; a new estimator on it,
+        the timings kept. At an episode start only (the tracked state's basis changes). A
+        registration whose maps lie less than ``reregister_min`` outside the nominal basis is
+        not taken: the nominal model's own coupling, no more refinement."""
+        from .refinement import registered_command_maps, reregistered_model
+
+        t0 = time.perf_counter()
+        old = self.estimator
+        refiner, settings = old.refiner, old.refiner.settings
+        affine = refiner.affine.detach().clone()
+        gains = refiner.gains.detach().clone() if settings.reregister_gains else None
+        model, coupling, command_matrix, info = reregistered_model(
+            self.model, registered_command_maps(self.model, affine, gains))
+        registration = {"affine": affine, "gains": gains, "refinements": refiner.refinements, **info,
+                        "taken": info["residual"] >= settings.reregister_min}
+        if not registration["taken"]:  # too small to tell from the fit's noise: the nominal model
+            refiner.freeze(None, None, registration)
+            old.stage_seconds["refinement"] += time.perf_counter() - t0
+            return
+        estimator = dataclasses.replace(self.config.estimator, extra_modes=model.n_modal - model.n_commands)
+        self.config = dataclasses.replace(self.config, estimator=estimator)
+        self.model = model
+        self.estimator = TrackedEstimator(model, estimator, self.config.supervisor.probe_steps + 1)
+        self.estimator.refiner.freeze(coupling, command_matrix, registration)
+        self.law = Integrator(self.config.control.gain, self.estimator.dm_part)
+        seconds = dict(old.stage_seconds)
+        seconds["refinement"] += time.perf_counter() - t0
+        self.estimator.stage_seconds = seconds
 
     def _restart_after_non_finite(self, prev: np.ndarray) -> None:
         """The fit diverged (a state of NaN or inf): the tracking starts again, with a warning."""

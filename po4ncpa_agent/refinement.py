@@ -28,17 +28,31 @@ well as the DM's moves, so moving them to fit the DM also moves the aberration t
 The frames and the learnt coupling outlive an episode: the bench's errors are the same on every
 episode, so a controller on one bench learns it over a run (the static protocol's episodes are
 short, 20 frames; a new episode starts the tracking again, not the learning).
+
+With ``reregister=True`` (beyond the paper, and beyond the coupling above) the learnt registration
+goes further: at the first episode start after the warm-up the controller rebuilds its model on it
+(:func:`reregistered_model`). The DM's modes are the design's (Noll-normalised Zernike polynomials
+over the D circle, each at its nominal stroke) evaluated where the registration puts each pupil
+point, zero beyond the DM's circle; the latent basis is the nominal one plus the new maps' part
+outside it (an orthonormal basis of that residual, most of it the step at the moved DM's rim,
+which the projection on the nominal basis loses); the coupling is then exact and the command the
+least-squares one on that basis. No refinement after it. On a 2 % DM shift a quarter of the moved
+maps' energy lies outside the nominal basis; the same construction on the bench's true
+registration recovers 74 % of the shift's loss (``docs/research_notes.md``, "Online refinement:
+the perfectly calibrated anchor and a re-registered basis").
 """
 
 from __future__ import annotations
 
 from dataclasses import dataclass
 
+import numpy as np
 import torch
 
 from .optics_model import OpticsDynamics
 
-__all__ = ["OnlineRefinement", "OnlineRefiner"]
+__all__ = ["OnlineRefinement", "OnlineRefiner", "design_strokes", "registered_command_maps",
+           "reregistered_model"]
 
 
 @dataclass(frozen=True)
@@ -58,6 +72,17 @@ class OnlineRefinement:
             stored again with every later state while it stays in this window; the newest,
             at no DM offset from its state, says nothing of the coupling).
         seed: seed of the batches' draw.
+        reregister: beyond the paper: at the first episode start after the warm-up, rebuild the
+            model's DM maps and latent basis on the learnt registration (:func:`reregistered_model`;
+            the module's docstring), then refine no more.
+        reregister_gains: with ``reregister``, whether the rebuilt maps carry the learnt per-mode
+            gains (else the registration's affine map alone; at a 2 % DM shift, seeds 0-15:
+            99.395 % with them, 99.353 % without).
+        reregister_min: with ``reregister``, the least part of the registered maps outside the
+            nominal latent basis (relative, :func:`reregistered_model`'s ``residual``) that
+            re-registers: below it the controller goes back to the nominal model's own coupling
+            and refines no more (seeds 0-15: 0.26 learnt at a 2 % DM shift, 0.036 with no
+            error, where the re-registered model cost 0.09 point against the nominal one).
 
     The defaults were chosen on episodes of seeds 0-15 of static SI (16 episodes, the runs'
     mean final Strehl): with a 5 % DM shift, 98.49 % without refinement, 98.36 % at lr 2e-3 and
@@ -77,8 +102,14 @@ class OnlineRefinement:
     capacity: int = 400
     frames: int = 4
     seed: int = 0
+    reregister: bool = False
+    reregister_gains: bool = True
+    reregister_min: float = 0.1
 
     def __post_init__(self) -> None:
+        for name in ("reregister", "reregister_gains"):
+            if not isinstance(getattr(self, name), bool):
+                raise ValueError(f"OnlineRefinement.{name} must be True or False, got {getattr(self, name)!r}")
         for name in ("every", "steps", "batch", "capacity", "frames"):
             value = getattr(self, name)
             if isinstance(value, bool) or not isinstance(value, int) or value < 1:
@@ -87,6 +118,9 @@ class OnlineRefinement:
             raise ValueError(f"OnlineRefinement.warmup must be an integer >= 0, got {self.warmup!r}")
         if not (isinstance(self.lr, (int, float)) and 0 < self.lr < 1):
             raise ValueError(f"OnlineRefinement.lr must be in (0, 1), got {self.lr!r}")
+        if isinstance(self.reregister_min, bool) or not isinstance(self.reregister_min, (int, float)) \
+                or not 0 <= self.reregister_min < 1:
+            raise ValueError(f"OnlineRefinement.reregister_min must be in [0, 1), got {self.reregister_min!r}")
         if self.batch > self.capacity:
             raise ValueError(f"OnlineRefinement.batch ({self.batch}) must not exceed its capacity "
                              f"({self.capacity})")
@@ -120,6 +154,25 @@ class OnlineRefiner:
         self.command_matrix: torch.Tensor | None = None
         self.refinements = 0
         self.last_loss = float("nan")
+        self.frozen = False
+        """A re-registered controller's refiner: a fixed coupling, no frames kept, no refinement."""
+        self.registration: dict | None = None
+        """After a re-registration (on the new model's refiner): the affine map and gains used."""
+
+    @property
+    def reregistration_due(self) -> bool:
+        """``settings.reregister`` and the warm-up's refinements done (and not yet re-registered)."""
+        return (self.settings.reregister and not self.frozen and self.refinements > 0
+                and self._seen >= self.settings.warmup)
+
+    def freeze(self, coupling: torch.Tensor | None, command_matrix: torch.Tensor | None,
+               registration: dict) -> None:
+        """Fix :attr:`coupling` and :attr:`command_matrix` (a re-registered model's, or None: the
+        model's own); no more learning, no frames kept."""
+        self.coupling = None if coupling is None else coupling.float()
+        self.command_matrix = None if command_matrix is None else command_matrix.float()
+        self.frozen, self.registration = True, registration
+        self._states, self._frames, self._offsets = [], [], []
 
     def __len__(self) -> int:
         return len(self._frames)
@@ -142,7 +195,9 @@ class OnlineRefiner:
         """Keep the newest ``settings.frames`` of ``frames`` (J, m, m), each with its DM offset
         ``offsets`` (J, K) from ``state`` (P,), the fit's; True when a refinement is due (after
         each of the first ``settings.warmup`` tracked frames, then every ``settings.every``, once
-        ``settings.batch`` frames are kept)."""
+        ``settings.batch`` frames are kept; never once frozen)."""
+        if self.frozen:
+            return False
         n = min(self.settings.frames, len(frames))
         for frame, offset in zip(frames[-n:], offsets[-n:]):
             self._states.append(state.detach().clone())
@@ -180,3 +235,105 @@ class OnlineRefiner:
         self.refinements += 1
         self.last_loss = float(loss.detach())
         return self.last_loss
+
+
+def _zernike(first_noll: int, num_modes: int, x: np.ndarray, y: np.ndarray) -> np.ndarray:
+    """(num_modes, len(x)) the design's DM modes (``ncpa_gym.optics.zernike_modes``: Noll-normalised
+    over the D circle, zero beyond it) at the points (x, y), in metres."""
+    import hcipy
+
+    from ncpa_gym.optics import zernike_modes
+
+    return zernike_modes(hcipy.CartesianGrid(hcipy.UnstructuredCoords([x, y])), first_noll, num_modes)
+
+
+def _pupil_coordinates(n: int) -> tuple[np.ndarray, np.ndarray]:
+    from ncpa_gym.optics import make_pupil_grid
+
+    grid = make_pupil_grid(n)
+    return np.asarray(grid.x, dtype=np.float64), np.asarray(grid.y, dtype=np.float64)
+
+
+def design_strokes(model: OpticsDynamics) -> np.ndarray:
+    """(K,) the scale of each of the model's command maps on its design mode (``-z_max`` rad per
+    unit action, ``OpticsDynamics.from_env``'s maps); a ValueError where the maps are not scaled
+    design modes (a trained or refined model, or one without ``first_noll``)."""
+    if model.first_noll is None:
+        raise ValueError("re-registration needs the model's first_noll (the DM modes' Noll indices)")
+    n, k = model.amplitude.shape[-1], model.n_commands
+    x, y = _pupil_coordinates(n)
+    design = _zernike(model.first_noll, k, x, y)  # (K, n*n)
+    maps = model.command_maps.detach().double().flatten(1).numpy()
+    strokes = (maps * design).sum(1) / (design * design).sum(1)
+    error = np.linalg.norm(maps - strokes[:, None] * design) / np.linalg.norm(maps)
+    if not error < 1e-4:
+        raise ValueError(f"re-registration needs command maps that are the design's DM modes times a "
+                         f"stroke (OpticsDynamics.from_env); these differ by {error:.2g} (relative)")
+    return strokes
+
+
+def registered_command_maps(model: OpticsDynamics, affine, gains=None) -> torch.Tensor:
+    """(K, n, n) the DM's command maps at a registration, as the design makes them: pupil point u
+    (in ``affine_grid``'s units, the grid's half width; ``OnlineRefiner.command_maps``' convention)
+    sees the DM's point ``affine[:, :2] @ u + affine[:, 2]``, where each map is its design mode
+    (:func:`design_strokes`) evaluated (zero beyond the DM's circle), times ``1 + gains``."""
+    from ncpa_gym.optics import TELESCOPE_DIAMETER
+
+    n, k = model.amplitude.shape[-1], model.n_commands
+    a = np.asarray(torch.as_tensor(affine).detach().double())
+    if a.shape != (2, 3) or not np.isfinite(a).all():
+        raise ValueError(f"affine must be a finite (2, 3) map, got shape {a.shape}")
+    x, y = _pupil_coordinates(n)
+    half = TELESCOPE_DIAMETER / 2  # the pupil grid spans D
+    u = np.stack([x, y]) / half
+    v = a[:, :2] @ u + a[:, 2:3]
+    maps = design_strokes(model)[:, None] * _zernike(model.first_noll, k, half * v[0], half * v[1])
+    if gains is not None:
+        maps = maps * (1.0 + np.asarray(torch.as_tensor(gains).detach().double()))[:, None]
+    return torch.as_tensor(maps, dtype=torch.float32).reshape(k, n, n)
+
+
+def reregistered_model(model: OpticsDynamics, maps: torch.Tensor, tol: float = 1e-3,
+                       ) -> tuple[OpticsDynamics, torch.Tensor, torch.Tensor, dict]:
+    """The model re-based on DM maps ``maps`` (K, n, n): its latent basis the nominal one (the
+    model's command and extra maps) plus an orthonormal basis of the maps' part outside it on the
+    pupil (the singular directions above ``tol`` times the largest; 0.01 rad RMS per unit, as
+    the extra maps), appended to the extra maps; the coupling ``G`` (K, P') that makes a command's
+    pupil phase exactly (up to piston and the dropped directions), and the least-squares command
+    matrix (P', K) on the new basis. Returns (model, coupling, command_matrix, info) with info's
+    ``residual`` (the maps' relative part outside the nominal basis), ``added`` (maps added) and
+    ``coupling_error`` (relative)."""
+    n, k = model.amplitude.shape[-1], model.n_commands
+    if tuple(maps.shape) != (k, n, n):
+        raise ValueError(f"maps must be ({k}, {n}, {n}), got {tuple(maps.shape)}")
+    inside = (model.amplitude.detach() > 0).flatten()
+    nominal = torch.cat([model.command_maps, model.extra_maps]).detach().flatten(1).double()[:, inside]
+    target = maps.detach().double().flatten(1)[:, inside]
+    design = torch.cat([nominal, torch.ones(1, nominal.shape[1], dtype=torch.float64)])  # piston too
+    coefficients = torch.linalg.lstsq(design.T, target.T).solution.T  # (K, P + 1)
+    residual = target - coefficients @ design
+    centred = target - target.mean(1, keepdim=True)
+    info = {"residual": float(residual.norm() / centred.norm())}
+    parts, added = [coefficients[:, :-1]], torch.zeros(0, n, n)
+    if info["residual"] > 1e-6:
+        _, sv, vh = torch.linalg.svd(residual, full_matrices=False)
+        keep = sv > tol * sv[0]
+        scale = 0.01 * float(inside.sum()) ** 0.5  # 0.01 rad RMS over the pupil per unit
+        flat = torch.zeros(int(keep.sum()), n * n, dtype=torch.float64)
+        flat[:, inside] = vh[keep] * scale
+        added = flat.float().reshape(-1, n, n)
+        parts.append(residual @ vh[keep].T / scale)
+    info["added"] = int(added.shape[0])
+    extra = torch.cat([model.extra_maps.detach(), added])
+    out = OpticsDynamics(model.amplitude.detach(), model.command_maps.detach(), extra, model.m1.detach(),
+                         model.m2.detach(), coronagraph=model.coronagraph, vortex_optics=model.vortex_optics,
+                         iterations=model.iterations, ridge=model.ridge, floor=model.floor,
+                         first_noll=model.first_noll)
+    coupling = torch.cat(parts, dim=1)  # (K, P')
+    basis = torch.cat([out.command_maps, out.extra_maps]).detach().flatten(1).double()[:, inside]
+    error = coupling @ basis - target
+    info["coupling_error"] = float((error - error.mean(1, keepdim=True)).norm() / centred.norm())
+    gram = basis @ basis.T
+    weighted = gram @ coupling.T  # (P', K): the DM change cancelling z best, min |z + d G|_Gram
+    command_matrix = torch.linalg.solve(coupling @ weighted, weighted.T).T
+    return out.eval(), coupling.float(), command_matrix.float(), info

@@ -13,7 +13,7 @@ from benchmarks.agents import parse_agent_specs
 from benchmarks.registry import make_agent
 from po4ncpa_agent.controller import TrackedController, optics_feedback
 from po4ncpa_agent.tracked_config import TrackedConfig
-from po4ncpa_agent.optics_model import episode_offsets
+from po4ncpa_agent.optics_model import OpticsDynamics, episode_offsets
 from po4ncpa_agent.refinement import OnlineRefinement, OnlineRefiner
 
 torch.set_num_threads(1)
@@ -185,3 +185,96 @@ def test_on_a_shifted_dm_the_refined_coupling_predicts_held_out_frames_better():
             total += float(((pred - frames[7:]) ** 2).sum())
         errors[name] = total
     assert errors["refined"] < 0.8 * errors["nominal"], errors
+
+
+# ---------------------------------------------------------------------------- re-registration
+def true_affine(shift=(0.0, 0.0), rotation=0.0, magnification=0.0):
+    """The registration (affine_grid units) of a bench's DM footprint error: pupil point u sees
+    the DM's point R(-angle) (u - 2 shift) / (1 + m) (``ncpa_gym.bench.moved_dm_grid``)."""
+    c, s = np.cos(np.radians(rotation)), np.sin(np.radians(rotation))
+    a = np.array([[c, s], [-s, c]]) / (1.0 + magnification)
+    return np.hstack([a, -(a @ (2 * np.asarray(shift)))[:, None]])
+
+
+def test_the_registered_maps_at_a_bench_s_registration_are_its_true_maps():
+    """The design's modes evaluated on the registered footprint are the bench's maps as built
+    (read here from the env to check them; the controller never reads them)."""
+    from po4ncpa_agent.refinement import registered_command_maps
+
+    errors = {"dm_shift": (0.02, -0.01), "dm_rotation": 2.0, "dm_magnification": 0.01}
+    env = gym.make("NCPA-StaticSI-v0", **errors)
+    core = env.unwrapped.core
+    model = optics_feedback(gym.make("NCPA-StaticSI-v0"), extra_modes=0).model  # the nominal bench's
+    truth = -np.array(core.z_max)[:, None] * np.asarray(core._true_dm_modes, dtype=np.float64)
+    maps = registered_command_maps(model, true_affine(**{"shift": errors["dm_shift"], "rotation": 2.0,
+                                                          "magnification": 0.01})).flatten(1).numpy()
+    assert np.linalg.norm(maps - truth) < 1e-5 * np.linalg.norm(truth)
+    nominal = model.command_maps.detach().flatten(1).numpy()
+    assert np.linalg.norm(nominal - truth) > 0.3 * np.linalg.norm(truth)  # far from the nominal maps
+    assert np.allclose(registered_command_maps(model, np.eye(2, 3)).flatten(1).numpy(), nominal, atol=1e-5)
+
+
+def test_the_reregistered_model_makes_the_dm_s_frames_where_the_nominal_one_cannot():
+    """On a DM shifted by 2 % of the pupil a quarter of the moved maps lies outside the nominal
+    latent basis; the re-registered model holds it, and its frames of DM commands are those of
+    the moved maps, the nominal model's far from them."""
+    from po4ncpa_agent.refinement import registered_command_maps, reregistered_model
+
+    env = gym.make("NCPA-StaticSI-v0", dm_shift=(0.02, 0.0))
+    model = optics_feedback(env).model
+    maps = registered_command_maps(model, true_affine((0.02, 0.0)))
+    new, coupling, command_matrix, info = reregistered_model(model, maps)
+    assert 0.2 < info["residual"] < 0.35 and info["coupling_error"] < 1e-3, info
+    assert new.n_modal == model.n_modal + info["added"] and 0 < info["added"] <= model.n_commands
+    assert torch.equal(new.command_maps, model.command_maps)  # the nominal basis stays
+    # the frames of the bench: a model whose command maps are the moved maps
+    bench = OpticsDynamics(model.amplitude, maps, torch.zeros(0, *maps.shape[1:]), model.m1, model.m2)
+    gen = torch.Generator().manual_seed(0)
+    commands = 0.1 * torch.randn(16, model.n_commands, generator=gen)
+    with torch.no_grad():
+        target = bench.render(commands)
+        err_new = float(((new.render(commands @ coupling) - target) ** 2).sum())
+        err_nominal = float(((model.render(model.pad(commands)) - target) ** 2).sum())
+    assert err_new < 1e-4 * err_nominal, (err_new, err_nominal)
+    # the command cancels a DM move exactly
+    z = commands @ coupling
+    assert torch.allclose(z @ command_matrix, commands, atol=1e-3)
+
+
+def test_design_strokes_refuse_maps_that_are_not_the_design_s_modes():
+    from po4ncpa_agent.refinement import design_strokes
+
+    model = optics_feedback(gym.make("NCPA-StaticSI-v0"), extra_modes=0).model
+    strokes = design_strokes(model)
+    core = gym.make("NCPA-StaticSI-v0").unwrapped.core
+    assert np.allclose(strokes, -np.array(core.z_max) * core.rad_per_nm, rtol=1e-5)
+    with torch.no_grad():
+        model.command_maps[3] += 0.01 * torch.randn_like(model.command_maps[3])
+    with pytest.raises(ValueError, match="the design's DM modes times a stroke"):
+        design_strokes(model)
+
+
+def test_reregister_rebuilds_the_model_once_at_the_episode_start_after_the_warmup():
+    """Built on the error-free bench's calibration (it cannot read the shifted bench's maps), run
+    on a shifted DM: the warm-up refines, the next episode starts on the re-registered model (the
+    nominal basis plus maps, the refiner frozen, the registration moved towards the shift), and
+    the loop runs on it."""
+    with pytest.raises(ValueError, match="reregister must be True or False"):
+        OnlineRefinement(reregister=1)
+    env = gym.make("NCPA-StaticSI-v0", dm_shift=(0.03, 0.0))
+    settings = OnlineRefinement(warmup=6, steps=10, lr=2e-3, batch=4, reregister=True)
+    controller = optics_feedback(gym.make("NCPA-StaticSI-v0"), extra_modes=20, refinement=settings)
+    nominal = controller.model
+    play(controller, env, [0], 13)
+    refiner = controller.estimator.refiner
+    assert refiner.refinements >= 5 and not refiner.frozen and controller.model is nominal
+    out = play(controller, env, [1], 10)
+    refiner = controller.estimator.refiner
+    assert refiner.frozen and controller.model is not nominal
+    assert controller.model.n_modal > nominal.n_modal
+    assert controller.config.estimator.extra_modes == controller.model.n_modal - controller.model.n_commands
+    assert float(refiner.registration["affine"][0, 2]) < -0.01  # towards the truth, -0.06
+    assert refiner.coupling.shape == (nominal.n_commands, controller.model.n_modal)
+    assert len(refiner) == 0  # frozen: no frames kept
+    assert not refiner.reregistration_due and refiner.refinements == 0
+    assert torch.isfinite(out[0][1]).all() and controller.state is not None
