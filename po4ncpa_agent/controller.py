@@ -218,8 +218,9 @@ class TrackedController:
         the registered footprint, the latent basis extended by their part outside the nominal
         one), with the exact coupling and the least-squares command fixed; a new estimator on it,
         the timings kept. At an episode start only (the tracked state's basis changes). A
-        registration whose maps lie less than ``reregister_min`` outside the nominal basis is
-        not taken: the nominal model's own coupling, no more refinement."""
+        re-registered model that predicts the kept frames no better than the nominal one
+        (``OnlineRefiner.observation_error``) is not taken: the nominal model's own coupling, no
+        more refinement."""
         from .refinement import registered_command_maps, reregistered_model
 
         t0 = time.perf_counter()
@@ -229,9 +230,11 @@ class TrackedController:
         gains = refiner.gains.detach().clone() if settings.reregister_gains else None
         model, coupling, command_matrix, info = reregistered_model(
             self.model, registered_command_maps(self.model, affine, gains))
+        errors = {"error_nominal": refiner.observation_error(),
+                  "error_reregistered": refiner.observation_error(model, coupling)}
         registration = {"affine": affine, "gains": gains, "refinements": refiner.refinements, **info,
-                        "taken": info["residual"] >= settings.reregister_min}
-        if not registration["taken"]:  # too small to tell from the fit's noise: the nominal model
+                        **errors, "taken": errors["error_reregistered"] < errors["error_nominal"]}
+        if not registration["taken"]:  # it predicts the kept frames no better: the nominal model
             refiner.freeze(None, None, registration)
             old.stage_seconds["refinement"] += time.perf_counter() - t0
             return

@@ -78,11 +78,13 @@ class OnlineRefinement:
         reregister_gains: with ``reregister``, whether the rebuilt maps carry the learnt per-mode
             gains (else the registration's affine map alone; at a 2 % DM shift, seeds 0-15:
             99.395 % with them, 99.353 % without).
-        reregister_min: with ``reregister``, the least part of the registered maps outside the
-            nominal latent basis (relative, :func:`reregistered_model`'s ``residual``) that
-            re-registers: below it the controller goes back to the nominal model's own coupling
-            and refines no more (seeds 0-15: 0.26 learnt at a 2 % DM shift, 0.036 with no
-            error, where the re-registered model cost 0.09 point against the nominal one).
+
+    With ``reregister`` the re-registered model is taken only where it predicts the kept frames
+    better than the nominal model (:meth:`OnlineRefiner.observation_error`, the states held
+    fixed); else the controller goes back to the nominal model's own coupling and refines no
+    more. (A gate on the registered maps' part outside the nominal basis, 0.1, was tried first:
+    the spurious registrations learnt with no error reach 0.15 on held-out seeds, and the
+    re-registered model there cost 0.13 point.)
 
     The defaults were chosen on episodes of seeds 0-15 of static SI (16 episodes, the runs'
     mean final Strehl): with a 5 % DM shift, 98.49 % without refinement, 98.36 % at lr 2e-3 and
@@ -104,7 +106,6 @@ class OnlineRefinement:
     seed: int = 0
     reregister: bool = False
     reregister_gains: bool = True
-    reregister_min: float = 0.1
 
     def __post_init__(self) -> None:
         for name in ("reregister", "reregister_gains"):
@@ -118,9 +119,6 @@ class OnlineRefinement:
             raise ValueError(f"OnlineRefinement.warmup must be an integer >= 0, got {self.warmup!r}")
         if not (isinstance(self.lr, (int, float)) and 0 < self.lr < 1):
             raise ValueError(f"OnlineRefinement.lr must be in (0, 1), got {self.lr!r}")
-        if isinstance(self.reregister_min, bool) or not isinstance(self.reregister_min, (int, float)) \
-                or not 0 <= self.reregister_min < 1:
-            raise ValueError(f"OnlineRefinement.reregister_min must be in [0, 1), got {self.reregister_min!r}")
         if self.batch > self.capacity:
             raise ValueError(f"OnlineRefinement.batch ({self.batch}) must not exceed its capacity "
                              f"({self.capacity})")
@@ -176,6 +174,25 @@ class OnlineRefiner:
 
     def __len__(self) -> int:
         return len(self._frames)
+
+    @torch.no_grad()
+    def observation_error(self, model: OpticsDynamics | None = None, coupling: torch.Tensor | None = None,
+                          chunk: int = 64) -> float:
+        """Mean squared error of the kept frames rendered by ``model`` (default: this refiner's)
+        at their states (zero on any latent mode beyond them) moved by their DM offsets through
+        ``coupling`` (default: the model's own, ``pad``); nan with no frames kept."""
+        if not self._frames:
+            return float("nan")
+        model = self.model if model is None else model
+        states, frames = torch.stack(self._states), torch.stack(self._frames)
+        offsets = torch.stack(self._offsets)
+        states = torch.nn.functional.pad(states, (0, model.n_modal - states.shape[1]))
+        moves = model.pad(offsets, model.n_modal) if coupling is None else offsets @ coupling
+        total = 0.0
+        for i in range(0, len(frames), chunk):
+            pred = model.render(states[i:i + chunk] + moves[i:i + chunk])
+            total += float(((pred - frames[i:i + chunk]) ** 2).sum())
+        return total / frames.numel()
 
     def command_maps(self) -> torch.Tensor:
         """(K, n, n) the nominal maps through the registration: sampled at the affine image of

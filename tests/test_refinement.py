@@ -271,6 +271,8 @@ def test_reregister_rebuilds_the_model_once_at_the_episode_start_after_the_warmu
     out = play(controller, env, [1], 10)
     refiner = controller.estimator.refiner
     assert refiner.frozen and controller.model is not nominal
+    # taken because it predicts the kept frames better than the nominal model
+    assert refiner.registration["error_reregistered"] < refiner.registration["error_nominal"]
     assert controller.model.n_modal > nominal.n_modal
     assert controller.config.estimator.extra_modes == controller.model.n_modal - controller.model.n_commands
     assert float(refiner.registration["affine"][0, 2]) < -0.01  # towards the truth, -0.06
