@@ -38,8 +38,11 @@ outside it (an orthonormal basis of that residual, most of it the step at the mo
 which the projection on the nominal basis loses); the coupling is then exact and the command the
 least-squares one on that basis. No refinement after it. On a 2 % DM shift a quarter of the moved
 maps' energy lies outside the nominal basis; the same construction on the bench's true
-registration recovers 74 % of the shift's loss (``docs/research_notes.md``, "Online refinement:
-the perfectly calibrated anchor and a re-registered basis").
+registration recovers 74 % of the shift's loss, on the learnt one 71.5 % (60 held-out episodes;
+the default refinement 41 %), and with no error or a 10 % DM gain error the rebuilt model is not
+taken (it must predict the kept frames better than the nominal one): 99.531 / 99.501 % against
+the unrefined 99.532 / 99.501 % (``docs/research_notes.md``, "Online refinement: the perfectly
+calibrated anchor and a re-registered basis").
 """
 
 from __future__ import annotations
