@@ -344,12 +344,14 @@ def optics_feedback(env: Any, **options: Any) -> TrackedController:
 
 def optics_feedback_refined(env: Any, **options: Any) -> TrackedController:
     """Agent spec ``optics-feedback-refined``: :func:`optics_feedback` whose model learns the DM's
-    coupling online (``refinement``: :class:`~.refinement.OnlineRefinement`'s defaults unless
-    given; no forecast)."""
+    registration online and, at the first episode start after the warm-up, is rebuilt on it
+    (``refinement``: ``OnlineRefinement(reregister=True)`` unless given; no forecast). The
+    rebuild needs an episode start: in the one long episode of a dynamic env's protocol the
+    controller keeps the learnt coupling on the nominal basis."""
     if options.get("refinement") is None:
         from .refinement import OnlineRefinement
 
-        options["refinement"] = OnlineRefinement()
+        options["refinement"] = OnlineRefinement(reregister=True)
     return optics_feedback(env, **options)
 
 

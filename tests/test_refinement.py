@@ -72,7 +72,7 @@ def test_the_spec_builds_the_refined_controller():
     assert parse_agent_specs("optics-feedback-refined") == ["optics-feedback-refined"]
     agent = make_agent("optics-feedback-refined", env)
     assert isinstance(agent, TrackedController) and agent.estimator.refiner is not None
-    assert agent.estimator.refiner.settings == OnlineRefinement()
+    assert agent.estimator.refiner.settings == OnlineRefinement(reregister=True)
     assert not agent.config.estimator.forecast
     assert make_agent("optics-feedback", env).estimator.refiner is None
 
