@@ -287,8 +287,9 @@ def test_r0_sweep_loads_no_shipped_policy_of_the_registered_physics():
     assert not any(s.startswith("po4ncpa") for s in default_agents("NCPA-DynamicSI-v0", shipped=False))
     assert default_agents("NCPA-DynamicSI-v0", "x.pt", shipped=False)[-1] == "po4ncpa:x.pt"
     # with the shipped ones, a given checkpoint takes the place of the paper's agent only
-    assert default_agents("NCPA-DynamicSI-v0", "x.pt")[-2:] == [
-        "po4ncpa:x.pt", "po4ncpa-tracked:benchmarks/data/po4ncpa_tracked_dynamic_si.pt"]
+    assert default_agents("NCPA-DynamicSI-v0", "x.pt")[-3:] == [
+        "po4ncpa:x.pt", "po4ncpa-tracked:benchmarks/data/po4ncpa_tracked_dynamic_si.pt",
+        "po4ncpa:benchmarks/data/po4ncpa_imitation_dynamic_si.pt"]
 
 
 @pytest.mark.slow
