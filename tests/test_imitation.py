@@ -377,11 +377,14 @@ def test_the_demodulated_head_starts_at_zero_and_reads_the_probe_sign():
     ("po4ncpa_imitation_static_si.pt", "NCPA-StaticSI-v0", None, "strehl", 0.992),
     ("po4ncpa_imitation_static_pc.pt", "NCPA-StaticPC-v0", None, "coronagraphic_light", 0.0020),
     ("po4ncpa_imitation_dynamic_si.pt", "NCPA-DynamicSI-v0", 400, "strehl", 0.990),
+    ("po4ncpa_imitation_dynamic_pc.pt", "NCPA-DynamicPC-v0", 400, "coronagraphic_light", 0.0045),
+    ("po4ncpa_imitation_metis_vvc.pt", "NCPA-DynamicVVC-v0", 400, "coronagraphic_light", 0.0025),
 ])
 def test_the_shipped_imitation_policies_hold_the_loop_on_held_out_screens(file, env_id, n_steps,
                                                                           metric, bound):
     """A few held-out episodes of each shipped imitation policy (500 episodes / 5000 steps give
-    99.40 %, 0.142 %, 99.30 %; the open loop 96.8 %, 2.9 %, about 97 %)."""
+    99.40 %, 0.142 %, 99.30 %, 0.313 %, 0.153 % light; the open loop 96.8 %, 2.9 %, about 97 %,
+    2.8 %, 1.04 %)."""
     from benchmarks.agents import DATA_DIR
     from ncpa_gym.evaluation import evaluate, make_eval_env
 

@@ -248,9 +248,9 @@ def test_ncpa_bench_models(tmp_path, capsys):
     assert main(["models", "--verify"]) == 0
     out = capsys.readouterr().out
     rows = [line for line in out.splitlines() if line.startswith("| ") and not line.startswith("| name")]
-    assert len(rows) == len(MANIFEST.models) == 19
+    assert len(rows) == len(MANIFEST.models) == 20
     assert rows[0].startswith("| static-si | po4ncpa | paper | static-si | NCPA-StaticSI-v0 | 99.18 %")
-    assert "all 19 files match" in out
+    assert "all 20 files match" in out
     assert main(["models", "--json"]) == 0
     listed = json.loads(capsys.readouterr().out)
     assert [m["name"] for m in listed["models"]] == [m.name for m in MANIFEST.models]
