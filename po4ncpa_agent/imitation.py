@@ -28,6 +28,7 @@ the paper's policy update can continue from it (``PO4NCPA.learn``).
 
 from __future__ import annotations
 
+import contextlib
 import math
 import time
 from typing import Any
@@ -36,6 +37,8 @@ import numpy as np
 import torch
 
 from .config import ImitationConfig
+from .models import frame_light, frozen
+
 
 def probe_vector(mode_indices: np.ndarray, amplitude: float, modes: str, seed: int) -> np.ndarray:
     """(N,) the probe in action units: ``+-amplitude`` (seeded signs) on the chosen modes."""
@@ -91,7 +94,7 @@ def fit_heads(policy, data: "_Labelled", ridge: float, light_floor: float | None
             if light_floor is None:
                 w = torch.ones(len(x), dtype=x.dtype)
             else:
-                w = 1.0 / images[:, 0].double().pow(3).flatten(1).sum(-1).clamp_min(light_floor)
+                w = 1.0 / frame_light(images[:, 0].double()).clamp_min(light_floor)
             part = (w.sum(), (w[:, None] * x).sum(0), (w[:, None] * y).sum(0),
                     x.T @ (w[:, None] * x), x.T @ (w[:, None] * y))
             moments = part if moments is None else tuple(a + b for a, b in zip(moments, part))
@@ -164,7 +167,8 @@ def _dagger(agent, vec, cfg: ImitationConfig, time_limit, progress, log, tqdm):
     open_light = None  # behind a coronagraph: the median light of round 0's first frames
     if light == "coronagraphic_light":
         first, _ = vec.reset(seed=[seed + i for i in range(cfg.num_envs)])
-        open_light = float(np.median((first["images"][:, 0].astype(np.float64) ** 3).sum((1, 2))))
+        frames = torch.from_numpy(first["images"][:, 0].astype(np.float64))
+        open_light = float(np.median(frame_light(frames).numpy()))
     probe_light = open_light if cfg.probe_scaling == "light" else 0.0
     with torch.no_grad():
         policy.probe.copy_(torch.from_numpy(probe))
@@ -210,17 +214,21 @@ def _dagger(agent, vec, cfg: ImitationConfig, time_limit, progress, log, tqdm):
                       None if open_light is None else 1e-3 * open_light)
         policy.train()
         losses = []
-        for i in range(cfg.updates_per_round):
-            done = rnd * cfg.updates_per_round + i
-            lr = cfg.lr_final + 0.5 * (cfg.lr - cfg.lr_final) * (1 + math.cos(math.pi * done / total_updates))
-            for group in optimizer.param_groups:
-                group["lr"] = lr
-            images, prev, label = data.sample(cfg.batch_size, rng)
-            loss = ((policy.command(images, prev) - label).square() * weight).mean()
-            optimizer.zero_grad(set_to_none=True)
-            loss.backward()
-            optimizer.step()
-            losses.append(float(loss.detach()))
+        with contextlib.ExitStack() as fixed:  # least-squares heads: no gradients of their own
+            for head in policy.heads() if cfg.heads_ridge > 0 else ():
+                fixed.enter_context(frozen(head))
+            for i in range(cfg.updates_per_round):
+                done = rnd * cfg.updates_per_round + i
+                cosine = 1 + math.cos(math.pi * done / total_updates)
+                lr = cfg.lr_final + 0.5 * (cfg.lr - cfg.lr_final) * cosine
+                for group in optimizer.param_groups:
+                    group["lr"] = lr
+                images, prev, label = data.sample(cfg.batch_size, rng)
+                loss = ((policy.command(images, prev) - label).square() * weight).mean()
+                optimizer.zero_grad(set_to_none=True)
+                loss.backward()
+                optimizer.step()
+                losses.append(float(loss.detach()))
         policy.eval()
         row = {"round": rnd, "teacher_share": beta, "loss": float(np.mean(losses[-100:])),
                light: float(np.mean(scores)), "labelled": data.size,

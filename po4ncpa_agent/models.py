@@ -95,6 +95,12 @@ def ensemble_patch_conv_transpose(h: torch.Tensor, weight: torch.Tensor, bias: t
 
 
 # ---------------------------------------------------------------------------------------- losses
+def frame_light(frame: torch.Tensor) -> torch.Tensor:
+    """(B,) the light ``sum(o^3)`` of (B, H, W) observation frames ``o = cbrt(I - I_ideal)``:
+    behind a coronagraph, proportional to the coronagraphic light."""
+    return frame.pow(3).flatten(1).sum(-1)
+
+
 def relative_error(pred: torch.Tensor, target: torch.Tensor, eps: float = 1e-7) -> torch.Tensor:
     """Per-sample relative error ``||o - ô|| / sqrt(||o||^2 + eps)`` over the last two axes.
 
@@ -452,7 +458,7 @@ class Policy(nn.Module):
         """(B, 1) the probe's light scale after this (B, H, W) frame: one for a constant probe."""
         if not self.probe_light > 0:
             return torch.ones(frame.shape[0], 1, dtype=frame.dtype, device=frame.device)
-        light = frame.pow(3).flatten(1).sum(-1, keepdim=True).clamp_min(0.0)
+        light = frame_light(frame).unsqueeze(-1).clamp_min(0.0)
         return (light / self.probe_light).sqrt().clamp(max=1.0)
 
     def demodulated_difference(self, images: torch.Tensor, prev_action: torch.Tensor) -> torch.Tensor:
