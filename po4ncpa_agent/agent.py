@@ -38,6 +38,17 @@ CHECKPOINT_VERSION = 1
 
 Callback = Callable[["PO4NCPA", dict[str, Any]], Any]
 
+PRETRAINED_LAYOUT_FIELDS = ("ensemble_size", "dyn_channels", "dyn_hidden", "activation", "patch",
+                            "dyn_joint_layers", "dyn_multiplicative", "dyn_gate_channels",
+                            "dyn_gate_hidden")
+"""The configuration fields that set the CNN ensemble's layout: a pre-trained ensemble loads
+into an agent whose fields equal its file's (:meth:`PO4NCPA.load_pretrained_dynamics`)."""
+
+
+def _as_list(value: Any) -> Any:
+    """Tuples as lists, so that a config read back from JSON or torch compares equal."""
+    return list(value) if isinstance(value, (list, tuple)) else value
+
 
 def _json_like(value: Any) -> bool:
     if value is None or isinstance(value, (bool, int, float, str)):
@@ -141,6 +152,9 @@ class PO4NCPA:
         self.history: list[dict[str, float]] = []  # one row per training episode
         # po4ncpa_agent.imitation (beyond the paper): the DAgger config and one row per round
         self.imitation: dict[str, Any] | None = None
+        # beyond the paper: where the CNN ensemble was pre-trained in simulation (its file, env
+        # and Adam steps), set by load_pretrained_dynamics
+        self.pretrained_dynamics: dict[str, Any] | None = None
         self._writer = None
         self._flatten_option_ok: bool | None = None
 
@@ -417,6 +431,43 @@ class PO4NCPA:
         if light is not None:  # coronagraphic envs: the paper's metric, last step
             out["coronagraphic_light_last"] = float(light)
         return out
+
+    def load_pretrained_dynamics(self, path: str | Path) -> int:
+        """Beyond the paper ("pre-trained in simulation", which the paper's conclusion proposes):
+        start Algorithm 1 from a CNN ensemble trained offline on recorded transitions of the same
+        env, the file that ``python -m benchmarks.research.ensemble_scale --checkpoint PATH``
+        writes (``{"config", "env", "steps", "dynamics", "optimizer"}``). The ensemble's weights
+        and its Adam state are loaded (the learning rate stays this agent's ``lr_dynamics``); the
+        file's layout fields and env must equal this agent's. Returns the pre-training's Adam
+        steps; the file, env and steps are kept in the agent's checkpoints."""
+        if self.optics or self.dynamics is None:
+            raise ValueError("load_pretrained_dynamics loads a CNN ensemble; this agent's "
+                             f"dynamics_model is {self.config.dynamics_model!r}")
+        path = Path(path)
+        if not path.is_file():
+            raise FileNotFoundError(f"{path}: no such pre-trained dynamics file")
+        data = torch.load(path, map_location=self.device, weights_only=True)
+        need = {"config", "env", "steps", "dynamics", "optimizer"}
+        if not isinstance(data, dict) or not need <= set(data):
+            raise ValueError(f"{path}: not a pre-trained dynamics file (it needs the keys "
+                             f"{sorted(need)}; benchmarks.research.ensemble_scale writes it)")
+        ours = self.config.to_dict()
+        differ = [f"{k}: file {data['config'].get(k)!r}, agent {ours[k]!r}"
+                  for k in PRETRAINED_LAYOUT_FIELDS
+                  if _as_list(data["config"].get(k)) != _as_list(ours[k])]
+        if differ:
+            raise ValueError(f"{path}: the pre-trained ensemble's layout differs from this "
+                             "agent's (set the agent's to the file's): " + "; ".join(differ))
+        if self.env_id is not None and data["env"] != self.env_id:
+            raise ValueError(f"{path}: pre-trained on {data['env']}, not on this agent's "
+                             f"{self.env_id}")
+        self.dynamics.load_state_dict(data["dynamics"])
+        self.dynamics_optimizer.load_state_dict(data["optimizer"])
+        for group in self.dynamics_optimizer.param_groups:
+            group["lr"] = self.config.lr_dynamics
+        self.pretrained_dynamics = {"path": str(path), "env": data["env"],
+                                    "steps": int(data["steps"])}
+        return int(data["steps"])
 
     def pretrain_dynamics(self, episodes: int, batch: int = 64) -> float:
         """Beyond the paper: record ``episodes`` random-command episodes (Gaussian, std
@@ -759,6 +810,7 @@ class PO4NCPA:
                         for k in dict.fromkeys(k for row in self.history for k in row)},
             "rng": {"numpy": self.rng.bit_generator.state, "torch": torch.get_rng_state()},
             "optimizers": None, "buffer": None, "imitation": self.imitation,
+            "pretrained_dynamics": self.pretrained_dynamics,
         }
         if include_optimizers:
             data["optimizers"] = {"dynamics": self.dynamics_optimizer.state_dict(),
@@ -839,6 +891,7 @@ class PO4NCPA:
             keys = list(hist)
             agent.history = [dict(zip(keys, vals)) for vals in zip(*(hist[k] for k in keys))]
         agent.imitation = data.get("imitation")
+        agent.pretrained_dynamics = data.get("pretrained_dynamics")
         agent.rng.bit_generator.state = data["rng"]["numpy"]
         torch.set_rng_state(data["rng"]["torch"])
         return agent

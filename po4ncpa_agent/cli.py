@@ -128,6 +128,12 @@ def build_parser() -> argparse.ArgumentParser:
                          "episodes")
     tr.add_argument("--resume", help="checkpoint to resume from (config taken from it; the "
                                      "overrides below still apply)")
+    tr.add_argument("--pretrained-dynamics", metavar="PATH", default=None,
+                    help="beyond the paper ('pre-trained in simulation'): start Algorithm 1 from "
+                         "the CNN ensemble that `python -m benchmarks.research.ensemble_scale "
+                         "--checkpoint PATH` pre-trained on recorded transitions of the same env "
+                         "(its layout must be the agent's: e.g. --preset cpu-30min "
+                         "--ensemble-size 1 for that module's default)")
     tr.add_argument("--device", choices=["cpu", "cuda", "auto"], default=None,
                     help="torch device (default: auto = CUDA when available)")
     tr.add_argument("--seed", type=int, default=None, help=docs.get("seed"))
@@ -308,6 +314,9 @@ def cmd_train(args: argparse.Namespace) -> int:
             cfg = PRESETS[args.preset or "paper"].replace(**changes)
         except (TypeError, ValueError) as exc:
             raise SystemExit(f"po4ncpa train: {exc}")
+    elif args.pretrained_dynamics:
+        raise SystemExit("po4ncpa train: --pretrained-dynamics starts a new agent; a resumed "
+                         "checkpoint has its own dynamics")
     elif args.preset is not None:
         raise SystemExit("po4ncpa train: --preset does not apply to --resume (the configuration "
                          "comes from the checkpoint; options still override it)")
@@ -341,6 +350,13 @@ def cmd_train(args: argparse.Namespace) -> int:
                             env_kwargs=args.env_kwargs, verbose=0 if args.no_progress else 1)
         except gym.error.Error as exc:
             raise SystemExit(f"po4ncpa train: cannot make env {args.env!r}: {exc}")
+        if args.pretrained_dynamics:
+            try:
+                steps = agent.load_pretrained_dynamics(args.pretrained_dynamics)
+            except (OSError, ValueError) as exc:
+                raise SystemExit(f"po4ncpa train: --pretrained-dynamics: {exc}")
+            print(f"pre-trained in simulation: the CNN ensemble of {args.pretrained_dynamics} "
+                  f"({steps} Adam steps)")
     remaining = args.episodes - agent.num_episodes
     if remaining <= 0:
         print(f"checkpoint already at {agent.num_episodes} >= --episodes {args.episodes}; nothing to do")
@@ -380,9 +396,10 @@ def _fine_tune(args: argparse.Namespace, changes: dict[str, Any]) -> int:
     """``po4ncpa train --fine-tune CHECKPOINT``: the agent's networks (policy and dynamics) go on
     learning with Algorithm 1 on ``--env`` / ``--env-kwargs``, from an empty replay buffer and
     new optimisers (a bench is new data); ``--episodes`` more episodes, no warm-up."""
-    if args.resume or args.preset is not None:
-        raise SystemExit("po4ncpa train: --fine-tune takes its configuration from the checkpoint; "
-                         "--resume and --preset do not apply")
+    if args.resume or args.preset is not None or args.pretrained_dynamics:
+        raise SystemExit("po4ncpa train: --fine-tune takes its configuration and networks from "
+                         "the checkpoint; --resume, --preset and --pretrained-dynamics do not "
+                         "apply")
     if not Path(args.fine_tune).is_file():
         raise SystemExit(f"po4ncpa train: --fine-tune {args.fine_tune}: no such file")
     if not args.checkpoint:

@@ -86,3 +86,45 @@ def test_the_command_writes_the_curve_the_figure_and_a_checkpoint(tmp_path):
     assert fig.stat().st_size > 10_000
     state = torch.load(ckpt, weights_only=False)
     assert state["steps"] == 60 and state["env"] == ENV and state["config"]["ensemble_size"] == 1
+
+
+@pytest.mark.training
+def test_algorithm_1_starts_from_a_pretrained_ensemble(recording, tmp_path):
+    """"Pre-trained in simulation": the file that the pre-training writes loads into a new agent
+    (weights and Adam state, the agent's learning rate), Algorithm 1 runs on from it and its
+    checkpoint names the pre-training; a different layout, env or file is refused, naming why."""
+    from po4ncpa_agent import PO4NCPA
+    from po4ncpa_agent.cli import main as po4ncpa
+
+    train, _ = recording
+    spec = "cpu-30min:ensemble_size=1,lr_dynamics=0.001"
+    _, cfg = mq.parse_config(spec)
+    pre = PO4NCPA(gym.make(ENV), cfg, verbose=0)
+    es.pretrain(pre, train, steps=40)
+    path = tmp_path / "pre.pt"
+    es.save_checkpoint(path, pre, ENV, 40)
+
+    agent = PO4NCPA(ENV, cfg.replace(lr_dynamics=3e-4, warmup_episodes=1, dynamics_iterations=2,
+                                     policy_iterations=2), verbose=0)
+    assert agent.load_pretrained_dynamics(path) == 40
+    for mine, theirs in zip(agent.dynamics.state_dict().values(), pre.dynamics.state_dict().values()):
+        torch.testing.assert_close(mine, theirs)
+    state = agent.dynamics_optimizer.state_dict()
+    assert state["state"] and state["param_groups"][0]["lr"] == 3e-4
+    agent.learn(2)
+    out = tmp_path / "agent.pt"
+    agent.save(out)
+    assert PO4NCPA.load(out).pretrained_dynamics == {"path": str(path), "env": ENV, "steps": 40}
+
+    with pytest.raises(ValueError, match="layout differs.*ensemble_size: file 1, agent 2"):
+        PO4NCPA(ENV, cfg.replace(ensemble_size=2), verbose=0).load_pretrained_dynamics(path)
+    with pytest.raises(ValueError, match="pre-trained on NCPA-StaticSI-v0, not on"):
+        PO4NCPA("NCPA-StaticPC-v0", cfg, verbose=0).load_pretrained_dynamics(path)
+    with pytest.raises(FileNotFoundError, match="no such pre-trained dynamics file"):
+        agent.load_pretrained_dynamics(tmp_path / "none.pt")
+    torch.save({"dynamics": {}}, tmp_path / "other.pt")
+    with pytest.raises(ValueError, match="not a pre-trained dynamics file"):
+        agent.load_pretrained_dynamics(tmp_path / "other.pt")
+    with pytest.raises(SystemExit, match="--pretrained-dynamics: .*layout differs"):
+        po4ncpa(["train", "--env", ENV, "--episodes", "1", "--pretrained-dynamics", str(path),
+                 "--no-progress"])
