@@ -862,7 +862,6 @@ class PO4NCPA:
         policy_state.setdefault("probe", torch.zeros(agent.action_dim))
         policy_state.setdefault("gain", torch.ones(()))  # nor a loop gain: theirs is one
         policy_state.setdefault("probe_light", torch.zeros(()))  # nor a scaled probe
-        policy_state.setdefault("probe_power", torch.full((), 0.5))  # scaled by the square root
         agent.policy.load_state_dict(policy_state)
         if data["dynamics"] is not None:
             state = fp32(data["dynamics"])

@@ -493,10 +493,6 @@ class ImitationConfig:
     newest frame's light and ``L_open`` the median light of the first recorded frames (the open
     loop), so that the probe's light follows the residual's as the loop closes (saved with the
     policy: ``Policy.probe_light``)."""
-    probe_light_power: float = 0.5
-    """With ``probe_scaling="light"``: the power ``p`` of the scale ``min(1, (L / L_open)^p)``.
-    0.5: the probe's light a constant fraction of the frame's; 1: that fraction falls with the
-    light as the loop closes (saved with the policy: ``Policy.probe_power``)."""
     num_envs: int = 64
     """Sub-envs of the native vector env that record the states."""
     episode_steps: int = 20
@@ -548,10 +544,6 @@ class ImitationConfig:
         if self.probe_scaling not in PROBE_SCALINGS:
             raise ValueError(f"probe_scaling must be one of {PROBE_SCALINGS}, "
                              f"got {self.probe_scaling!r}")
-        if not 0.0 < self.probe_light_power <= 1.0:
-            raise ValueError(f"probe_light_power must be in (0, 1], got {self.probe_light_power}")
-        if self.probe_light_power != 0.5 and self.probe_scaling != "light":
-            raise ValueError("probe_light_power applies to probe_scaling='light' only")
         if not 0.0 <= self.probe_amplitude <= 0.5:
             raise ValueError(f"probe_amplitude must be in [0, 0.5], got {self.probe_amplitude}")
         if not 0.0 <= self.beta_decay <= 1.0:

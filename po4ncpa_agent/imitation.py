@@ -174,7 +174,6 @@ def _dagger(agent, vec, cfg: ImitationConfig, time_limit, progress, log, tqdm):
         policy.probe.copy_(torch.from_numpy(probe))
         policy.gain.fill_(cfg.loop_gain)
         policy.probe_light.fill_(probe_light)
-        policy.probe_power.fill_(cfg.probe_light_power)
     kept = (probe == 0).astype(np.float32)  # the modes a deferring teacher corrects
     # the loss weighs each mode by its stroke, so that it is the phase error in nm^2 (relative)
     weight = torch.as_tensor((z_max / z_max.mean()) ** 2, dtype=torch.float32)

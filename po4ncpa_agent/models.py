@@ -426,10 +426,8 @@ class Policy(nn.Module):
         self.register_buffer("gain", torch.ones(()))
         # beyond the paper, zero (a constant probe) unless set (ImitationConfig.probe_scaling):
         # the frame light sum(o_t^3) at and above which the probe is whole; below it the probe
-        # is scaled by (light / probe_light)^probe_power (0.5: the probe's light following the
-        # frame's; ImitationConfig.probe_light_power)
+        # is scaled by sqrt(light / probe_light), the probe's light following the frame's
         self.register_buffer("probe_light", torch.zeros(()))
-        self.register_buffer("probe_power", torch.full((), 0.5))
 
     def forward(self, images: torch.Tensor, prev_action: torch.Tensor) -> torch.Tensor:
         """The command: the network's times the loop gain (one unless set), plus ``+probe`` if
@@ -450,8 +448,8 @@ class Policy(nn.Module):
     def probe_term(self, images: torch.Tensor, prev_action: torch.Tensor) -> torch.Tensor:
         """(B, N) the probe this frame adds: ``-probe`` after a previous command with a positive
         projection on it, ``+probe`` otherwise; with ``probe_light`` set, times
-        ``min(1, (L / probe_light)^probe_power)``, ``L = sum(o_t^3)`` the newest frame's light
-        (behind a coronagraph, proportional to the coronagraphic light)."""
+        ``min(1, sqrt(L / probe_light))``, ``L = sum(o_t^3)`` the newest frame's light (behind a
+        coronagraph, proportional to the coronagraphic light)."""
         flip = (prev_action * self.probe).sum(-1, keepdim=True) > 0
         scaled = self.probe * self.probe_scale(images[:, 0])
         return torch.where(flip, -scaled, scaled)
@@ -461,7 +459,7 @@ class Policy(nn.Module):
         if not self.probe_light > 0:
             return torch.ones(frame.shape[0], 1, dtype=frame.dtype, device=frame.device)
         light = frame_light(frame).unsqueeze(-1).clamp_min(0.0)
-        return (light / self.probe_light).pow(self.probe_power).clamp(max=1.0)
+        return (light / self.probe_light).sqrt().clamp(max=1.0)
 
     def demodulated_difference(self, images: torch.Tensor, prev_action: torch.Tensor) -> torch.Tensor:
         """(B, H*W) ``s (o_t^3 - o_{t-1}^3) / k``: ``s`` the sign of the last probe in

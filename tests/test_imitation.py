@@ -273,9 +273,6 @@ def test_the_light_scaled_probe_follows_the_frame_light():
     dark[:, 0] *= 0.5  # an eighth of the light: a probe of sqrt(1/8) of the one before
     torch.testing.assert_close(policy.probe_term(dark, flat)[0],
                                min(1.0, float(light[0] / 8 / light[1]) ** 0.5) * probe)
-    policy.probe_power.fill_(0.75)  # a steeper scale: the probe's share of the light falls
-    torch.testing.assert_close(policy.probe_term(images, flat),
-                               (light / light[1]).pow(0.75).clamp(max=1.0)[:, None] * probe)
 
 
 def test_the_probe_light_travels_with_the_checkpoint_and_old_ones_load_constant(tmp_path):
@@ -284,19 +281,14 @@ def test_the_probe_light_travels_with_the_checkpoint_and_old_ones_load_constant(
     path = agent.save(tmp_path / "a.pt", include_replay=False, include_optimizers=False)
     assert float(PO4NCPA.load(path, verbose=0).policy.probe_light) == pytest.approx(0.3)
     data = torch.load(path, weights_only=True)
-    del data["policy"]["probe_light"], data["policy"]["probe_power"]  # an older checkpoint
+    del data["policy"]["probe_light"]  # what an older checkpoint holds
     torch.save(data, path)
-    policy = PO4NCPA.load(path, verbose=0).policy
-    assert float(policy.probe_light) == 0.0 and float(policy.probe_power) == 0.5
+    assert float(PO4NCPA.load(path, verbose=0).policy.probe_light) == 0.0
 
 
-def test_an_unknown_probe_scaling_or_a_bad_power_is_refused():
+def test_an_unknown_probe_scaling_is_refused():
     with pytest.raises(ValueError, match="probe_scaling must be one of"):
         ImitationConfig(probe_scaling="decay")
-    with pytest.raises(ValueError, match=r"probe_light_power must be in \(0, 1\]"):
-        ImitationConfig(probe_scaling="light", probe_light_power=1.5)
-    with pytest.raises(ValueError, match="applies to probe_scaling='light' only"):
-        ImitationConfig(probe_light_power=1.0)
 
 
 @pytest.mark.slow
