@@ -383,7 +383,7 @@ def test_the_demodulated_head_starts_at_zero_and_reads_the_probe_sign():
 def test_the_shipped_imitation_policies_hold_the_loop_on_held_out_screens(file, env_id, n_steps,
                                                                           metric, bound):
     """A few held-out episodes of each shipped imitation policy (500 episodes / 5000 steps give
-    99.40 %, 0.142 %, 99.30 %, 0.313 %, 0.153 % light; the open loop 96.8 %, 2.9 %, about 97 %,
+    99.40 %, 0.142 %, 99.30 %, 0.279 %, 0.153 % light; the open loop 96.8 %, 2.9 %, about 97 %,
     2.8 %, 1.04 %)."""
     from benchmarks.agents import DATA_DIR
     from ncpa_gym.evaluation import evaluate, make_eval_env
