@@ -120,10 +120,7 @@ def pretrain(agent, data: mq.Dataset, steps: int, minutes: float | None = None,
         while pending and pending[0] <= done:
             pending.pop(0)
             mark()
-        if done >= steps:
-            break
-        if train_s >= limit:  # out of time between marks: score where it stopped
-            mark()
+        if done >= steps or train_s >= limit:
             break
         n = min(100, (pending[0] if pending else steps) - done)
         model.train()
