@@ -14,8 +14,9 @@ SHIPPED = Path(__file__).resolve().parents[1] / "benchmarks" / "data" / "po4ncpa
 
 
 @pytest.mark.parametrize("extra, message", [
-    (["--preset", "paper"], "--fine-tune takes its configuration from the checkpoint"),
-    (["--resume", str(SHIPPED)], "--fine-tune takes its configuration from the checkpoint"),
+    (["--preset", "paper"], "--fine-tune takes its configuration and networks from the checkpoint"),
+    (["--resume", str(SHIPPED)], "--fine-tune takes its configuration and networks from"),
+    (["--pretrained-dynamics", str(SHIPPED)], "--pretrained-dynamics do not apply"),
 ])
 def test_fine_tune_refuses_options_that_do_not_apply(extra, message, tmp_path):
     with pytest.raises(SystemExit, match=message):
