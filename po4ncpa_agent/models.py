@@ -94,13 +94,13 @@ def ensemble_patch_conv_transpose(h: torch.Tensor, weight: torch.Tensor, bias: t
     return out.reshape(B, E, K, n * p, n * p)
 
 
-# ---------------------------------------------------------------------------------------- losses
 def frame_light(frame: torch.Tensor) -> torch.Tensor:
     """(B,) the light ``sum(o^3)`` of (B, H, W) observation frames ``o = cbrt(I - I_ideal)``:
     behind a coronagraph, proportional to the coronagraphic light."""
     return frame.pow(3).flatten(1).sum(-1)
 
 
+# ---------------------------------------------------------------------------------------- losses
 def relative_error(pred: torch.Tensor, target: torch.Tensor, eps: float = 1e-7) -> torch.Tensor:
     """Per-sample relative error ``||o - ô|| / sqrt(||o||^2 + eps)`` over the last two axes.
 
