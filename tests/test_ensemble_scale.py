@@ -1,9 +1,11 @@
 """benchmarks/research/ensemble_scale.py: the sampler against the recording, pre-training improves
-the held-out model quality over no pre-training, the curve's files."""
+the held-out model quality over no pre-training, the curve's files, a resumed run, a dynamic
+env."""
 
 from __future__ import annotations
 
 import json
+import re
 
 import gymnasium as gym
 import numpy as np
@@ -86,6 +88,61 @@ def test_the_command_writes_the_curve_the_figure_and_a_checkpoint(tmp_path):
     assert fig.stat().st_size > 10_000
     state = torch.load(ckpt, weights_only=False)
     assert state["steps"] == 60 and state["env"] == ENV and state["config"]["ensemble_size"] == 1
+
+    # --resume continues the run: weights, Adam state, steps, training time and curve
+    common = ["--train-episodes", "16", "--eval-episodes", "6", "--sign-states", "8",
+              "--train-score-episodes", "4", "--cache", "none", "--json", str(out),
+              "--checkpoint", str(ckpt)]
+    assert es.main(common + ["--steps", "100", "--marks", "0", "30", "80",
+                             "--resume", str(ckpt)]) == 0
+    resumed = json.loads(out.read_text())["runs"][ENV]["curve"]
+    assert [c["steps"] for c in resumed] == [0, 30, 60, 80, 100]
+    assert resumed[:3] == run["curve"]
+    assert resumed[3]["train_seconds"] > resumed[2]["train_seconds"]
+    assert torch.load(ckpt, weights_only=False)["steps"] == 100
+
+
+@pytest.mark.parametrize("extra, match", [
+    (["--config", "cpu-30min:ensemble_size=2,lr_dynamics=0.001"], "another config.*ensemble_size"),
+    (["--steps", "50"], "has 60 steps already"),
+    (["--env", "NCPA-StaticPC-v0"], "trained on NCPA-StaticSI-v0"),
+])
+def test_resume_refuses_another_run(tmp_path, capsys, extra, match):
+    """A checkpoint of another config, env or budget is refused, naming the difference, and the
+    run's files are left as they were."""
+    from po4ncpa_agent import PO4NCPA
+
+    out, ckpt = tmp_path / "c.json", tmp_path / "c.pt"
+    _, cfg = mq.parse_config(es.DEFAULT_CONFIG)
+    es.save_checkpoint(ckpt, PO4NCPA(gym.make(ENV), cfg, verbose=0), ENV, 60)
+    out.write_text(json.dumps({"runs": {}}))
+    before = ckpt.read_bytes(), out.read_text()
+    args = ["--train-episodes", "4", "--eval-episodes", "4", "--sign-states", "4",
+            "--train-score-episodes", "2", "--steps", "100", "--cache", "none",
+            "--json", str(out), "--resume", str(ckpt)]
+    with pytest.raises(SystemExit):
+        es.main(args + extra)
+    assert re.search(match, capsys.readouterr().err)
+    assert (ckpt.read_bytes(), out.read_text()) == before
+
+
+@pytest.mark.training
+def test_a_dynamic_env_gets_the_curve_without_the_sign_test(tmp_path, capsys):
+    """A dynamic env has no fixed truth for the sign test: the curve has the explained fractions
+    only; a recording that would hold the held-out seeds 100 / 101 is refused."""
+    dyn = "NCPA-DynamicSI-v0"
+    with pytest.raises(SystemExit):
+        es.main(["--env", dyn, "--train-episodes", "200", "--steps", "10", "--cache", "none"])
+    assert "held-out 100 / 101" in capsys.readouterr().err
+    out = tmp_path / "d.json"
+    assert es.main(["--env", dyn, "--record-seed", "10000000", "--train-episodes", "16",
+                    "--eval-episodes", "6", "--train-score-episodes", "4", "--steps", "40",
+                    "--marks", "0", "40", "--cache", "none", "--json", str(out)]) == 0
+    run = json.loads(out.read_text())["runs"][dyn]
+    assert run["true_gain"] == {} and [c["steps"] for c in run["curve"]] == [0, 40]
+    last = run["curve"][-1]
+    assert np.isfinite(last["explained_step1+"]) and "right_sign_n<=2" not in last
+    assert "right sign" not in es.table(run)
 
 
 @pytest.mark.training

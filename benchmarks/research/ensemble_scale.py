@@ -17,7 +17,10 @@ Differences from the agent's own loop (``PO4NCPA.train_dynamics``), none of them
 the recording is held as torch tensors and sampled directly (uniform with replacement, the
 Poisson(1) bootstrap weights per transition and member drawn once, as ``ReplayBuffer`` does), and
 the JSON, the figure and a checkpoint (``{"config", "env", "steps", "dynamics", "optimizer"}``)
-are rewritten at every mark so that a partial curve survives an interrupted run.
+are rewritten at every mark so that a partial curve survives an
+interrupted run, and ``--resume CHECKPOINT`` continues one: the weights, the Adam state, the step
+count, the training time and (from ``--json``) the curve so far, with the same bootstrap weights
+and fresh minibatch draws.
 """
 
 from __future__ import annotations
@@ -53,11 +56,13 @@ class Sampler:
     kept once per episode, (o_t, o_{t-1}, a_{t-1}, a_t, o_{t+1}) gathered on demand (o_{-1} = o_0
     and a_{-1} = 0 at step 0, as in the agent's buffer and ``Dataset.transitions``)."""
 
-    def __init__(self, data: mq.Dataset, n_members: int, bootstrap: bool, seed: int = 0):
+    def __init__(self, data: mq.Dataset, n_members: int, bootstrap: bool, seed: int = 0,
+                 start: int = 0):
         self.frames = torch.as_tensor(data.frames)  # (E, T + 1, m, m)
         self.actions = torch.as_tensor(data.actions)  # (E, T, K)
         self.n_episodes, self.steps = data.actions.shape[:2]
-        self.rng = torch.Generator().manual_seed(seed)
+        # minibatch draws: a stream of their own for a run resumed after ``start`` steps
+        self.rng = torch.Generator().manual_seed(seed + start)
         n = self.n_episodes * self.steps
         if bootstrap:
             w = np.random.default_rng(seed).poisson(1.0, size=(n, n_members))
@@ -86,21 +91,24 @@ class Sampler:
 def pretrain(agent, data: mq.Dataset, steps: int, minutes: float | None = None,
              batch_size: int | None = None, marks: Sequence[int] = (),
              on_mark: Callable[[Any, dict[str, float]], None] | None = None,
-             seed: int = 0) -> dict[str, float]:
+             seed: int = 0, start_steps: int = 0,
+             start_seconds: float = 0.0) -> dict[str, float]:
     """Adam steps of ``agent.dynamics`` (a ``PO4NCPA`` with the CNN ensemble) on ``data``, with
     the agent's optimiser and the bootstrap-weighted relative loss (eq. 11), until ``steps`` or
-    ``minutes`` of training (scoring excluded). ``on_mark(model, info)`` runs (model in eval
-    mode) at each of ``marks`` (0: before any step). Returns {steps, train_seconds,
+    ``minutes`` of training (scoring excluded), both counted from 0 including a resumed run's
+    ``start_steps`` and ``start_seconds``. ``on_mark(model, info)`` runs (model in eval mode)
+    at each of ``marks`` after the start (0: before any step). Returns {steps, train_seconds,
     wall_seconds, cpu_seconds, loss}."""
     if agent.optics or agent.dynamics is None:
         raise ValueError("pretrain trains the CNN ensemble (dynamics_model='ensemble')")
     cfg = agent.config
     batch_size = batch_size or cfg.batch_size
     model, opt = agent.dynamics, agent.dynamics_optimizer
-    sampler = Sampler(data, model.n_members, cfg.bootstrap, seed)
-    pending = sorted(set(int(m) for m in marks if 0 <= m <= steps))
+    sampler = Sampler(data, model.n_members, cfg.bootstrap, seed, start_steps)
+    first = 0 if start_steps == 0 else start_steps + 1
+    pending = sorted(set(int(m) for m in marks if first <= m <= steps))
     start, cpu_start = time.perf_counter(), time.process_time()
-    train_s, done, losses = 0.0, 0, []
+    train_s, done, losses = start_seconds, start_steps, []
     limit = float("inf") if minutes is None else 60.0 * minutes
 
     def info() -> dict[str, float]:
@@ -138,7 +146,7 @@ def pretrain(agent, data: mq.Dataset, steps: int, minutes: float | None = None,
             losses.append(float(per_member.detach().mean()))
         done += n
         train_s += time.perf_counter() - t0
-    if done not in marks and on_mark is not None:
+    if done not in marks and done > start_steps and on_mark is not None:
         mark()  # the last point of a run cut by ``minutes``
     model.eval()
     return info()
@@ -218,16 +226,22 @@ def plot(results: dict[str, Any], path: str | Path) -> None:
 def table(run: dict[str, Any]) -> str:
     """The learning curve of one run as a Markdown table."""
     g = run["true_gain"]
-    lines = ["| Adam updates | training min | loss | explained >= 1, held out | same, training "
-             "episodes | right sign n <= 2 | right sign n <= 4 | predicted gain n <= 2 "
-             f"(true {g['n<=2']:+.2f}) | predicted gain n <= 4 (true {g['n<=4']:+.2f}) |",
-             "|---|---|---|---|---|---|---|---|---|"]
+    head = ["Adam updates", "training min", "loss", "explained >= 1, held out",
+            "same, training episodes"]
+    if g:  # a static, noiseless env's run has the sign test
+        head += ["right sign n <= 2", "right sign n <= 4",
+                 f"predicted gain n <= 2 (true {g['n<=2']:+.2f})",
+                 f"predicted gain n <= 4 (true {g['n<=4']:+.2f})"]
+    lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
     for c in run["curve"]:
         loss = "-" if c["loss"] != c["loss"] else f"{c['loss']:.4f}"
-        lines.append(f"| {c['steps']} | {c['train_seconds'] / 60:.1f} | {loss} | "
-                     f"{100 * c['explained_step1+']:.1f} % | {100 * c['train_explained_step1+']:.1f} % | "
-                     f"{100 * c['right_sign_n<=2']:.1f} % | {100 * c['right_sign_n<=4']:.1f} % | "
-                     f"{c['model_gain_n<=2']:+.3f} | {c['model_gain_n<=4']:+.3f} |")
+        cells = [str(c["steps"]), f"{c['train_seconds'] / 60:.1f}", loss,
+                 f"{100 * c['explained_step1+']:.1f} %",
+                 f"{100 * c['train_explained_step1+']:.1f} %"]
+        if g:
+            cells += [f"{100 * c['right_sign_n<=2']:.1f} %", f"{100 * c['right_sign_n<=4']:.1f} %",
+                      f"{c['model_gain_n<=2']:+.3f}", f"{c['model_gain_n<=4']:+.3f}"]
+        lines.append("| " + " | ".join(cells) + " |")
     return "\n".join(lines)
 
 
@@ -245,6 +259,45 @@ def report(paths: Sequence[str], figure: str | None) -> int:
     return 0
 
 
+def resume(parser: argparse.ArgumentParser, args: argparse.Namespace, agent,
+           run: dict[str, Any]) -> tuple[list[dict[str, Any]], int, float]:
+    """The checkpoint ``args.resume`` loaded into ``agent`` (weights and Adam state), after
+    checking that it and the run's ``--json`` are this run's: (the curve so far, its steps, its
+    training seconds). Any mismatch is a ``parser.error`` that names it."""
+    path = Path(args.resume)
+    if not path.is_file():
+        parser.error(f"--resume: no checkpoint at {path}")
+    if not args.json or not Path(args.json).is_file():
+        parser.error("--resume needs --json, the run's JSON file with its curve so far")
+    ckpt = torch.load(path, map_location="cpu", weights_only=False)
+    if not isinstance(ckpt, dict) or not {"config", "env", "steps", "dynamics",
+                                          "optimizer"} <= set(ckpt):
+        parser.error(f"--resume: {path} is not an ensemble_scale checkpoint")
+    if ckpt["env"] != args.env:
+        parser.error(f"--resume: {path} was trained on {ckpt['env']}, not {args.env}")
+    mine = dataclasses.asdict(agent.config)
+    differ = sorted(k for k in set(mine) | set(ckpt["config"])
+                    if mine.get(k) != ckpt["config"].get(k))
+    if differ:
+        parser.error(f"--resume: {path} has another config (fields {', '.join(differ)})")
+    steps = int(ckpt["steps"])
+    if steps >= args.steps:
+        parser.error(f"--resume: the checkpoint has {steps} steps already (--steps {args.steps})")
+    prev = json.loads(Path(args.json).read_text()).get("runs", {}).get(args.env)
+    if prev is None:
+        parser.error(f"--resume: {args.json} has no run on {args.env}")
+    for key in ("config", "batch", "parameters", "train_episodes", "sign_states"):
+        if prev.get(key) != run[key]:
+            parser.error(f"--resume: {args.json} has {key} = {prev.get(key)!r}, "
+                         f"this run {run[key]!r}")
+    curve = [c for c in prev["curve"] if c["steps"] <= steps]
+    if not curve or curve[-1]["steps"] != steps:
+        parser.error(f"--resume: {args.json} has no mark at the checkpoint's {steps} steps")
+    agent.dynamics.load_state_dict(ckpt["dynamics"])
+    agent.dynamics_optimizer.load_state_dict(ckpt["optimizer"])
+    return curve, steps, float(curve[-1]["train_seconds"])
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--report", nargs="+", default=None, metavar="JSON",
@@ -253,6 +306,9 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--config", default=DEFAULT_CONFIG, metavar="PRESET[:FIELD=JSON,...]")
     parser.add_argument("--train-episodes", type=int, default=16_000,
                         help="recorded training episodes of 20 steps")
+    parser.add_argument("--record-seed", type=int, default=0,
+                        help="reset seed of the first recorded training episode (a dynamic env's "
+                             "must keep the held-out seeds 100 / 101 out of the recording)")
     parser.add_argument("--eval-episodes", type=int, default=96)
     parser.add_argument("--closed-fraction", type=float, default=0.25)
     parser.add_argument("--sign-states", type=int, default=200)
@@ -271,6 +327,8 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--json", default=None)
     parser.add_argument("--figure", default=None)
     parser.add_argument("--checkpoint", default=None)
+    parser.add_argument("--resume", default=None, metavar="CHECKPOINT",
+                        help="continue the run that wrote this checkpoint (and --json)")
     args = parser.parse_args(argv)
     if args.report:
         return report(args.report, args.figure)
@@ -287,11 +345,17 @@ def main(argv: list[str] | None = None) -> int:
     cfg = cfg.replace(seed=args.seed) if hasattr(cfg, "seed") else cfg
     env = gym.make(args.env)
     u = env.unwrapped
-    if u.core.config.dynamic or u.core.config.noise:
-        parser.error("the sign test needs a static, noiseless env")
+    # the sign test renders a state's counterfactual commands with the exact optics: a static,
+    # noiseless env's (a moving or noisy one's states have no fixed truth to render)
+    sign_test = not (u.core.config.dynamic or u.core.config.noise)
+    first_seed, end_seed = args.record_seed, args.record_seed + args.train_episodes
+    if u.core.config.dynamic and first_seed <= 101 and end_seed > 100:
+        parser.error("the recording's reset seeds would include the held-out 100 / 101 of the "
+                     "dynamic evaluation: give --record-seed (e.g. 10000000)")
     cache = None if args.cache == "none" else Path(args.cache or cache_dir())
     t0 = time.perf_counter()
-    train_set = mq.cached_dataset(args.env, args.train_episodes, args.closed_fraction, 0, cache)
+    train_set = mq.cached_dataset(args.env, args.train_episodes, args.closed_fraction,
+                                  args.record_seed, cache)
     record_s = time.perf_counter() - t0
     test_set = mq.cached_dataset(args.env, args.eval_episodes, args.closed_fraction,
                                  mq.EVAL_SEED, cache)
@@ -302,9 +366,9 @@ def main(argv: list[str] | None = None) -> int:
     core_mask = np.hypot(*np.meshgrid(coords, coords)) < 2.0
     order = mq.radial_orders(u.mode_indices)
     z_max = np.asarray(u.core.z_max)
-    states = mq.sign_states(test_set, args.sign_states, 1)
+    states = mq.sign_states(test_set, args.sign_states, 1) if sign_test else np.zeros((0, 2))
     sign = {}
-    for nmax in (2, 4):
+    for nmax in (2, 4) if sign_test else ():
         cand = mq.sign_candidates(test_set, states, z_max, (order % 2 == 0) & (order <= nmax))
         sign[f"n<={nmax}"] = {"states": states, "candidates": cand,
                               "true": mq.true_rewards(env, test_set, states, cand)}
@@ -318,11 +382,17 @@ def main(argv: list[str] | None = None) -> int:
     marks = args.marks if args.marks is not None else default_marks(args.steps, args.every)
     print(f"{args.env}: {len(train_set)} training episodes ({len(train_set) * 20} transitions, "
           f"ready in {record_s:.0f} s), {len(test_set)} held-out; {label}, {n_params} parameters, "
-          f"batch {batch}; true gains {true_gain}", flush=True)
+          f"batch {batch}; " + (f"true gains {true_gain}" if sign_test else
+                                "no sign test (a dynamic or noisy env)"), flush=True)
     run = {"config": label, "batch": batch, "parameters": n_params, "sign_states": len(states),
            "train_episodes": len(train_set), "record_seconds": record_s,
            "true_gain": true_gain, "curve": []}
     results = {"env": args.env, "runs": {args.env: run}}
+    start_steps, start_seconds = 0, 0.0
+    if args.resume:
+        run["curve"], start_steps, start_seconds = resume(parser, args, agent, run)
+        print(f"resumed from {args.resume} at {start_steps} steps, "
+              f"{start_seconds / 60:.1f} training minutes", flush=True)
 
     def on_mark(model, info):
         res = mq.score(model, u.reward_fn, test_set, core_mask, sign)
@@ -331,12 +401,15 @@ def main(argv: list[str] | None = None) -> int:
         res["train_explained_step1+"] = mq.explained(pred, ftr["images"][fit_sel, 0],
                                                      ftr["next_image"][fit_sel])
         run["curve"].append({**info, **res})
-        print(f"  {info['steps']:>7} steps, {info['train_seconds'] / 60:6.1f} min "
-              f"(loss {info['loss']:.4f}): explained >= 1 {100 * res['explained_step1+']:.1f} % "
-              f"(train {100 * res['train_explained_step1+']:.1f} %), right sign "
-              f"{100 * res['right_sign_n<=2']:.1f} / {100 * res['right_sign_n<=4']:.1f} %, "
-              f"gain {res['model_gain_n<=2']:+.3f} / {res['model_gain_n<=4']:+.3f} "
-              f"(true {true_gain['n<=2']:+.3f} / {true_gain['n<=4']:+.3f})", flush=True)
+        line = (f"  {info['steps']:>7} steps, {info['train_seconds'] / 60:6.1f} min "
+                f"(loss {info['loss']:.4f}): explained >= 1 {100 * res['explained_step1+']:.1f} % "
+                f"(train {100 * res['train_explained_step1+']:.1f} %)")
+        if sign:
+            line += (f", right sign {100 * res['right_sign_n<=2']:.1f} / "
+                     f"{100 * res['right_sign_n<=4']:.1f} %, gain {res['model_gain_n<=2']:+.3f} / "
+                     f"{res['model_gain_n<=4']:+.3f} (true {true_gain['n<=2']:+.3f} / "
+                     f"{true_gain['n<=4']:+.3f})")
+        print(line, flush=True)
         if args.json:
             Path(args.json).write_text(json.dumps(results, indent=1))
         if args.figure:
@@ -344,7 +417,8 @@ def main(argv: list[str] | None = None) -> int:
         if args.checkpoint:
             save_checkpoint(args.checkpoint, agent, args.env, info["steps"])
 
-    out = pretrain(agent, train_set, args.steps, args.minutes, batch, marks, on_mark, args.seed)
+    out = pretrain(agent, train_set, args.steps, args.minutes, batch, marks, on_mark, args.seed,
+                   start_steps, start_seconds)
     print(f"done: {out['steps']} steps in {out['train_seconds'] / 60:.1f} training minutes "
           f"({out['wall_seconds'] / 60:.1f} wall)", flush=True)
     return 0

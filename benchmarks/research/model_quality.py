@@ -57,7 +57,7 @@ class Dataset:
     frames: np.ndarray  # (E, T + 1, m, m) float32
     actions: np.ndarray  # (E, T, K) float32, as applied
     dm: np.ndarray  # (E, T + 1, K) DM coefficients (nm) of each frame
-    ncpa: np.ndarray  # (E, K) NCPA coefficients (nm)
+    ncpa: np.ndarray  # (E, K) NCPA coefficients (nm) at reset (a static env's throughout)
     seeds: np.ndarray  # (E,) the env seed of each episode
     closed: np.ndarray  # (E,) bool, closed-loop-like episode
     z_max: np.ndarray  # (K,) the DM stroke (nm) per mode
@@ -113,9 +113,10 @@ def record(env_id: str, episodes: int, closed_fraction: float, seed: int, steps:
         obs, info = envs.reset(seed=[int(seed + i) for i in pad])
         frames, actions, dms = [obs["images"][:, 0]], [], [info["dm_coeffs"]]
         ncpa = info["ncpa_coeffs"]
-        for t in range(steps):
-            a = np.where(closed[pad, None], gain[pad] * (ncpa - info["dm_coeffs"]) / z_max
-                         + 0.05 * noise[pad, t], std[pad] * noise[pad, t])
+        for t in range(steps):  # the closed-loop command follows a dynamic env's NCPA
+            residual = (info["ncpa_coeffs"] - info["dm_coeffs"]) / z_max
+            a = np.where(closed[pad, None], gain[pad] * residual + 0.05 * noise[pad, t],
+                         std[pad] * noise[pad, t])
             a = np.clip(a, -1, 1).astype(np.float32)
             obs, _, _, _, info = envs.step(a)
             frames.append(obs["images"][:, 0])
