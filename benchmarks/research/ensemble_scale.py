@@ -175,8 +175,8 @@ def plot(results: dict[str, Any], path: str | Path) -> None:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    fig, axes = plt.subplots(2, len(PANELS), figsize=(4.2 * len(PANELS), 6.8),
-                             constrained_layout=True)
+    fig, axes = plt.subplots(2, len(PANELS), figsize=(4.2 * len(PANELS), 7.6),
+                             layout="constrained")
     styles = [("-", "o", "C0"), ("--", "s", "C1"), (":", "^", "C2"), ("-.", "D", "C3")]
     for i, (label, run) in enumerate(results["runs"].items()):
         ls, mk, col = styles[i % len(styles)]
@@ -215,9 +215,13 @@ def plot(results: dict[str, Any], path: str | Path) -> None:
             ax.set_xlabel("Adam updates" if row == 0 else "training minutes (one thread)")
             ax.set_title(title, fontsize=10)
             ax.grid(alpha=0.3)
-        for ax in (axes[row][0], axes[row][-1]):
-            if ax.get_legend_handles_labels()[0]:
-                ax.legend(fontsize=7)
+    legend: dict[str, Any] = {}  # one legend under the panels, where it hides no curve
+    for ax in axes[0]:
+        for handle, text in zip(*ax.get_legend_handles_labels()):
+            legend.setdefault(text, handle)
+    if legend:
+        fig.legend(legend.values(), legend.keys(), loc="outside lower center", fontsize=8,
+                   ncol=min(4, len(legend)))
     fig.suptitle("The paper's CNN ensemble pre-trained on a recording: held-out model quality")
     fig.savefig(path, dpi=100)
     plt.close(fig)
