@@ -17,10 +17,10 @@ Differences from the agent's own loop (``PO4NCPA.train_dynamics``), none of them
 the recording is held as torch tensors and sampled directly (uniform with replacement, the
 Poisson(1) bootstrap weights per transition and member drawn once, as ``ReplayBuffer`` does), and
 the JSON, the figure and a checkpoint (``{"config", "env", "steps", "dynamics", "optimizer"}``)
-are rewritten at every mark so that a partial curve survives an
-interrupted run, and ``--resume CHECKPOINT`` continues one: the weights, the Adam state, the step
-count, the training time and (from ``--json``) the curve so far, with the same bootstrap weights
-and fresh minibatch draws.
+are rewritten at every mark so that a partial curve survives an interrupted run, and
+``--resume CHECKPOINT`` continues one: the weights, the Adam state, the step count, the training
+time and (from ``--json``) the curve so far, with the same bootstrap weights and fresh minibatch
+draws.
 """
 
 from __future__ import annotations
@@ -290,7 +290,8 @@ def resume(parser: argparse.ArgumentParser, args: argparse.Namespace, agent,
     prev = json.loads(Path(args.json).read_text()).get("runs", {}).get(args.env)
     if prev is None:
         parser.error(f"--resume: {args.json} has no run on {args.env}")
-    for key in ("config", "batch", "parameters", "train_episodes", "sign_states"):
+    prev.setdefault("record_seed", 0)  # the runs from before --record-seed recorded from 0
+    for key in ("config", "batch", "parameters", "train_episodes", "sign_states", "record_seed"):
         if prev.get(key) != run[key]:
             parser.error(f"--resume: {args.json} has {key} = {prev.get(key)!r}, "
                          f"this run {run[key]!r}")
@@ -389,6 +390,7 @@ def main(argv: list[str] | None = None) -> int:
           f"batch {batch}; " + (f"true gains {true_gain}" if sign_test else
                                 "no sign test (a dynamic or noisy env)"), flush=True)
     run = {"config": label, "batch": batch, "parameters": n_params, "sign_states": len(states),
+           "record_seed": args.record_seed,
            "train_episodes": len(train_set), "record_seconds": record_s,
            "true_gain": true_gain, "curve": []}
     results = {"env": args.env, "runs": {args.env: run}}
