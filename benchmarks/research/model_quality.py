@@ -137,7 +137,9 @@ def cached_dataset(env_id: str, episodes: int, closed_fraction: float, seed: int
     """:func:`record`, memoised in ``cache`` (None: no cache) under a key of its arguments."""
     if cache is None:
         return record(env_id, episodes, closed_fraction, seed)
-    key = hashlib.sha1(json.dumps([env_id, episodes, closed_fraction, seed, 2]).encode()).hexdigest()
+    # the last item is the recording's version: 3 since the closed-loop episodes follow a dynamic
+    # env's NCPA (a static env's recording is the same, only re-made once)
+    key = hashlib.sha1(json.dumps([env_id, episodes, closed_fraction, seed, 3]).encode()).hexdigest()
     path = Path(cache) / f"model_quality-{env_id}-{key[:12]}.npz"
     if path.exists():
         with np.load(path) as f:
